@@ -1,0 +1,138 @@
+"""Grid conventions (DESIGN.md section 2) and the coverage model M (paper Eq. 1).
+
+A cell is ``(row, col)``; row 0 is the top of the map. North = row-1, south = row+1,
+east = col+1, west = col-1. The 8 neighbours of s are numbered as in the paper,
+counter-clockwise from east: s1=E, s2=NE, s3=N, s4=NW, s5=W, s6=SW, s7=S, s8=SE.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator
+
+import numpy as np
+
+Cell = tuple[int, int]
+RobotId = int
+
+# Offsets (d_row, d_col) of s1..s8; index 0 is s1.
+NEIGHBOUR_OFFSETS: tuple[Cell, ...] = (
+    (0, 1),  # s1 E
+    (-1, 1),  # s2 NE
+    (-1, 0),  # s3 N
+    (-1, -1),  # s4 NW
+    (0, -1),  # s5 W
+    (1, -1),  # s6 SW
+    (1, 0),  # s7 S
+    (1, 1),  # s8 SE
+)
+NORTH, SOUTH, EAST, WEST = (-1, 0), (1, 0), (0, 1), (0, -1)
+# Alg. 2 priority: north, south, east, west.
+BOUSTROPHEDON_PRIORITY: tuple[Cell, ...] = (NORTH, SOUTH, EAST, WEST)
+FOUR_OFFSETS: tuple[Cell, ...] = (EAST, NORTH, WEST, SOUTH)
+
+UNKNOWN, FREE, OBSTACLE = 0, 1, 2
+
+
+def neighbours8(cell: Cell) -> list[Cell]:
+    """s1..s8 of `cell`, in the paper's order (may lie outside the grid)."""
+    r, c = cell
+    return [(r + dr, c + dc) for dr, dc in NEIGHBOUR_OFFSETS]
+
+
+def neighbours4(cell: Cell) -> list[Cell]:
+    r, c = cell
+    return [(r + dr, c + dc) for dr, dc in FOUR_OFFSETS]
+
+
+class CoverageModel:
+    """What one robot knows of the floor: covered cells (M), known obstacles, unknown rest.
+
+    Cells outside ``shape`` are walls (DESIGN.md section 7: a map that is not closed is closed by
+    an implicit wall). The model also keeps the *frontier* incrementally: covered cells with an
+    uncovered 4-neighbour. Every backtracking point lies on it (mu(s) >= 1 needs an uncovered
+    4-neighbour), so the planner never scans the whole grid.
+    """
+
+    def __init__(self, shape: tuple[int, int]) -> None:
+        rows, cols = shape
+        if rows <= 0 or cols <= 0:
+            raise ValueError(f"model shape must be positive, got {shape}")
+        self.shape = (int(rows), int(cols))
+        self.covered = np.zeros(self.shape, dtype=bool)
+        self.obstacle = np.zeros(self.shape, dtype=bool)
+        self.known = np.zeros(self.shape, dtype=bool)
+        self._frontier: set[Cell] = set()
+        self.version = 0  # bumped on every change, so callers can cache derived data
+
+    # -- queries ---------------------------------------------------------------------------
+
+    def in_bounds(self, cell: Cell) -> bool:
+        r, c = cell
+        return 0 <= r < self.shape[0] and 0 <= c < self.shape[1]
+
+    def is_covered(self, cell: Cell) -> bool:
+        return self.in_bounds(cell) and bool(self.covered[cell])
+
+    def is_obstacle(self, cell: Cell) -> bool:
+        """Known obstacle; outside the grid counts as wall."""
+        return not self.in_bounds(cell) or bool(self.obstacle[cell])
+
+    def is_uncovered(self, cell: Cell) -> bool:
+        """Neither covered nor a known obstacle (DESIGN.md section 2)."""
+        return self.in_bounds(cell) and not self.covered[cell] and not self.obstacle[cell]
+
+    def is_blocked(self, cell: Cell) -> bool:
+        """Known obstacle or covered (robots are added by the caller where they matter)."""
+        return not self.is_uncovered(cell)
+
+    def frontier(self) -> list[Cell]:
+        """Covered cells with an uncovered 4-neighbour, sorted (deterministic)."""
+        return sorted(self._frontier)
+
+    def covered_count(self) -> int:
+        return int(self.covered.sum())
+
+    # -- updates ---------------------------------------------------------------------------
+
+    def mark_covered(self, cell: Cell) -> bool:
+        """Eq. 1: M = M u {s}. Returns True when the cell was new."""
+        if not self.in_bounds(cell) or self.covered[cell]:
+            return False
+        self.covered[cell] = True
+        self.known[cell] = True
+        self.obstacle[cell] = False  # a robot stood there: it is free whatever was believed
+        self.version += 1
+        self._refresh_frontier(cell)
+        for n in neighbours4(cell):
+            self._refresh_frontier(n)
+        return True
+
+    def mark_obstacle(self, cell: Cell) -> bool:
+        if not self.in_bounds(cell) or self.obstacle[cell] or self.covered[cell]:
+            return False
+        self.obstacle[cell] = True
+        self.known[cell] = True
+        self.version += 1
+        for n in neighbours4(cell):
+            self._refresh_frontier(n)
+        return True
+
+    def mark_free(self, cell: Cell) -> None:
+        if self.in_bounds(cell):
+            self.known[cell] = True
+
+    def merge_obstacles(self, cells: Iterable[Cell]) -> int:
+        return sum(self.mark_obstacle(c) for c in cells)
+
+    def _refresh_frontier(self, cell: Cell) -> None:
+        if not self.in_bounds(cell) or not self.covered[cell]:
+            self._frontier.discard(cell)
+            return
+        if any(self.is_uncovered(n) for n in neighbours4(cell)):
+            self._frontier.add(cell)
+        else:
+            self._frontier.discard(cell)
+
+    def covered_cells(self) -> Iterator[Cell]:
+        for r, c in zip(*np.nonzero(self.covered), strict=True):
+            yield (int(r), int(c))

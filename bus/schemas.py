@@ -1,0 +1,198 @@
+"""Every message of the system: frozen, keyword-only dataclasses and one `Message` union.
+
+Plain data only (ints, floats, str, bools, tuples of cells); no bytes and no keys here. The codec
+(`bus.codec`) is the only module that turns these into bytes. Evolve a schema by adding fields
+with defaults; never rename a `TAG`; a new meaning is a new message.
+
+Every message names its sender's robot id in `robot` (0 for the world and the monitor), a
+per-sender increasing `seq` and the sender's incarnation `inc` (bumped when a process restarts),
+so receivers drop stale and duplicate messages idempotently.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar
+
+Cell = tuple[int, int]
+WORLD_ID = 0  # sender id of world and monitor messages
+
+# Robot modes, as published in Pose.mode.
+SWEEPING = "sweeping"  # boustrophedon motion (Alg. 2)
+BACKTRACKING = "backtracking"  # following a Theta* path to a claimed goal
+YIELDING = "yielding"  # stepping out of a higher-priority robot's way
+IDLE = "idle"  # no candidate; waits while anyone works (Alg. 3, step 3.2 i)
+DONE = "done"  # the team has finished (Alg. 3, step 3.2 ii)
+MODES = (SWEEPING, BACKTRACKING, YIELDING, IDLE, DONE)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Pose:
+    """Robot `robot` is at `cell` at tick `tick` (its position joins M, Eq. 1).
+
+    `obstacles` are the obstacle cells it sensed around `cell`; `trail` repeats its last few
+    cells so a peer that lost a pose still marks them covered.
+    """
+
+    TAG: ClassVar[str] = "pose"
+    robot: int
+    seq: int
+    inc: int = 0
+    tick: int
+    cell: Cell
+    heading: float = 0.0
+    mode: str = SWEEPING
+    goal: Cell | None = None
+    obstacles: tuple[Cell, ...] = ()
+    trail: tuple[Cell, ...] = ()
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class GoalClaim:
+    """Robot `robot` will cover from `goal` (None: it releases its claim); lowest id wins a tie.
+
+    `path` is the backtracking path's waypoints, start .. goal (paper section 3.1).
+    """
+
+    TAG: ClassVar[str] = "claim"
+    robot: int
+    seq: int
+    inc: int = 0
+    tick: int
+    goal: Cell | None
+    path: tuple[Cell, ...] = ()
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Reserve:
+    """Robot `robot`, now at `cell`, proposes to enter `next` at tick `tick` (None: it stays).
+
+    `goal` repeats its current claim and `ahead` the next cells of its path, so that one message
+    per robot and tick is enough to resolve every conflict of that tick.
+    """
+
+    TAG: ClassVar[str] = "reserve"
+    robot: int
+    seq: int
+    inc: int = 0
+    tick: int
+    cell: Cell
+    next: Cell | None
+    goal: Cell | None = None
+    mode: str = SWEEPING
+    ahead: tuple[Cell, ...] = ()
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Status:
+    """Robot `robot`'s progress counters (for the monitor; brains ignore it)."""
+
+    TAG: ClassVar[str] = "status"
+    robot: int
+    seq: int
+    inc: int = 0
+    tick: int
+    mode: str
+    cell: Cell
+    path_length: float
+    regions: int
+    backtracks: int
+    fallbacks: int = 0
+    waits: int = 0
+    yields: int = 0
+    finished: bool = False
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Tick:
+    """The world's clock in lockstep mode: tick `tick` starts; `robots` take part in it."""
+
+    TAG: ClassVar[str] = "tick"
+    robot: int = WORLD_ID
+    seq: int
+    inc: int = 0
+    tick: int
+    robots: tuple[int, ...]
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class SenseRequest:
+    """Robot `robot` asks the world what surrounds it."""
+
+    TAG: ClassVar[str] = "sense"
+    robot: int
+    seq: int
+    inc: int = 0
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class SenseReply:
+    """Where the world has robot `robot` and which of its 8 neighbours are obstacles.
+
+    `occupied` lists neighbour cells where some robot's body is (alive or not); `shape` is the
+    workspace's bounding box (the floor is closed; outside it is wall).
+    """
+
+    TAG: ClassVar[str] = "sensed"
+    robot: int
+    seq: int
+    inc: int = 0
+    cell: Cell
+    obstacles: tuple[Cell, ...]
+    occupied: tuple[Cell, ...] = ()
+    shape: tuple[int, int]
+    tick: int = 0
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class MoveRequest:
+    """Robot `robot` moves from `src` to `dst` in tick `tick` (dst None: it stays this tick)."""
+
+    TAG: ClassVar[str] = "move"
+    robot: int
+    seq: int
+    inc: int = 0
+    tick: int
+    src: Cell
+    dst: Cell | None
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class MoveReply:
+    """The world's answer: where robot `robot` now is, and what it senses there."""
+
+    TAG: ClassVar[str] = "moved"
+    robot: int
+    seq: int
+    inc: int = 0
+    tick: int
+    granted: bool
+    cell: Cell
+    reason: str = ""
+    obstacles: tuple[Cell, ...] = ()
+    occupied: tuple[Cell, ...] = ()
+
+
+Message = (
+    Pose
+    | GoalClaim
+    | Reserve
+    | Status
+    | Tick
+    | SenseRequest
+    | SenseReply
+    | MoveRequest
+    | MoveReply
+)
+MESSAGE_TYPES: tuple[type, ...] = (
+    Pose,
+    GoalClaim,
+    Reserve,
+    Status,
+    Tick,
+    SenseRequest,
+    SenseReply,
+    MoveRequest,
+    MoveReply,
+)
+TAGS: dict[str, type] = {t.TAG: t for t in MESSAGE_TYPES}  # type: ignore[attr-defined]
