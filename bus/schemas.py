@@ -31,7 +31,8 @@ class Pose:
     """Robot `robot` is at `cell` at tick `tick` (its position joins M, Eq. 1).
 
     `obstacles` are the obstacle cells it sensed around `cell`; `trail` repeats its last few
-    cells so a peer that lost a pose still marks them covered.
+    cells so a peer that lost a pose still marks them covered. `point` is the exact position
+    (row, col) when it is between cell centres on a backtracking segment.
     """
 
     TAG: ClassVar[str] = "pose"
@@ -45,6 +46,9 @@ class Pose:
     goal: Cell | None = None
     obstacles: tuple[Cell, ...] = ()
     trail: tuple[Cell, ...] = ()
+    point: tuple[float, float] | None = None  # exact position on a backtracking segment
+    path_length: float = 0.0
+    settled: bool = False  # idle, and no candidate is left in what it knows now
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

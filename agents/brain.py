@@ -1,0 +1,692 @@
+"""One robot's decision logic as a sans-I/O state machine (STYLE.md section 1).
+
+Messages and a clock value go in (`handle`, `tick`); messages come out (`drain_outbox`). The brain
+never sends, sleeps, reads the time or draws a random number, so the in-process simulator and the
+Zenoh robot process run exactly the same code.
+
+Lockstep protocol of one tick t (DESIGN.md section 4), all message-driven:
+
+1. `Tick(t)` from the world -> publish `Pose(t)` (position, sensed obstacles, mode, claim).
+2. Once every robot of the tick has published `Pose(t)`, all share the same model M: decide
+   (boustrophedon step, backtracking plan, yield) and publish `Reserve(t)` (next cell, goal) and,
+   when the claim changes, `GoalClaim`.
+3. Once every `Reserve(t)` is known, commit: the lowest id wins each contested goal and cell
+   (`agents.core.priority`); send `MoveRequest(t)` to the world (dst None = stay).
+4. `MoveReply(t)` gives the new cell and what is sensed there; wait for `Tick(t+1)`.
+
+A robot that misses a phase deadline (`BrainConfig.phase_timeout_s`, measured on the `now` values
+passed in) is left out of that phase: the others keep its last cell as occupied.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agents.core.backtracking import (
+    RELAXED,
+    exclude_candidates,
+    find_backtracking_points,
+    find_frontier_points,
+)
+from agents.core.boustrophedon import next_boustrophedon_cell
+from agents.core.following import Step, route_steps, segment_distance, segment_heading, wrap_angle
+from agents.core.grid import Cell, CoverageModel, RobotId, neighbours4
+from agents.core.priority import resolve_claims, resolve_reservations
+from agents.core.sidestep import find_sidestep
+from agents.core.theta_star import plan_to_nearest
+from bus.schemas import (
+    BACKTRACKING,
+    DONE,
+    IDLE,
+    SWEEPING,
+    YIELDING,
+    GoalClaim,
+    Message,
+    MoveReply,
+    MoveRequest,
+    Pose,
+    Reserve,
+    SenseReply,
+    SenseRequest,
+    Status,
+    Tick,
+)
+
+STRATEGIES = ("paper",)
+_TRAIL = 4
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class BrainConfig:
+    shape: tuple[int, int]
+    corner_rule: str = RELAXED
+    strategy: str = "paper"
+    patience_ticks: int = 3  # bounded wait before a blocked robot yields or re-plans
+    ahead_cells: int = 24  # how much of its path a robot announces in Reserve.ahead
+    status_every: int = 50  # ticks between Status messages (also sent on every mode change)
+    phase_timeout_s: float = 1.0  # lockstep: leave a silent peer out of the phase after this
+
+
+@dataclass(slots=True)
+class PeerState:
+    cell: Cell
+    mode: str = SWEEPING
+    goal: Cell | None = None
+    settled: bool = False
+    pose_tick: int = -1
+    reserve: Reserve | None = None
+    inc: int = 0
+    last_seq: dict[str, int] = field(default_factory=dict)
+
+
+class RobotBrain:
+    """Decision logic of one robot. Performs no I/O and reads no clock."""
+
+    def __init__(
+        self,
+        robot: RobotId,
+        *,
+        config: BrainConfig,
+        start: Cell,
+        incarnation: int = 0,
+        heading: float = math.pi / 2,
+    ) -> None:
+        self.robot = robot
+        self.config = config
+        self.inc = incarnation
+        self.model = CoverageModel(config.shape)
+        self.cell: Cell = start
+        self.point: tuple[float, float] = (float(start[0]), float(start[1]))
+        self.heading = heading
+        self.mode = SWEEPING
+        self.goal: Cell | None = None
+        self.route: list[Step] = []
+        self.route_index = 0
+        self.peers: dict[RobotId, PeerState] = {}
+        self.model.mark_covered(start)
+        self.trail: list[Cell] = [start]
+        # counters (reported in Status and result.json)
+        self.path_length = 0.0
+        self.turn_total = 0.0
+        self.regions = 1
+        self.backtracks = 0
+        self.fallbacks = 0
+        self.waits = 0
+        self.yields = 0
+        self.refusals = 0
+        # lockstep phase state
+        self._seq = 0
+        self._tick = -1
+        self._phase = "wait_tick"  # wait_tick | poses | reserves | moving
+        self._phase_since = 0.0
+        self._expected: set[RobotId] = set()
+        self._pending_tick: Tick | None = None
+        self._intent: Step | None = None
+        self._my_reserve: Reserve | None = None
+        self._blocked_ticks = 0
+        self._yield_from: RobotId | None = None
+        self._hold_ticks = 0
+        self._avoid_goals: dict[Cell, int] = {}  # goal -> tick until which it is skipped
+        self._settled = False
+        self._was_settled = False  # what Pose(t) said: settled since the previous tick
+        self._checked_version: tuple = (-1, ())
+        self._goal_announce_needed = False
+        self._claim_path: tuple[Cell, ...] = ()
+        self._waypoints: tuple[Cell, ...] = ()
+        self._new_obstacles: list[Cell] = []
+        self._last_status_tick = -(10**9)
+        self._last_mode = self.mode
+        self._outbox: list[Message] = []
+        self._events: list[dict] = []
+        self._send(SenseRequest(robot=robot, seq=self._next_seq(), inc=self.inc))
+
+    # -- the sans-I/O interface -----------------------------------------------------------
+
+    def handle(self, msg: Message, now: float) -> None:
+        """Feed one received message (the brain's own publications are ignored)."""
+        if isinstance(msg, Tick):
+            self._on_tick(msg, now)
+        elif isinstance(msg, Pose):
+            if msg.robot != self.robot and self._is_fresh(msg):
+                self._on_pose(msg, now)
+        elif isinstance(msg, Reserve):
+            if msg.robot != self.robot and self._is_fresh(msg):
+                self._peer(msg.robot, msg.cell).reserve = msg
+                self._try_commit(now)
+        elif isinstance(msg, GoalClaim):
+            if msg.robot != self.robot and self._is_fresh(msg):
+                peer = self._peer(msg.robot, msg.path[0] if msg.path else None)
+                peer.goal = msg.goal
+        elif isinstance(msg, SenseReply):
+            if msg.robot == self.robot:
+                self._on_sensed(msg.cell, msg.obstacles)
+        elif isinstance(msg, MoveReply):
+            if msg.robot == self.robot:
+                self._on_moved(msg, now)
+
+    def tick(self, now: float) -> None:
+        """Advance on the clock alone: leave silent peers out of a phase after its deadline."""
+        if self._phase in ("poses", "reserves") and now - self._phase_since > self.config.phase_timeout_s:
+            missing = self._missing(self._phase)
+            if missing:
+                self._event("phase_timeout", phase=self._phase, missing=sorted(missing))
+                self._expected -= missing
+                if self._phase == "poses":
+                    self._try_decide(now)
+                else:
+                    self._try_commit(now)
+
+    @property
+    def finished(self) -> bool:
+        """The team is done as far as this robot knows (Alg. 3, step 3.2 ii)."""
+        return self.mode == DONE
+
+    def drain_outbox(self) -> list[Message]:
+        out, self._outbox = self._outbox, []
+        return out
+
+    def drain_events(self) -> list[dict]:
+        """Decisions worth an events.jsonl line (claims, conflicts, yields)."""
+        out, self._events = self._events, []
+        return out
+
+    # -- receiving ------------------------------------------------------------------------
+
+    def _is_fresh(self, msg: Message) -> bool:
+        """Drop duplicates and stale messages idempotently (per sender, incarnation and tag)."""
+        peer = self.peers.get(msg.robot)
+        if peer is None:
+            return True
+        if msg.inc < peer.inc:
+            return False
+        if msg.inc > peer.inc:
+            peer.inc = msg.inc
+            peer.last_seq.clear()
+        last = peer.last_seq.get(msg.TAG, -1)
+        if msg.seq <= last:
+            return False
+        peer.last_seq[msg.TAG] = msg.seq
+        return True
+
+    def _peer(self, robot: RobotId, cell: Cell | None) -> PeerState:
+        peer = self.peers.get(robot)
+        if peer is None:
+            peer = self.peers[robot] = PeerState(cell=cell or (-1, -1))
+        return peer
+
+    def _on_pose(self, msg: Pose, now: float) -> None:
+        peer = self._peer(msg.robot, msg.cell)
+        if msg.inc >= peer.inc:
+            peer.inc = msg.inc
+        peer.last_seq.setdefault(Pose.TAG, msg.seq)
+        peer.cell = msg.cell
+        peer.mode = msg.mode
+        peer.goal = msg.goal
+        peer.settled = msg.settled
+        peer.pose_tick = max(peer.pose_tick, msg.tick)
+        for cell in (*msg.trail, msg.cell):
+            self.model.mark_covered(cell)
+        self.model.merge_obstacles(msg.obstacles)
+        self._try_decide(now)
+
+    def _on_sensed(self, cell: Cell, obstacles: tuple[Cell, ...]) -> None:
+        for n in obstacles:
+            if self.model.mark_obstacle(n):
+                self._new_obstacles.append(n)
+        r, c = cell
+        for dr in (-1, 0, 1):
+            for dc in (-1, 0, 1):
+                if (r + dr, c + dc) not in obstacles:
+                    self.model.mark_free((r + dr, c + dc))
+
+    def _on_tick(self, msg: Tick, now: float) -> None:
+        if msg.tick <= self._tick:
+            return
+        if self._phase != "wait_tick":
+            if self._phase == "moving":  # our MoveReply is still on its way: finish that first
+                self._pending_tick = msg
+                return
+            self._event("tick_overrun", phase=self._phase)
+        self._tick = msg.tick
+        if self.robot not in msg.robots:
+            self._phase = "wait_tick"
+            return
+        self._expected = {r for r in msg.robots if r != self.robot}
+        self._phase, self._phase_since = "poses", now
+        self._send(
+            Pose(
+                robot=self.robot,
+                seq=self._next_seq(),
+                inc=self.inc,
+                tick=self._tick,
+                cell=self.cell,
+                heading=self.heading,
+                mode=self.mode,
+                goal=self.goal,
+                obstacles=tuple(self._new_obstacles),
+                trail=tuple(self.trail[-_TRAIL:]),
+                point=self.point if self.point != (float(self.cell[0]), float(self.cell[1])) else None,
+                path_length=round(self.path_length, 6),
+                settled=self._settled,
+            )
+        )
+        self._was_settled = self._settled
+        self._new_obstacles = []
+        self._try_decide(now)
+
+    def _missing(self, phase: str) -> set[RobotId]:
+        if phase == "poses":
+            return {r for r in self._expected if self._peer(r, None).pose_tick < self._tick}
+        return {
+            r
+            for r in self._expected
+            if (res := self._peer(r, None).reserve) is None or res.tick != self._tick
+        }
+
+    def _try_decide(self, now: float) -> None:
+        if self._phase != "poses" or self._missing("poses"):
+            return
+        self._decide()
+        self._phase, self._phase_since = "reserves", now
+        self._try_commit(now)
+
+    def _try_commit(self, now: float) -> None:
+        if self._phase != "reserves" or self._missing("reserves"):
+            return
+        self._commit()
+        self._phase, self._phase_since = "moving", now
+
+    def _on_moved(self, msg: MoveReply, now: float) -> None:
+        if self._phase != "moving" or msg.tick != self._tick:
+            return
+        step = self._intent
+        self._intent = None
+        if msg.granted and msg.cell != self.cell:
+            self._enter(msg.cell, step)
+        elif msg.granted and step is not None and step.cell == self.cell:
+            self._advance_in_place(step)
+        elif not msg.granted:
+            self.refusals += 1
+            self._event("move_refused", cell=self.cell, dst=step.cell if step else None, reason=msg.reason)
+        self._on_sensed(msg.cell, msg.obstacles)
+        self._phase = "wait_tick"
+        if self._pending_tick is not None:
+            pending, self._pending_tick = self._pending_tick, None
+            self._on_tick(pending, now)
+
+    # -- moving ---------------------------------------------------------------------------
+
+    def _enter(self, cell: Cell, step: Step | None) -> None:
+        if step is None or step.cell != cell:  # the world moved us somewhere unplanned
+            step = Step(cell=cell, point=(float(cell[0]), float(cell[1])), length=segment_distance(self.cell, cell), waypoint=0)
+        if self.mode in (BACKTRACKING, YIELDING) and 0 < step.waypoint < len(self._waypoints):
+            beta = segment_heading(self._waypoints[step.waypoint - 1], self._waypoints[step.waypoint])
+        else:
+            beta = segment_heading(self.cell, cell)
+        self.turn_total += abs(wrap_angle(beta - self.heading))  # Eq. 6
+        self.heading = beta
+        self.cell = cell
+        self.point = step.point
+        self.path_length += step.length
+        self.model.mark_covered(cell)
+        self.trail.append(cell)
+        del self.trail[:-_TRAIL]
+        self._blocked_ticks = 0
+        if self.mode in (BACKTRACKING, YIELDING) and self.route:
+            self.route_index += 1
+
+    def _advance_in_place(self, step: Step) -> None:
+        self.point = step.point
+        self.path_length += step.length
+        self._blocked_ticks = 0
+        self.route_index += 1
+
+    # -- deciding (phase 2) ---------------------------------------------------------------
+
+    def _others(self) -> dict[RobotId, PeerState]:
+        return {r: self.peers[r] for r in sorted(self._expected) if r in self.peers}
+
+    def _decide(self) -> None:
+        others = self._others()
+        occupied = {p.cell for p in self.peers.values()}
+        step: Step | None = None
+        for _ in range(4):  # a decision may pass through a few modes (sweep -> plan -> follow)
+            if self.mode == DONE:
+                if self._maybe_yield(others, occupied):
+                    continue
+                break
+            if self.mode == SWEEPING:
+                nxt = next_boustrophedon_cell(self.model, self.cell, occupied)
+                if nxt is not None:
+                    step = Step(cell=nxt, point=(float(nxt[0]), float(nxt[1])), length=1.0, waypoint=0)
+                    break
+                self._begin_backtrack(others, occupied)  # an ending point (Alg. 3, step 3)
+                continue
+            if self.mode in (BACKTRACKING, YIELDING):
+                step = self._follow(others, occupied)
+                if step is None and self.mode not in (BACKTRACKING, YIELDING):
+                    continue
+                break
+            if self.mode == IDLE:
+                if self._maybe_yield(others, occupied):
+                    continue
+                if self._needs_check(others):
+                    self._begin_backtrack(others, occupied)
+                    if self.mode != IDLE:
+                        continue
+                # Done when everyone, us included, was settled at the start of this tick (so
+                # nobody moved since) and we still are.
+                if (
+                    self._settled
+                    and self._was_settled
+                    and all(p.settled or p.mode == DONE for p in others.values())
+                ):
+                    self._set_mode(DONE)
+                    self._event("done")
+                break
+        if self._goal_announce_needed:
+            self._send_claim()
+        self._intent = step
+        nxt = step.cell if step is not None and step.cell != self.cell else None
+        ahead = tuple(s.cell for s in self.route[self.route_index : self.route_index + self.config.ahead_cells])
+        self._my_reserve = Reserve(
+            robot=self.robot,
+            seq=self._next_seq(),
+            inc=self.inc,
+            tick=self._tick,
+            cell=self.cell,
+            next=nxt,
+            goal=self.goal,
+            mode=self.mode,
+            ahead=ahead if self.mode in (BACKTRACKING, YIELDING) else (),
+        )
+        self._send(self._my_reserve)
+        self._maybe_status()
+
+    def _needs_check(self, others: dict[RobotId, PeerState]) -> bool:
+        signature = (
+            self.model.version,
+            tuple((r, p.mode, p.goal, p.cell) for r, p in others.items()),
+        )
+        if signature == self._checked_version:
+            return False
+        self._checked_version = signature
+        return True
+
+    def _candidates(self, others: dict[RobotId, PeerState], occupied: set[Cell]) -> tuple[list[Cell], list[Cell]]:
+        """Eq. 4's list L, and the completeness fallback's list, both after exclusions."""
+        sweeping = [p.cell for p in others.values() if p.mode == SWEEPING]
+        claimed = [p.goal for p in others.values() if p.goal is not None]
+        claimed += [g for g, until in self._avoid_goals.items() if until >= self._tick]
+        points = exclude_candidates(
+            find_backtracking_points(self.model, self.config.corner_rule),
+            sweeping=sweeping,
+            claimed=claimed,
+            occupied=occupied,
+        )
+        fallback = exclude_candidates(
+            find_frontier_points(self.model), sweeping=sweeping, claimed=claimed, occupied=occupied
+        )
+        return points, fallback
+
+    def _passable(self, occupied: set[Cell] | None) -> np.ndarray:
+        passable = self.model.covered & ~self.model.obstacle
+        if occupied:
+            rows, cols = zip(*occupied, strict=True)
+            inside = [
+                (r, c) for r, c in zip(rows, cols, strict=True) if self.model.in_bounds((r, c)) and (r, c) != self.cell
+            ]
+            for cell in inside:
+                passable[cell] = False
+        return passable
+
+    def _begin_backtrack(self, others: dict[RobotId, PeerState], occupied: set[Cell]) -> None:
+        """Alg. 3 step 3: detect L (Eq. 4), plan with Theta* with multi-goals, claim the goal."""
+        points, fallback = self._candidates(others, occupied)
+        plan = None
+        used_fallback = False
+        for goals, is_fallback in ((points, False), (fallback, True)):
+            if not goals:
+                continue
+            for blocked in (occupied, None):  # around other robots first, through them if needed
+                plan = plan_to_nearest(self._passable(blocked), self.cell, goals)
+                if plan is not None:
+                    break
+            if plan is not None:
+                used_fallback = is_fallback
+                break
+        if plan is None:
+            self._release_goal()
+            self.route, self.route_index = [], 0
+            # Nothing left that we can reach (a goal skipped for a while is not "nothing").
+            self._settled = not any(u >= self._tick for u in self._avoid_goals.values())
+            self._set_mode(IDLE)
+            return
+        self._settled = False
+        if used_fallback:
+            self.fallbacks += 1
+        self.backtracks += 1
+        self._event(
+            "backtrack",
+            goal=plan.goal,
+            waypoints=[list(w) for w in plan.waypoints],
+            cost=round(plan.cost, 6),
+            fallback=used_fallback,
+            candidates=len(points) if not used_fallback else len(fallback),
+        )
+        if plan.goal == self.cell:
+            self._release_goal()
+            self.route, self.route_index = [], 0
+            self.regions += 1
+            self._set_mode(SWEEPING)
+            return
+        self._start_route(plan.waypoints, BACKTRACKING)
+        self.goal = plan.goal
+        self._goal_announce_needed = True
+        self._claim_path = tuple(plan.waypoints)
+
+    def _start_route(self, waypoints: tuple[Cell, ...] | list[Cell], mode: str) -> None:
+        here = (float(self.cell[0]), float(self.cell[1]))
+        if self.point != here:  # re-planned mid-segment: walk back onto the cell centre
+            self.path_length += math.hypot(self.point[0] - here[0], self.point[1] - here[1])
+            self.point = here
+        passable = self.model.covered & ~self.model.obstacle
+        self._waypoints = tuple(waypoints)
+        self.route = route_steps(self._waypoints, lambda c: self.model.in_bounds(c) and bool(passable[c]))
+        self.route_index = 0
+        self._set_mode(mode)
+
+    def _goal_still_useful(self, others: dict[RobotId, PeerState]) -> bool:
+        goal = self.goal
+        if goal is None:
+            return False
+        if not any(self.model.is_uncovered(n) for n in neighbours4(goal)):
+            return False  # someone swept the region meanwhile
+        return not any(p.goal == goal and r < self.robot for r, p in others.items())
+
+    def _follow(self, others: dict[RobotId, PeerState], occupied: set[Cell]) -> Step | None:
+        if self.mode == BACKTRACKING and not self._goal_still_useful(others):
+            self._event("goal_lost", goal=self.goal)
+            self._release_goal()
+            self._set_mode(IDLE)
+            self._checked_version = (-1, ())
+            return None
+        if self.route_index >= len(self.route):
+            return self._arrive(others)
+        step = self.route[self.route_index]
+        if step.cell == self.cell or step.cell not in occupied:
+            return step
+        self._blocked_ticks += 1
+        self.waits += 1
+        blocker = next((r for r, p in others.items() if p.cell == step.cell), None)
+        self._resolve_block(blocker, others, occupied)
+        return None
+
+    def _arrive(self, others: dict[RobotId, PeerState]) -> Step | None:
+        if self.mode == YIELDING:
+            peer = others.get(self._yield_from) if self._yield_from is not None else None
+            in_way = peer is not None and peer.reserve is not None and self.cell in peer.reserve.ahead
+            if in_way:  # the other robot changed its path: step aside again
+                self._yield_from = None
+                self._set_mode(IDLE)
+                return None
+            if peer is not None and peer.mode in (BACKTRACKING, YIELDING) and self._hold_ticks < 2 * self.config.patience_ticks:
+                self._hold_ticks += 1
+                return None
+            self._yield_from = None
+            self._set_mode(IDLE)
+            self._checked_version = (-1, ())
+            return None
+        # reached the goal: a new boustrophedon region starts here
+        self._event("arrived", goal=self.goal)
+        self._release_goal()
+        self.route, self.route_index = [], 0
+        self.regions += 1
+        self._set_mode(SWEEPING)
+        return None
+
+    def _resolve_block(self, blocker: RobotId | None, others: dict[RobotId, PeerState], occupied: set[Cell]) -> None:
+        """Bounded wait, then yield (head-on, higher id) or re-plan around the blocker."""
+        patience = self.config.patience_ticks
+        if blocker is None or self._blocked_ticks < patience:
+            return
+        peer = others[blocker]
+        head_on = (
+            peer.mode in (BACKTRACKING, YIELDING)
+            and peer.reserve is not None
+            and self.cell in peer.reserve.ahead[: self.config.ahead_cells]
+        )
+        if head_on and self.robot > blocker:
+            if self._start_yield(blocker, others, occupied):
+                return
+        if self._blocked_ticks >= 2 * patience and self.mode == BACKTRACKING:
+            self._event("replan_blocked", blocker=blocker, goal=self.goal)
+            goal = self.goal
+            self._release_goal()
+            if self._blocked_ticks >= 4 * patience and goal is not None:
+                self._avoid_goals[goal] = self._tick + 8 * patience
+            self._blocked_ticks = 0 if self._blocked_ticks >= 4 * patience else self._blocked_ticks
+            self._begin_backtrack(others, occupied)
+            if self.mode == BACKTRACKING and self.route and self.route[0].cell in occupied:
+                pass  # still blocked; the counter keeps running until the goal is given up
+
+    def _maybe_yield(self, others: dict[RobotId, PeerState], occupied: set[Cell]) -> bool:
+        """An idle robot on a working robot's path steps aside."""
+        for r, p in others.items():
+            if p.mode in (BACKTRACKING, YIELDING) and p.reserve is not None and self.cell in p.reserve.ahead:
+                return self._start_yield(r, others, occupied)
+        return False
+
+    def _start_yield(self, blocker: RobotId, others: dict[RobotId, PeerState], occupied: set[Cell]) -> bool:
+        peer = others[blocker]
+        avoid = {peer.cell, *(peer.reserve.ahead if peer.reserve else ())}
+        cells = find_sidestep(self._passable(occupied), self.cell, avoid)
+        if not cells:
+            return False
+        self.yields += 1
+        self._event("yield", to=blocker, target=cells[-1])
+        self._release_goal()
+        self._yield_from = blocker
+        self._hold_ticks = 0
+        self._blocked_ticks = 0
+        self._start_route([self.cell, *cells], YIELDING)
+        return True
+
+    def _release_goal(self) -> None:
+        if self.goal is not None:
+            self.goal = None
+            self._claim_path = ()
+            self._goal_announce_needed = True
+
+    def _send_claim(self) -> None:
+        self._goal_announce_needed = False
+        self._send(
+            GoalClaim(
+                robot=self.robot,
+                seq=self._next_seq(),
+                inc=self.inc,
+                tick=self._tick,
+                goal=self.goal,
+                path=tuple(self._claim_path) if self.goal is not None else (),
+            )
+        )
+
+    # -- committing (phase 3) -------------------------------------------------------------
+
+    def _commit(self) -> None:
+        assert self._my_reserve is not None
+        reserves = {r: p.reserve for r, p in self._others().items() if p.reserve is not None and p.reserve.tick == self._tick}
+        reserves[self.robot] = self._my_reserve
+        goal_winners = resolve_claims({r: res.goal for r, res in reserves.items()})
+        proposals = {
+            r: (None if res.goal is not None and goal_winners.get(res.goal) != r else res.next)
+            for r, res in reserves.items()
+        }
+        positions = {r: p.cell for r, p in self.peers.items()}
+        positions[self.robot] = self.cell
+        granted = resolve_reservations(positions, proposals)
+        if self.goal is not None and goal_winners.get(self.goal) != self.robot:
+            self._event("claim_lost", goal=self.goal, to=goal_winners.get(self.goal))
+            self._release_goal()
+            self._set_mode(IDLE)
+            self._checked_version = (-1, ())
+            self._intent = None
+        dst = granted.get(self.robot)
+        if self._intent is not None and dst is None and self._intent.cell != self.cell:
+            self.waits += 1
+            self._event("conflict", cell=self.cell, wanted=self._intent.cell)
+            if self.mode in (BACKTRACKING, YIELDING):
+                self._blocked_ticks += 1
+            self._intent = None
+        if self._goal_announce_needed:
+            self._send_claim()
+        self._send(
+            MoveRequest(
+                robot=self.robot, seq=self._next_seq(), inc=self.inc, tick=self._tick, src=self.cell, dst=dst
+            )
+        )
+
+    # -- bookkeeping ----------------------------------------------------------------------
+
+    def _set_mode(self, mode: str) -> None:
+        if mode != self.mode:
+            self._event("mode", frm=self.mode, to=mode)
+            self.mode = mode
+            if mode != IDLE:
+                self._settled = False
+
+    def _maybe_status(self) -> None:
+        if self.mode != self._last_mode or self._tick - self._last_status_tick >= self.config.status_every or self.finished:
+            self._last_mode = self.mode
+            self._last_status_tick = self._tick
+            self._send(self.status())
+
+    def status(self) -> Status:
+        return Status(
+            robot=self.robot,
+            seq=self._next_seq(),
+            inc=self.inc,
+            tick=self._tick,
+            mode=self.mode,
+            cell=self.cell,
+            path_length=round(self.path_length, 6),
+            regions=self.regions,
+            backtracks=self.backtracks,
+            fallbacks=self.fallbacks,
+            waits=self.waits,
+            yields=self.yields,
+            finished=self.finished,
+        )
+
+    def _event(self, kind: str, **fields: object) -> None:
+        self._events.append({"tick": self._tick, "robot": self.robot, "event": kind, **fields})
+
+    def _next_seq(self) -> int:
+        self._seq += 1
+        return self._seq
+
+    def _send(self, msg: Message) -> None:
+        self._outbox.append(msg)

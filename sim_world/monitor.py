@@ -1,0 +1,167 @@
+"""The global model of a run, built only from what the robots publish (DESIGN.md sections 1, 6).
+
+`TeamMonitor` takes every robot's Pose / GoalClaim / Status and keeps the covered cells, each
+robot's trace and counters, and the makespan; `result()` gives `result.json`. The in-process
+simulator and the monitor process feed it the same messages, so both write the same files.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agents.core.grid import Cell, RobotId
+from bus.schemas import BACKTRACKING, YIELDING, GoalClaim, Message, Pose, Status
+from sim_world.maps import reachable_mask
+from sim_world.render import RobotTrace
+
+
+@dataclass(slots=True)
+class RobotRecord:
+    start: Cell
+    cell: Cell
+    points: list[tuple[float, float]] = field(default_factory=list)
+    dashed: list[tuple[int, int]] = field(default_factory=list)
+    path_length: float = 0.0
+    regions: int = 1
+    backtracks: int = 0
+    fallbacks: int = 0
+    waits: int = 0
+    yields: int = 0
+    mode: str = ""
+    finished: bool = False
+    alive: bool = True
+    last_move_tick: int = 0
+    last_pose_tick: int = -1
+    claims: int = 0
+
+
+class TeamMonitor:
+    """Global model + metrics of one run."""
+
+    def __init__(self, free: np.ndarray, starts: dict[RobotId, Cell]) -> None:
+        self.free = np.asarray(free, dtype=bool)
+        self.covered = np.zeros(self.free.shape, dtype=bool)
+        self.robots: dict[RobotId, RobotRecord] = {}
+        self.starts = dict(starts)
+        for robot, cell in sorted(starts.items()):
+            self.add_robot(robot, cell)
+        self.messages: dict[str, int] = {}
+
+    def add_robot(self, robot: RobotId, start: Cell) -> RobotRecord:
+        rec = self.robots.get(robot)
+        if rec is None:
+            rec = self.robots[robot] = RobotRecord(start=start, cell=start)
+            rec.points.append((float(start[0]), float(start[1])))
+            self.starts.setdefault(robot, start)
+            self._cover(start)
+        return rec
+
+    def _cover(self, cell: Cell) -> None:
+        r, c = cell
+        if 0 <= r < self.covered.shape[0] and 0 <= c < self.covered.shape[1]:
+            self.covered[r, c] = True
+
+    def handle(self, msg: Message) -> None:
+        self.messages[msg.TAG] = self.messages.get(msg.TAG, 0) + 1
+        if isinstance(msg, Pose):
+            self._on_pose(msg)
+        elif isinstance(msg, Status):
+            rec = self.add_robot(msg.robot, msg.cell)
+            rec.path_length = max(rec.path_length, msg.path_length)
+            rec.regions, rec.backtracks, rec.fallbacks = msg.regions, msg.backtracks, msg.fallbacks
+            rec.waits, rec.yields = msg.waits, msg.yields
+            rec.mode, rec.finished = msg.mode, msg.finished
+        elif isinstance(msg, GoalClaim) and msg.goal is not None:
+            self.add_robot(msg.robot, msg.path[0] if msg.path else msg.goal).claims += 1
+
+    def _on_pose(self, msg: Pose) -> None:
+        rec = self.add_robot(msg.robot, msg.cell)
+        if msg.tick <= rec.last_pose_tick:
+            return
+        rec.last_pose_tick = msg.tick
+        for cell in (*msg.trail, msg.cell):
+            self._cover(cell)
+        point = msg.point if msg.point is not None else (float(msg.cell[0]), float(msg.cell[1]))
+        if point != rec.points[-1]:
+            rec.points.append(point)
+            rec.last_move_tick = msg.tick
+            if msg.mode in (BACKTRACKING, YIELDING):
+                i = len(rec.points) - 2
+                if rec.dashed and rec.dashed[-1][1] == i:
+                    rec.dashed[-1] = (rec.dashed[-1][0], i + 1)
+                else:
+                    rec.dashed.append((i, i + 1))
+        rec.cell = msg.cell
+        rec.mode = msg.mode
+        rec.path_length = max(rec.path_length, msg.path_length)
+
+    # -- results --------------------------------------------------------------------------
+
+    def reachable(self, *, alive_only: bool = False) -> np.ndarray:
+        starts = [
+            rec.cell if alive_only else rec.start
+            for rec in self.robots.values()
+            if rec.alive or not alive_only
+        ]
+        return reachable_mask(self.free, starts)
+
+    def coverage(self) -> float:
+        reachable = self.reachable()
+        total = int(reachable.sum())
+        return float((self.covered & reachable).sum()) / total if total else 1.0
+
+    @property
+    def makespan(self) -> int:
+        return max((rec.last_move_tick for rec in self.robots.values()), default=0)
+
+    def traces(self) -> list[RobotTrace]:
+        return [
+            RobotTrace(
+                robot=robot,
+                points=list(rec.points),
+                backtrack_segments=list(rec.dashed),
+                start=rec.start,
+                end=rec.cell,
+                alive=rec.alive,
+            )
+            for robot, rec in sorted(self.robots.items())
+        ]
+
+    def result(self, **extra: object) -> dict:
+        """`result.json` (DESIGN.md section 6); `extra` adds map, seed, mode, wall_time_s, ..."""
+        reachable = self.reachable()
+        reachable_cells = int(reachable.sum())
+        covered_cells = int((self.covered & reachable).sum())
+        n = len(self.robots)
+        total = sum(rec.path_length for rec in self.robots.values())
+        lower_bound = max(reachable_cells - n, 1)
+        return {
+            "coverage": round(covered_cells / reachable_cells, 6) if reachable_cells else 1.0,
+            "reachable_cells": reachable_cells,
+            "covered_cells": covered_cells,
+            "unreachable_cells": int((self.free & ~reachable).sum()),
+            "total_path_length": round(total, 4),
+            "lower_bound": lower_bound,
+            "overlap": round(total / lower_bound, 4),
+            "makespan": self.makespan,
+            "robots": [
+                {
+                    "id": robot,
+                    "start": list(rec.start),
+                    "end": list(rec.cell),
+                    "path_length": round(rec.path_length, 4),
+                    "regions": rec.regions,
+                    "backtracks": rec.backtracks,
+                    "fallbacks": rec.fallbacks,
+                    "waits": rec.waits,
+                    "yields": rec.yields,
+                    "alive": rec.alive,
+                    "finished": rec.finished,
+                }
+                for robot, rec in sorted(self.robots.items())
+            ],
+            "messages": dict(sorted(self.messages.items())),
+            **extra,
+        }
