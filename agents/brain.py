@@ -123,6 +123,7 @@ class RobotBrain:
         self._phase = "wait_tick"  # wait_tick | poses | reserves | moving
         self._phase_since = 0.0
         self._expected: set[RobotId] = set()
+        self._waiting: set[RobotId] = set()  # robots whose message of the current phase is due
         self._pending_tick: Tick | None = None
         self._intent: Step | None = None
         self._my_reserve: Reserve | None = None
@@ -155,7 +156,9 @@ class RobotBrain:
         elif isinstance(msg, Reserve):
             if msg.robot != self.robot and self._is_fresh(msg):
                 self._peer(msg.robot, msg.cell).reserve = msg
-                self._try_commit(now)
+                if self._phase == "reserves" and msg.tick == self._tick:
+                    self._waiting.discard(msg.robot)
+                    self._try_commit(now)
         elif isinstance(msg, GoalClaim):
             if msg.robot != self.robot and self._is_fresh(msg):
                 peer = self._peer(msg.robot, msg.path[0] if msg.path else None)
@@ -169,11 +172,15 @@ class RobotBrain:
 
     def tick(self, now: float) -> None:
         """Advance on the clock alone: leave silent peers out of a phase after its deadline."""
-        if self._phase in ("poses", "reserves") and now - self._phase_since > self.config.phase_timeout_s:
-            missing = self._missing(self._phase)
+        if (
+            self._phase in ("poses", "reserves")
+            and now - self._phase_since > self.config.phase_timeout_s
+        ):
+            missing = set(self._waiting)
             if missing:
                 self._event("phase_timeout", phase=self._phase, missing=sorted(missing))
                 self._expected -= missing
+                self._waiting.clear()
                 if self._phase == "poses":
                     self._try_decide(now)
                 else:
@@ -226,21 +233,20 @@ class RobotBrain:
         peer.mode = msg.mode
         peer.goal = msg.goal
         peer.settled = msg.settled
+        if msg.tick > peer.pose_tick + 1:  # we missed some of its poses: its trail fills in
+            for cell in msg.trail:
+                self.model.mark_covered(cell)
         peer.pose_tick = max(peer.pose_tick, msg.tick)
-        for cell in (*msg.trail, msg.cell):
-            self.model.mark_covered(cell)
+        self.model.mark_covered(msg.cell)
         self.model.merge_obstacles(msg.obstacles)
-        self._try_decide(now)
+        if self._phase == "poses" and msg.tick >= self._tick:
+            self._waiting.discard(msg.robot)
+            self._try_decide(now)
 
     def _on_sensed(self, cell: Cell, obstacles: tuple[Cell, ...]) -> None:
         for n in obstacles:
             if self.model.mark_obstacle(n):
                 self._new_obstacles.append(n)
-        r, c = cell
-        for dr in (-1, 0, 1):
-            for dc in (-1, 0, 1):
-                if (r + dr, c + dc) not in obstacles:
-                    self.model.mark_free((r + dr, c + dc))
 
     def _on_tick(self, msg: Tick, now: float) -> None:
         if msg.tick <= self._tick:
@@ -256,6 +262,9 @@ class RobotBrain:
             return
         self._expected = {r for r in msg.robots if r != self.robot}
         self._phase, self._phase_since = "poses", now
+        self._waiting = {
+            r for r in self._expected if r not in self.peers or self.peers[r].pose_tick < self._tick
+        }
         self._send(
             Pose(
                 robot=self.robot,
@@ -268,7 +277,9 @@ class RobotBrain:
                 goal=self.goal,
                 obstacles=tuple(self._new_obstacles),
                 trail=tuple(self.trail[-_TRAIL:]),
-                point=self.point if self.point != (float(self.cell[0]), float(self.cell[1])) else None,
+                point=self.point
+                if self.point != (float(self.cell[0]), float(self.cell[1]))
+                else None,
                 path_length=round(self.path_length, 6),
                 settled=self._settled,
             )
@@ -277,24 +288,22 @@ class RobotBrain:
         self._new_obstacles = []
         self._try_decide(now)
 
-    def _missing(self, phase: str) -> set[RobotId]:
-        if phase == "poses":
-            return {r for r in self._expected if self._peer(r, None).pose_tick < self._tick}
-        return {
-            r
-            for r in self._expected
-            if (res := self._peer(r, None).reserve) is None or res.tick != self._tick
-        }
-
     def _try_decide(self, now: float) -> None:
-        if self._phase != "poses" or self._missing("poses"):
+        if self._phase != "poses" or self._waiting:
             return
         self._decide()
         self._phase, self._phase_since = "reserves", now
+        self._waiting = {
+            r
+            for r in self._expected
+            if (peer := self.peers.get(r)) is None
+            or peer.reserve is None
+            or peer.reserve.tick != self._tick
+        }
         self._try_commit(now)
 
     def _try_commit(self, now: float) -> None:
-        if self._phase != "reserves" or self._missing("reserves"):
+        if self._phase != "reserves" or self._waiting:
             return
         self._commit()
         self._phase, self._phase_since = "moving", now
@@ -310,7 +319,9 @@ class RobotBrain:
             self._advance_in_place(step)
         elif not msg.granted:
             self.refusals += 1
-            self._event("move_refused", cell=self.cell, dst=step.cell if step else None, reason=msg.reason)
+            self._event(
+                "move_refused", cell=self.cell, dst=step.cell if step else None, reason=msg.reason
+            )
         self._on_sensed(msg.cell, msg.obstacles)
         self._phase = "wait_tick"
         if self._pending_tick is not None:
@@ -321,9 +332,16 @@ class RobotBrain:
 
     def _enter(self, cell: Cell, step: Step | None) -> None:
         if step is None or step.cell != cell:  # the world moved us somewhere unplanned
-            step = Step(cell=cell, point=(float(cell[0]), float(cell[1])), length=segment_distance(self.cell, cell), waypoint=0)
+            step = Step(
+                cell=cell,
+                point=(float(cell[0]), float(cell[1])),
+                length=segment_distance(self.cell, cell),
+                waypoint=0,
+            )
         if self.mode in (BACKTRACKING, YIELDING) and 0 < step.waypoint < len(self._waypoints):
-            beta = segment_heading(self._waypoints[step.waypoint - 1], self._waypoints[step.waypoint])
+            beta = segment_heading(
+                self._waypoints[step.waypoint - 1], self._waypoints[step.waypoint]
+            )
         else:
             beta = segment_heading(self.cell, cell)
         self.turn_total += abs(wrap_angle(beta - self.heading))  # Eq. 6
@@ -361,7 +379,9 @@ class RobotBrain:
             if self.mode == SWEEPING:
                 nxt = next_boustrophedon_cell(self.model, self.cell, occupied)
                 if nxt is not None:
-                    step = Step(cell=nxt, point=(float(nxt[0]), float(nxt[1])), length=1.0, waypoint=0)
+                    step = Step(
+                        cell=nxt, point=(float(nxt[0]), float(nxt[1])), length=1.0, waypoint=0
+                    )
                     break
                 self._begin_backtrack(others, occupied)  # an ending point (Alg. 3, step 3)
                 continue
@@ -391,7 +411,10 @@ class RobotBrain:
             self._send_claim()
         self._intent = step
         nxt = step.cell if step is not None and step.cell != self.cell else None
-        ahead = tuple(s.cell for s in self.route[self.route_index : self.route_index + self.config.ahead_cells])
+        ahead = tuple(
+            s.cell
+            for s in self.route[self.route_index : self.route_index + self.config.ahead_cells]
+        )
         self._my_reserve = Reserve(
             robot=self.robot,
             seq=self._next_seq(),
@@ -416,7 +439,9 @@ class RobotBrain:
         self._checked_version = signature
         return True
 
-    def _candidates(self, others: dict[RobotId, PeerState], occupied: set[Cell]) -> tuple[list[Cell], list[Cell]]:
+    def _candidates(
+        self, others: dict[RobotId, PeerState], occupied: set[Cell]
+    ) -> tuple[list[Cell], list[Cell]]:
         """Eq. 4's list L, and the completeness fallback's list, both after exclusions."""
         sweeping = [p.cell for p in others.values() if p.mode == SWEEPING]
         claimed = [p.goal for p in others.values() if p.goal is not None]
@@ -433,11 +458,13 @@ class RobotBrain:
         return points, fallback
 
     def _passable(self, occupied: set[Cell] | None) -> np.ndarray:
-        passable = self.model.covered & ~self.model.obstacle
+        passable = self.model.covered
         if occupied:
             rows, cols = zip(*occupied, strict=True)
             inside = [
-                (r, c) for r, c in zip(rows, cols, strict=True) if self.model.in_bounds((r, c)) and (r, c) != self.cell
+                (r, c)
+                for r, c in zip(rows, cols, strict=True)
+                if self.model.in_bounds((r, c)) and (r, c) != self.cell
             ]
             for cell in inside:
                 passable[cell] = False
@@ -493,9 +520,11 @@ class RobotBrain:
         if self.point != here:  # re-planned mid-segment: walk back onto the cell centre
             self.path_length += math.hypot(self.point[0] - here[0], self.point[1] - here[1])
             self.point = here
-        passable = self.model.covered & ~self.model.obstacle
+        passable = self.model.covered
         self._waypoints = tuple(waypoints)
-        self.route = route_steps(self._waypoints, lambda c: self.model.in_bounds(c) and bool(passable[c]))
+        self.route = route_steps(
+            self._waypoints, lambda c: self.model.in_bounds(c) and bool(passable[c])
+        )
         self.route_index = 0
         self._set_mode(mode)
 
@@ -528,12 +557,18 @@ class RobotBrain:
     def _arrive(self, others: dict[RobotId, PeerState]) -> Step | None:
         if self.mode == YIELDING:
             peer = others.get(self._yield_from) if self._yield_from is not None else None
-            in_way = peer is not None and peer.reserve is not None and self.cell in peer.reserve.ahead
+            in_way = (
+                peer is not None and peer.reserve is not None and self.cell in peer.reserve.ahead
+            )
             if in_way:  # the other robot changed its path: step aside again
                 self._yield_from = None
                 self._set_mode(IDLE)
                 return None
-            if peer is not None and peer.mode in (BACKTRACKING, YIELDING) and self._hold_ticks < 2 * self.config.patience_ticks:
+            if (
+                peer is not None
+                and peer.mode in (BACKTRACKING, YIELDING)
+                and self._hold_ticks < 2 * self.config.patience_ticks
+            ):
                 self._hold_ticks += 1
                 return None
             self._yield_from = None
@@ -548,7 +583,9 @@ class RobotBrain:
         self._set_mode(SWEEPING)
         return None
 
-    def _resolve_block(self, blocker: RobotId | None, others: dict[RobotId, PeerState], occupied: set[Cell]) -> None:
+    def _resolve_block(
+        self, blocker: RobotId | None, others: dict[RobotId, PeerState], occupied: set[Cell]
+    ) -> None:
         """Bounded wait, then yield (head-on, higher id) or re-plan around the blocker."""
         patience = self.config.patience_ticks
         if blocker is None or self._blocked_ticks < patience:
@@ -576,11 +613,17 @@ class RobotBrain:
     def _maybe_yield(self, others: dict[RobotId, PeerState], occupied: set[Cell]) -> bool:
         """An idle robot on a working robot's path steps aside."""
         for r, p in others.items():
-            if p.mode in (BACKTRACKING, YIELDING) and p.reserve is not None and self.cell in p.reserve.ahead:
+            if (
+                p.mode in (BACKTRACKING, YIELDING)
+                and p.reserve is not None
+                and self.cell in p.reserve.ahead
+            ):
                 return self._start_yield(r, others, occupied)
         return False
 
-    def _start_yield(self, blocker: RobotId, others: dict[RobotId, PeerState], occupied: set[Cell]) -> bool:
+    def _start_yield(
+        self, blocker: RobotId, others: dict[RobotId, PeerState], occupied: set[Cell]
+    ) -> bool:
         peer = others[blocker]
         avoid = {peer.cell, *(peer.reserve.ahead if peer.reserve else ())}
         cells = find_sidestep(self._passable(occupied), self.cell, avoid)
@@ -618,7 +661,11 @@ class RobotBrain:
 
     def _commit(self) -> None:
         assert self._my_reserve is not None
-        reserves = {r: p.reserve for r, p in self._others().items() if p.reserve is not None and p.reserve.tick == self._tick}
+        reserves = {
+            r: p.reserve
+            for r, p in self._others().items()
+            if p.reserve is not None and p.reserve.tick == self._tick
+        }
         reserves[self.robot] = self._my_reserve
         goal_winners = resolve_claims({r: res.goal for r, res in reserves.items()})
         proposals = {
@@ -645,7 +692,12 @@ class RobotBrain:
             self._send_claim()
         self._send(
             MoveRequest(
-                robot=self.robot, seq=self._next_seq(), inc=self.inc, tick=self._tick, src=self.cell, dst=dst
+                robot=self.robot,
+                seq=self._next_seq(),
+                inc=self.inc,
+                tick=self._tick,
+                src=self.cell,
+                dst=dst,
             )
         )
 
@@ -659,7 +711,11 @@ class RobotBrain:
                 self._settled = False
 
     def _maybe_status(self) -> None:
-        if self.mode != self._last_mode or self._tick - self._last_status_tick >= self.config.status_every or self.finished:
+        if (
+            self.mode != self._last_mode
+            or self._tick - self._last_status_tick >= self.config.status_every
+            or self.finished
+        ):
             self._last_mode = self.mode
             self._last_status_tick = self._tick
             self._send(self.status())

@@ -178,15 +178,7 @@ class MoveReply:
 
 
 Message = (
-    Pose
-    | GoalClaim
-    | Reserve
-    | Status
-    | Tick
-    | SenseRequest
-    | SenseReply
-    | MoveRequest
-    | MoveReply
+    Pose | GoalClaim | Reserve | Status | Tick | SenseRequest | SenseReply | MoveRequest | MoveReply
 )
 MESSAGE_TYPES: tuple[type, ...] = (
     Pose,

@@ -74,7 +74,9 @@ def simulate(
     start_of = dict(zip(ids, starts, strict=True))
     world = World(grid_map.free, start_of, lockstep=True)
     monitor = TeamMonitor(grid_map.free, start_of)
-    config = BrainConfig(shape=world.shape, corner_rule=options.corner_rule, strategy=options.strategy)
+    config = BrainConfig(
+        shape=world.shape, corner_rule=options.corner_rule, strategy=options.strategy
+    )
     brains = {r: RobotBrain(r, config=config, start=start_of[r]) for r in ids}
     events: list[dict] = [
         {"tick": 0, "robot": r, "event": "start", "cell": list(start_of[r])} for r in ids
@@ -100,23 +102,41 @@ def simulate(
                 cell, obstacles, occupied = world.sense(msg.robot)
                 world_seq += 1
                 reply = SenseReply(
-                    robot=msg.robot, seq=world_seq, cell=cell, obstacles=obstacles,
-                    occupied=occupied, shape=world.shape, tick=tick,
+                    robot=msg.robot,
+                    seq=world_seq,
+                    cell=cell,
+                    obstacles=obstacles,
+                    occupied=occupied,
+                    shape=world.shape,
+                    tick=tick,
                 )
                 brains[msg.robot].handle(reply, now)
                 drain(brains[msg.robot])
             elif isinstance(msg, MoveRequest):
                 outcome = world.move(msg.robot, msg.dst)
                 if msg.dst is not None and msg.dst != msg.src:
-                    events.append({
-                        "tick": tick, "robot": msg.robot, "event": "move", "src": list(msg.src),
-                        "dst": list(msg.dst), "granted": outcome.granted, "reason": outcome.reason,
-                    })
+                    events.append(
+                        {
+                            "tick": tick,
+                            "robot": msg.robot,
+                            "event": "move",
+                            "src": list(msg.src),
+                            "dst": list(msg.dst),
+                            "granted": outcome.granted,
+                            "reason": outcome.reason,
+                        }
+                    )
                 cell, obstacles, occupied = world.sense(msg.robot)
                 world_seq += 1
                 reply = MoveReply(
-                    robot=msg.robot, seq=world_seq, tick=tick, granted=outcome.granted,
-                    cell=outcome.cell, reason=outcome.reason, obstacles=obstacles, occupied=occupied,
+                    robot=msg.robot,
+                    seq=world_seq,
+                    tick=tick,
+                    granted=outcome.granted,
+                    cell=outcome.cell,
+                    reason=outcome.reason,
+                    obstacles=obstacles,
+                    occupied=occupied,
                 )
                 brains[msg.robot].handle(reply, now)
                 drain(brains[msg.robot])

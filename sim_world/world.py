@@ -29,7 +29,9 @@ class World:
     """Map + positions. In lockstep mode, moves of one tick are checked against the positions at
     the start of the tick (`end_tick` commits them); in free mode (`lockstep=False`) at once."""
 
-    def __init__(self, free: np.ndarray, starts: dict[RobotId, Cell], *, lockstep: bool = True) -> None:
+    def __init__(
+        self, free: np.ndarray, starts: dict[RobotId, Cell], *, lockstep: bool = True
+    ) -> None:
         self.free = np.asarray(free, dtype=bool)
         self.shape = (int(self.free.shape[0]), int(self.free.shape[1]))
         self.lockstep = lockstep
@@ -93,7 +95,11 @@ class World:
             return "out_of_bounds"
         if not self.free[dst]:
             return "obstacle"
-        if dr and dc and not (self.is_free((src[0] + dr, src[1])) or self.is_free((src[0], src[1] + dc))):
+        if (
+            dr
+            and dc
+            and not (self.is_free((src[0] + dr, src[1])) or self.is_free((src[0], src[1] + dc)))
+        ):
             return "squeeze"
         occupant_now = self.robot_at(dst)
         if occupant_now is not None and occupant_now != robot:
@@ -101,7 +107,11 @@ class World:
         if self.lockstep:
             holder = next((r for r, c in self._tick_start.items() if c == dst and r != robot), None)
             if holder is not None:
-                return "swap" if self._tick_start.get(robot) == src and self.positions.get(holder) == src else "occupied"
+                return (
+                    "swap"
+                    if self._tick_start.get(robot) == src and self.positions.get(holder) == src
+                    else "occupied"
+                )
             if self._entered.get(dst, robot) != robot:
                 return "taken"
         return ""

@@ -30,7 +30,8 @@ NORTH, SOUTH, EAST, WEST = (-1, 0), (1, 0), (0, 1), (0, -1)
 BOUSTROPHEDON_PRIORITY: tuple[Cell, ...] = (NORTH, SOUTH, EAST, WEST)
 FOUR_OFFSETS: tuple[Cell, ...] = (EAST, NORTH, WEST, SOUTH)
 
-UNKNOWN, FREE, OBSTACLE = 0, 1, 2
+# Cell states of the coverage model (unknown and known-free cells are both "uncovered").
+UNCOVERED_STATE, COVERED_STATE, OBSTACLE_STATE = 0, 1, 2
 
 
 def neighbours8(cell: Cell) -> list[Cell]:
@@ -51,6 +52,9 @@ class CoverageModel:
     an implicit wall). The model also keeps the *frontier* incrementally: covered cells with an
     uncovered 4-neighbour. Every backtracking point lies on it (mu(s) >= 1 needs an uncovered
     4-neighbour), so the planner never scans the whole grid.
+
+    Cell states live in a flat ``bytearray`` (per-cell reads in the brain's hot loop are several
+    times cheaper than numpy scalar indexing); `grid` is a zero-copy numpy view of it.
     """
 
     def __init__(self, shape: tuple[int, int]) -> None:
@@ -58,9 +62,9 @@ class CoverageModel:
         if rows <= 0 or cols <= 0:
             raise ValueError(f"model shape must be positive, got {shape}")
         self.shape = (int(rows), int(cols))
-        self.covered = np.zeros(self.shape, dtype=bool)
-        self.obstacle = np.zeros(self.shape, dtype=bool)
-        self.known = np.zeros(self.shape, dtype=bool)
+        self._rows, self._cols = self.shape
+        self._state = bytearray(self._rows * self._cols)  # UNCOVERED / COVERED_STATE / OBSTACLE
+        self.grid = np.frombuffer(self._state, dtype=np.uint8).reshape(self.shape)
         self._frontier: set[Cell] = set()
         self.version = 0  # bumped on every change, so callers can cache derived data
 
@@ -68,71 +72,98 @@ class CoverageModel:
 
     def in_bounds(self, cell: Cell) -> bool:
         r, c = cell
-        return 0 <= r < self.shape[0] and 0 <= c < self.shape[1]
+        return 0 <= r < self._rows and 0 <= c < self._cols
+
+    def _get(self, cell: Cell) -> int:
+        r, c = cell
+        if 0 <= r < self._rows and 0 <= c < self._cols:
+            return self._state[r * self._cols + c]
+        return OBSTACLE_STATE
 
     def is_covered(self, cell: Cell) -> bool:
-        return self.in_bounds(cell) and bool(self.covered[cell])
+        return self._get(cell) == COVERED_STATE
 
     def is_obstacle(self, cell: Cell) -> bool:
         """Known obstacle; outside the grid counts as wall."""
-        return not self.in_bounds(cell) or bool(self.obstacle[cell])
+        return self._get(cell) == OBSTACLE_STATE
 
     def is_uncovered(self, cell: Cell) -> bool:
         """Neither covered nor a known obstacle (DESIGN.md section 2)."""
-        return self.in_bounds(cell) and not self.covered[cell] and not self.obstacle[cell]
+        return self._get(cell) == UNCOVERED_STATE
 
     def is_blocked(self, cell: Cell) -> bool:
         """Known obstacle or covered (robots are added by the caller where they matter)."""
-        return not self.is_uncovered(cell)
+        return self._get(cell) != UNCOVERED_STATE
+
+    @property
+    def covered(self) -> np.ndarray:
+        """M as a bool array (a new array)."""
+        return self.grid == COVERED_STATE
+
+    @property
+    def obstacle(self) -> np.ndarray:
+        """Known obstacles as a bool array (a new array)."""
+        return self.grid == OBSTACLE_STATE
 
     def frontier(self) -> list[Cell]:
         """Covered cells with an uncovered 4-neighbour, sorted (deterministic)."""
         return sorted(self._frontier)
 
     def covered_count(self) -> int:
-        return int(self.covered.sum())
+        return int(np.count_nonzero(self.grid == COVERED_STATE))
 
     # -- updates ---------------------------------------------------------------------------
 
     def mark_covered(self, cell: Cell) -> bool:
-        """Eq. 1: M = M u {s}. Returns True when the cell was new."""
-        if not self.in_bounds(cell) or self.covered[cell]:
+        """Eq. 1: M = M u {s}. Returns True when the cell was new.
+
+        A robot stood there, so it is free whatever was believed before.
+        """
+        r, c = cell
+        if not (0 <= r < self._rows and 0 <= c < self._cols):
             return False
-        self.covered[cell] = True
-        self.known[cell] = True
-        self.obstacle[cell] = False  # a robot stood there: it is free whatever was believed
+        i = r * self._cols + c
+        if self._state[i] == COVERED_STATE:
+            return False
+        self._state[i] = COVERED_STATE
         self.version += 1
         self._refresh_frontier(cell)
-        for n in neighbours4(cell):
-            self._refresh_frontier(n)
+        for dr, dc in FOUR_OFFSETS:
+            self._refresh_frontier((r + dr, c + dc))
         return True
 
     def mark_obstacle(self, cell: Cell) -> bool:
-        if not self.in_bounds(cell) or self.obstacle[cell] or self.covered[cell]:
+        r, c = cell
+        if not (0 <= r < self._rows and 0 <= c < self._cols):
             return False
-        self.obstacle[cell] = True
-        self.known[cell] = True
+        i = r * self._cols + c
+        if self._state[i] != UNCOVERED_STATE:
+            return False
+        self._state[i] = OBSTACLE_STATE
         self.version += 1
-        for n in neighbours4(cell):
-            self._refresh_frontier(n)
+        for dr, dc in FOUR_OFFSETS:
+            self._refresh_frontier((r + dr, c + dc))
         return True
-
-    def mark_free(self, cell: Cell) -> None:
-        if self.in_bounds(cell):
-            self.known[cell] = True
 
     def merge_obstacles(self, cells: Iterable[Cell]) -> int:
         return sum(self.mark_obstacle(c) for c in cells)
 
     def _refresh_frontier(self, cell: Cell) -> None:
-        if not self.in_bounds(cell) or not self.covered[cell]:
+        if self._get(cell) != COVERED_STATE:
             self._frontier.discard(cell)
             return
-        if any(self.is_uncovered(n) for n in neighbours4(cell)):
+        r, c = cell
+        get = self._get
+        if (
+            get((r, c + 1)) == UNCOVERED_STATE
+            or get((r - 1, c)) == UNCOVERED_STATE
+            or get((r, c - 1)) == UNCOVERED_STATE
+            or get((r + 1, c)) == UNCOVERED_STATE
+        ):
             self._frontier.add(cell)
         else:
             self._frontier.discard(cell)
 
     def covered_cells(self) -> Iterator[Cell]:
-        for r, c in zip(*np.nonzero(self.covered), strict=True):
+        for r, c in zip(*np.nonzero(self.grid == COVERED_STATE), strict=True):
             yield (int(r), int(c))

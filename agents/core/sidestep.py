@@ -40,7 +40,11 @@ def find_sidestep(
             n = (r + dr, c + dc)
             if n in parent or not _passable(passable, n):
                 continue
-            if dr and dc and not (_passable(passable, (r + dr, c)) or _passable(passable, (r, c + dc))):
+            if (
+                dr
+                and dc
+                and not (_passable(passable, (r + dr, c)) or _passable(passable, (r, c + dc)))
+            ):
                 continue
             parent[n] = cell
             if n not in avoid:

@@ -1,0 +1,339 @@
+"""An in-process bus with Zenoh's semantics, for tests: `InProcBus` (the hub) and one
+`InProcTransport` per participant (the `bus.transport.Transport` interface).
+
+- Key expressions: ``*`` matches exactly one chunk, ``**`` any number of chunks (zero too), as
+  in Zenoh; a publication reaches every intersecting subscription, the publisher's own too.
+- Delivery always goes through the event loop (``call_soon``/``call_later``), never inside
+  `publish`, so code that works here does not rely on synchronous delivery Zenoh will not give.
+- Queries reach every intersecting server (like Zenoh with target ALL and no consolidation);
+  replies that are not back within ``timeout_s`` are lost.
+- Liveliness tokens vanish when their transport closes, as when a Zenoh session dies.
+- Seeded chaos on publications (`ChaosConfig`), drawn from a `numpy.random.Generator` handed in:
+  each (publication, matching subscription) pair independently is dropped, duplicated, delayed
+  by U(delay_s), or held back by an extra ``reorder_hold_s`` so later ones overtake it. Draws
+  happen in publication order and subscription-creation order, so a deterministic program sees a
+  deterministic fault pattern. Queries and liveliness are not subject to chaos.
+
+All participants must share one event loop (the one running when `InProcBus.join` is called).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import functools
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import NoReturn
+
+import numpy as np
+
+from bus.transport import (
+    Closeable,
+    LivelinessHandler,
+    LoopBridge,
+    QueryHandler,
+    Registration,
+    SampleHandler,
+    check_timeout,
+    reply_key,
+)
+
+__all__ = ["ChaosConfig", "InProcBus", "InProcTransport", "intersects", "validate_keyexpr"]
+
+
+# --- key expressions -------------------------------------------------------------------------
+
+
+def validate_keyexpr(keyexpr: str) -> str:
+    """`keyexpr`, or ValueError (Zenoh would refuse it too)."""
+    if not isinstance(keyexpr, str) or not keyexpr:
+        raise ValueError(f"key expression must be a non-empty string, not {keyexpr!r}")
+    if keyexpr.startswith("/") or keyexpr.endswith("/"):
+        raise ValueError(f"key expression {keyexpr!r} has a leading or trailing '/'")
+    if any(c in keyexpr for c in "#?$"):
+        raise ValueError(f"key expression {keyexpr!r} contains '#', '?' or '$'")
+    for chunk in keyexpr.split("/"):
+        if not chunk:
+            raise ValueError(f"key expression {keyexpr!r} has an empty chunk")
+        if "*" in chunk and chunk not in ("*", "**"):
+            raise ValueError(f"key expression {keyexpr!r}: '*' must be a whole chunk")
+    return keyexpr
+
+
+@functools.lru_cache(maxsize=8192)
+def intersects(a: str, b: str) -> bool:
+    """Whether some concrete key matches both key expressions (Zenoh's `intersects`)."""
+    return _chunks_intersect(tuple(a.split("/")), tuple(b.split("/")))
+
+
+@functools.lru_cache(maxsize=8192)
+def _chunks_intersect(a: tuple[str, ...], b: tuple[str, ...]) -> bool:
+    if not a or not b:
+        # Only `**` can match nothing.
+        return all(c == "**" for c in a + b)
+    if a[0] == "**":
+        return _chunks_intersect(a[1:], b) or _chunks_intersect(a, b[1:])
+    if b[0] == "**":
+        return _chunks_intersect(a, b[1:]) or _chunks_intersect(a[1:], b)
+    if a[0] == "*" or b[0] == "*" or a[0] == b[0]:
+        return _chunks_intersect(a[1:], b[1:])
+    return False
+
+
+# --- chaos -----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class ChaosConfig:
+    """Faults injected per delivery of a publication (probabilities in [0, 1]).
+
+    `families`: the last key chunks chaos applies to (e.g. ``{"pose", "reserve"}``); None: all.
+    """
+
+    drop: float = 0.0
+    duplicate: float = 0.0
+    reorder: float = 0.0
+    delay_s: tuple[float, float] = (0.0, 0.0)
+    families: frozenset[str] | None = None
+    reorder_hold_s: float = 0.005
+
+    def __post_init__(self) -> None:
+        for name in ("drop", "duplicate", "reorder"):
+            p = getattr(self, name)
+            if not 0.0 <= p <= 1.0:
+                raise ValueError(f"chaos {name} must be a probability in [0, 1], not {p!r}")
+        lo, hi = self.delay_s
+        if not 0.0 <= lo <= hi:
+            raise ValueError(f"chaos delay_s must be (lo, hi) with 0 <= lo <= hi, not {self.delay_s}")
+        if self.reorder_hold_s < 0:
+            raise ValueError(f"chaos reorder_hold_s must be >= 0, not {self.reorder_hold_s}")
+        if self.families is not None:
+            object.__setattr__(self, "families", frozenset(self.families))
+
+    @property
+    def is_noop(self) -> bool:
+        return (
+            self.drop == 0 and self.duplicate == 0 and self.reorder == 0 and self.delay_s[1] == 0
+        )
+
+    def applies_to(self, key: str) -> bool:
+        return self.families is None or key.rsplit("/", 1)[-1] in self.families
+
+
+# --- the hub ---------------------------------------------------------------------------------
+
+
+@dataclass(eq=False, slots=True)
+class _Entry:
+    transport: InProcTransport
+    reg: Registration
+    keyexpr: str
+    handler: object
+
+
+@dataclass(slots=True)
+class _Hub:
+    subs: dict[int, _Entry] = field(default_factory=dict)  # insertion order = creation order
+    servers: dict[int, _Entry] = field(default_factory=dict)
+    watchers: dict[int, _Entry] = field(default_factory=dict)
+    tokens: Counter[str] = field(default_factory=Counter)
+
+
+class InProcBus:
+    """The hub every `InProcTransport` of one test or simulation joins."""
+
+    def __init__(
+        self, *, chaos: ChaosConfig | None = None, rng: np.random.Generator | None = None
+    ) -> None:
+        self._rng = rng
+        self._chaos = ChaosConfig()
+        self.chaos = chaos or ChaosConfig()
+        self._hub = _Hub()
+        self._joined = 0
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self.stats: Counter[str] = Counter()  # published, delivered, dropped, duplicated, ...
+
+    @property
+    def chaos(self) -> ChaosConfig:
+        return self._chaos
+
+    @chaos.setter
+    def chaos(self, chaos: ChaosConfig) -> None:
+        """Chaos can change mid-run (e.g. a burst of loss); it needs the seeded rng."""
+        if not chaos.is_noop and self._rng is None:
+            raise ValueError("chaos needs a numpy.random.Generator: InProcBus(chaos=..., rng=...)")
+        self._chaos = chaos
+
+    def join(self, name: str | None = None) -> InProcTransport:
+        """A new participant; call from the event loop all participants share."""
+        loop = asyncio.get_running_loop()
+        if self._loop is None:
+            self._loop = loop
+        elif self._loop is not loop:
+            raise RuntimeError("all participants of an InProcBus must share one event loop")
+        self._joined += 1
+        zid = f"{self._joined:032x}"
+        return InProcTransport(self, zid, name or f"inproc-{self._joined}", loop)
+
+    # --- called by transports ---
+    def _add(self, table: dict[int, _Entry], entry: _Entry) -> None:
+        table[id(entry.reg)] = entry
+        entry.reg.set_undeclare(lambda: table.pop(id(entry.reg), None))
+
+    def _publish(self, key: str, payload: bytes) -> None:
+        self.stats["published"] += 1
+        chaos = self._chaos
+        for entry in list(self._hub.subs.values()):
+            if not intersects(entry.keyexpr, key):
+                continue
+            if chaos.is_noop or not chaos.applies_to(key):
+                self._deliver(entry, key, payload, 0.0)
+                continue
+            assert self._rng is not None
+            u_drop, u_dup, u_reorder, u_delay = self._rng.random(4)
+            if u_drop < chaos.drop:
+                self.stats["dropped"] += 1
+                continue
+            lo, hi = chaos.delay_s
+            delay = lo + float(u_delay) * (hi - lo)
+            if delay > 0:
+                self.stats["delayed"] += 1
+            if u_reorder < chaos.reorder:
+                self.stats["reordered"] += 1
+                delay += chaos.reorder_hold_s
+            self._deliver(entry, key, payload, delay)
+            if u_dup < chaos.duplicate:
+                self.stats["duplicated"] += 1
+                self._deliver(entry, key, payload, delay)
+
+    def _deliver(self, entry: _Entry, key: str, payload: bytes, delay_s: float) -> None:
+        bridge = entry.transport._bridge
+        self.stats["delivered"] += 1
+        if delay_s > 0:
+            bridge.loop.call_later(delay_s, bridge.call, entry.reg, entry.handler, key, payload)
+        else:
+            bridge.loop.call_soon(bridge.call, entry.reg, entry.handler, key, payload)
+
+    def _servers_for(self, key: str) -> list[_Entry]:
+        return [e for e in self._hub.servers.values() if intersects(e.keyexpr, key)]
+
+    def _token_changed(self, key: str, delta: int) -> None:
+        tokens = self._hub.tokens
+        alive_before = key in tokens
+        tokens[key] += delta
+        if tokens[key] <= 0:
+            del tokens[key]
+        alive_after = key in tokens
+        if alive_before != alive_after:
+            for entry in list(self._hub.watchers.values()):
+                if intersects(entry.keyexpr, key):
+                    bridge = entry.transport._bridge
+                    bridge.loop.call_soon(bridge.call, entry.reg, entry.handler, key, alive_after)
+
+    def _alive_keys(self, keyexpr: str) -> list[str]:
+        return sorted(k for k in self._hub.tokens if intersects(keyexpr, k))
+
+
+class InProcTransport:
+    """One participant of an `InProcBus` (see `bus.transport` for the interface)."""
+
+    def __init__(
+        self, bus: InProcBus, zid: str, name: str, loop: asyncio.AbstractEventLoop
+    ) -> None:
+        self._bus = bus
+        self._zid = zid
+        self.name = name
+        self._bridge = LoopBridge(loop, name)
+
+    def __repr__(self) -> str:
+        return f"<InProcTransport {self.name} zid={self._zid}>"
+
+    @property
+    def zid(self) -> str:
+        return self._zid
+
+    @property
+    def handler_error(self) -> BaseException | None:
+        return self._bridge.handler_error
+
+    async def raise_handler_errors(self) -> NoReturn:
+        await self._bridge.raise_handler_errors()
+
+    async def publish(self, key: str, payload: bytes) -> None:
+        self._bridge.check_open()
+        validate_keyexpr(key)
+        self._bus._publish(key, bytes(payload))
+
+    def subscribe(self, keyexpr: str, handler: SampleHandler) -> Closeable:
+        validate_keyexpr(keyexpr)
+        reg = self._bridge.register(f"subscription {keyexpr}")
+        self._bus._add(self._bus._hub.subs, _Entry(self, reg, keyexpr, handler))
+        return reg
+
+    async def query(self, key: str, payload: bytes, *, timeout_s: float) -> list[tuple[str, bytes]]:
+        self._bridge.check_open()
+        validate_keyexpr(key)
+        timeout_s = check_timeout(timeout_s)
+        payload = bytes(payload)
+        servers = self._bus._servers_for(key)
+        if not servers:
+            await asyncio.sleep(0)  # Zenoh answers "nobody" asynchronously too
+            return []
+        tasks = [e.transport._bridge.spawn(e.transport._answer(e, key, payload)) for e in servers]
+        done, _pending = await asyncio.wait(tasks, timeout=timeout_s)
+        # Late answers are lost, as with a Zenoh query past its timeout; the servers' tasks run
+        # on (and are cancelled when their transport closes).
+        replies = []
+        for task in tasks:
+            if task in done and not task.cancelled() and task.result() is not None:
+                replies.append(task.result())
+        return replies
+
+    async def _answer(self, entry: _Entry, key: str, payload: bytes) -> tuple[str, bytes] | None:
+        """Run one server's handler for one query (on the server's side)."""
+        bridge = self._bridge
+        if not entry.reg.active or bridge.closed:
+            return None
+        try:
+            reply = await entry.handler(key, payload)  # type: ignore[operator]
+        except Exception as exc:
+            bridge.record(exc, entry.reg.description)
+            return None
+        if reply is None or not entry.reg.active:
+            return None
+        if not isinstance(reply, bytes | bytearray | memoryview):
+            bridge.record(TypeError(f"query handler returned {type(reply).__name__}"), "serve")
+            return None
+        return reply_key(key, entry.keyexpr), bytes(reply)
+
+    def serve(self, keyexpr: str, handler: QueryHandler) -> Closeable:
+        validate_keyexpr(keyexpr)
+        reg = self._bridge.register(f"queryable {keyexpr}")
+        self._bus._add(self._bus._hub.servers, _Entry(self, reg, keyexpr, handler))
+        return reg
+
+    def declare_token(self, key: str) -> Closeable:
+        validate_keyexpr(key)
+        reg = self._bridge.register(f"token {key}")
+        self._bus._token_changed(key, +1)
+        reg.set_undeclare(lambda: self._bus._token_changed(key, -1))
+        return reg
+
+    def watch_liveliness(self, keyexpr: str, handler: LivelinessHandler) -> Closeable:
+        validate_keyexpr(keyexpr)
+        reg = self._bridge.register(f"liveliness watcher {keyexpr}")
+        for key in self._bus._alive_keys(keyexpr):  # history first, as Zenoh's history=True
+            self._bridge.loop.call_soon(self._bridge.call, reg, handler, key, True)
+        self._bus._add(self._bus._hub.watchers, _Entry(self, reg, keyexpr, handler))
+        return reg
+
+    async def alive_tokens(self, keyexpr: str, *, timeout_s: float) -> list[str]:
+        self._bridge.check_open()
+        validate_keyexpr(keyexpr)
+        check_timeout(timeout_s)
+        await asyncio.sleep(0)
+        return self._bus._alive_keys(keyexpr)
+
+    async def close(self) -> None:
+        await self._bridge.shutdown()
+

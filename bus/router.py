@@ -1,0 +1,116 @@
+"""A Zenoh router as a Python session in ``router`` mode: no ``zenohd`` binary needed.
+
+Robots, world and monitor connect to it as clients (the router relays for them) or as peers
+(the router's gossip introduces them; they then talk directly, so peers must listen).
+In production a real ``zenohd`` can take its place; nothing else changes.
+
+Run it on its own::
+
+    python -m bus.router --listen tcp/127.0.0.1:7447 [--listen ...] [--config router.json5]
+
+It prints ``router listening on <endpoints>`` once ready and exits cleanly on SIGINT/SIGTERM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import signal
+import socket
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import zenoh
+
+from bus.transport import TransportError
+from bus.zenoh_transport import build_config, open_session
+
+__all__ = ["DEFAULT_LISTEN", "free_tcp_port", "main", "open_router", "run_router"]
+
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+
+
+def free_tcp_port(host: str = "127.0.0.1") -> int:
+    """A TCP port that was free a moment ago (bind to port 0, read it, release it)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind((host, 0))
+        return int(sock.getsockname()[1])
+
+
+def open_router(
+    listen: Sequence[str],
+    *,
+    config_file: str | Path | None = None,
+    scouting_multicast: bool | None = False,
+) -> zenoh.Session:
+    """A Zenoh session in router mode listening on `listen` (blocking; close it when done).
+
+    Raises TransportError when Zenoh cannot listen (e.g. the port is taken).
+    """
+    if not listen and config_file is None:
+        raise ValueError("a router needs at least one listen endpoint")
+    config = build_config(
+        mode="router", listen=listen, config_file=config_file, scouting_multicast=scouting_multicast
+    )
+    return open_session(config, what=f"router listening on {list(listen)}")
+
+
+async def run_router(
+    listen: Sequence[str],
+    *,
+    stop: asyncio.Event,
+    config_file: str | Path | None = None,
+    on_ready: Callable[[zenoh.Session], None] | None = None,
+) -> None:
+    """Run a router until `stop` is set; open and close happen in worker threads."""
+    session = await asyncio.to_thread(open_router, listen, config_file=config_file)
+    try:
+        if on_ready is not None:
+            on_ready(session)
+        await stop.wait()
+    finally:
+        await asyncio.to_thread(session.close)
+
+
+def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        prog="python -m bus.router", description="A Zenoh router (a Python session in router mode)."
+    )
+    parser.add_argument(
+        "--listen",
+        action="append",
+        metavar="ENDPOINT",
+        help=f"endpoint to listen on, repeatable (default {DEFAULT_LISTEN})",
+    )
+    parser.add_argument("--config", metavar="FILE", help="a zenoh json5 config file")
+    return parser.parse_args(argv)
+
+
+async def _serve(listen: list[str], config_file: str | None) -> None:
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+
+    def ready(_: zenoh.Session) -> None:
+        print(f"router listening on {' '.join(listen)}", flush=True)
+
+    await run_router(listen, stop=stop, config_file=config_file, on_ready=ready)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parse_args(argv)
+    listen = args.listen or ([] if args.config else [DEFAULT_LISTEN])
+    try:
+        asyncio.run(_serve(listen, args.config))
+    except (TransportError, ValueError) as exc:
+        print(f"router: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    with contextlib.suppress(KeyboardInterrupt):
+        sys.exit(main())

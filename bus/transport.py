@@ -1,0 +1,304 @@
+"""The transport interface every process talks through, and typed helpers on top of it.
+
+Two implementations: `bus.zenoh_transport.ZenohTransport` (real Zenoh) and
+`bus.inproc.InProcTransport` (an in-process hub with seeded chaos, for tests). A transport
+moves opaque bytes; `bus.codec` turns them into messages (see the helpers at the bottom).
+
+Interface (all handlers run on the event loop thread, never on a Zenoh thread)::
+
+    class Transport(Protocol):
+        zid: str                                           # property; alphanumeric session id
+        async def publish(key, payload: bytes) -> None     # never blocks on congestion (DROP)
+        def subscribe(keyexpr, handler: (key, payload) -> None) -> Closeable
+        async def query(key, payload, *, timeout_s) -> list[(key, payload)]
+            # every matching server is asked; [] when nobody answers within timeout_s
+        def serve(keyexpr, handler: async (key, payload) -> bytes | None) -> Closeable
+            # a queryable; the handler's bytes go back to the querier, None means no reply
+        def declare_token(key) -> Closeable                # liveliness token
+        def watch_liveliness(keyexpr, handler: (key, alive: bool) -> None) -> Closeable
+            # reports tokens that already exist (history) then every appearance/disappearance
+        async def alive_tokens(keyexpr, *, timeout_s) -> list[str]   # sorted keys
+        handler_error: BaseException | None                # property; first handler exception
+        async def raise_handler_errors() -> NoReturn       # raises the first handler exception
+        async def close() -> None                          # idempotent
+
+Semantics common to both implementations:
+
+- A publication reaches every matching subscription, the publisher's own included. Delivery
+  is asynchronous (never inside `publish`); with Zenoh a subscription declared a moment ago
+  may miss the first publications while its declaration propagates. Reliability comes from
+  seq numbers and retries, never from blocking.
+- Keys of `publish`/`query` should be concrete; wildcards `*` (one chunk) and `**` (any number
+  of chunks, zero included) are for `subscribe`/`serve`/liveliness.
+- A query reply carries the query's key (or the server's key expression when the query key
+  has wildcards and the server's has none).
+- A handler that raises is our bug: the exception is logged, kept in `handler_error`, and
+  re-raised by `raise_handler_errors()`; run that in the process's TaskGroup so a handler bug
+  ends the process instead of leaving it half alive. Delivery to other handlers goes on.
+- After `close()` (of the transport or of one registration) no handler runs again; the
+  transport's liveliness tokens disappear for the watchers; `publish`/`query`/`subscribe`/...
+  raise `TransportClosedError`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from collections.abc import Awaitable, Callable, Coroutine
+from typing import Any, NoReturn, Protocol, TypeVar, runtime_checkable
+
+from bus.codec import DropCounter, encode
+from bus.keys import KeySpace
+from bus.schemas import Message
+
+__all__ = [
+    "Closeable",
+    "LivelinessHandler",
+    "QueryHandler",
+    "SampleHandler",
+    "Transport",
+    "TransportClosedError",
+    "TransportError",
+    "publish_message",
+    "query_messages",
+    "serve_messages",
+    "subscribe_messages",
+]
+
+_log = logging.getLogger(__name__)
+_T = TypeVar("_T")
+
+SampleHandler = Callable[[str, bytes], None]
+QueryHandler = Callable[[str, bytes], Awaitable[bytes | None]]
+LivelinessHandler = Callable[[str, bool], None]
+
+
+class TransportError(RuntimeError):
+    """The transport failed (could not open, connect, declare ...)."""
+
+
+class TransportClosedError(TransportError):
+    """The transport was used after `close()`."""
+
+
+@runtime_checkable
+class Closeable(Protocol):
+    def close(self) -> None: ...
+
+
+@runtime_checkable
+class Transport(Protocol):
+    @property
+    def zid(self) -> str: ...
+
+    @property
+    def handler_error(self) -> BaseException | None: ...
+
+    async def publish(self, key: str, payload: bytes) -> None: ...
+
+    def subscribe(self, keyexpr: str, handler: SampleHandler) -> Closeable: ...
+
+    async def query(self, key: str, payload: bytes, *, timeout_s: float) -> list[tuple[str, bytes]]:
+        ...
+
+    def serve(self, keyexpr: str, handler: QueryHandler) -> Closeable: ...
+
+    def declare_token(self, key: str) -> Closeable: ...
+
+    def watch_liveliness(self, keyexpr: str, handler: LivelinessHandler) -> Closeable: ...
+
+    async def alive_tokens(self, keyexpr: str, *, timeout_s: float) -> list[str]: ...
+
+    async def raise_handler_errors(self) -> NoReturn: ...
+
+    async def close(self) -> None: ...
+
+
+def check_timeout(timeout_s: float) -> float:
+    if isinstance(timeout_s, bool) or not isinstance(timeout_s, int | float) or not timeout_s > 0:
+        raise ValueError(f"timeout_s must be a positive number of seconds, not {timeout_s!r}")
+    return float(timeout_s)
+
+
+def reply_key(query_key: str, server_keyexpr: str) -> str:
+    """The key a server replies on (see the module docstring)."""
+    if "*" in query_key and "*" not in server_keyexpr:
+        return server_keyexpr
+    return query_key
+
+
+class Registration:
+    """A subscription, queryable, token or watcher; `close()` stops it (idempotent).
+
+    `undeclare` releases the underlying resource; it runs at most once.
+    """
+
+    __slots__ = ("_owner", "_undeclare", "active", "description")
+
+    def __init__(
+        self, owner: LoopBridge, description: str, undeclare: Callable[[], None] | None = None
+    ) -> None:
+        self._owner = owner
+        self._undeclare = undeclare
+        self.description = description
+        self.active = True
+
+    def set_undeclare(self, undeclare: Callable[[], None]) -> None:
+        self._undeclare = undeclare
+
+    def close(self) -> None:
+        self._stop(undeclare=True)
+
+    def _stop(self, *, undeclare: bool) -> None:
+        if not self.active:
+            return
+        self.active = False
+        self._owner.forget(self)
+        release, self._undeclare = self._undeclare, None
+        if undeclare and release is not None:
+            try:
+                release()
+            except Exception:  # closing must not fail; the session close cleans up anyway
+                _log.debug("undeclaring %s failed", self.description, exc_info=True)
+
+    def __repr__(self) -> str:
+        state = "active" if self.active else "closed"
+        return f"<Registration {self.description} {state}>"
+
+
+class LoopBridge:
+    """Loop-side bookkeeping shared by the transports: registrations, handler calls, tasks.
+
+    Everything here runs on the loop thread; the Zenoh transport gets there through `post`.
+    """
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, name: str) -> None:
+        self.loop = loop
+        self.name = name
+        self.closed = False
+        self._registrations: dict[int, Registration] = {}
+        self._tasks: set[asyncio.Task[Any]] = set()
+        self._error: BaseException | None = None
+        self._error_event = asyncio.Event()
+
+    # --- thread side ---
+    def post(self, fn: Callable[..., None], *args: Any) -> bool:
+        """Schedule fn(*args) on the loop from any thread; False if the loop is gone."""
+        try:
+            self.loop.call_soon_threadsafe(fn, *args)
+        except RuntimeError:  # loop closed: the process is shutting down, nothing to deliver to
+            return False
+        return True
+
+    # --- loop side ---
+    def check_open(self) -> None:
+        if self.closed:
+            raise TransportClosedError(f"transport {self.name} is closed")
+
+    def register(self, description: str) -> Registration:
+        self.check_open()
+        reg = Registration(self, description)
+        self._registrations[id(reg)] = reg
+        return reg
+
+    def forget(self, reg: Registration) -> None:
+        self._registrations.pop(id(reg), None)
+
+    def call(self, reg: Registration, handler: Callable[..., None], *args: Any) -> None:
+        """Run a handler for `reg` unless it (or the transport) has been closed meanwhile."""
+        if not reg.active or self.closed:
+            return
+        try:
+            handler(*args)
+        except Exception as exc:
+            self.record(exc, reg.description)
+
+    def spawn(self, coro: Coroutine[Any, Any, _T]) -> asyncio.Task[_T]:
+        """A task that `shutdown` cancels (query handlers)."""
+        task = self.loop.create_task(coro)
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+        return task
+
+    def record(self, exc: BaseException, where: str) -> None:
+        _log.error("handler of %s on %s raised", where, self.name, exc_info=exc)
+        if self._error is None:
+            self._error = exc
+            self._error_event.set()
+
+    @property
+    def handler_error(self) -> BaseException | None:
+        return self._error
+
+    async def raise_handler_errors(self) -> NoReturn:
+        await self._error_event.wait()
+        assert self._error is not None
+        raise self._error
+
+    async def shutdown(self, *, undeclare: bool = True) -> None:
+        """Stop every registration and cancel handler tasks; idempotent.
+
+        undeclare=False: only stop calling handlers (closing the Zenoh session releases all).
+        """
+        self.closed = True
+        for reg in list(self._registrations.values()):
+            reg._stop(undeclare=undeclare)
+        tasks = list(self._tasks)
+        for task in tasks:
+            task.cancel()
+        if tasks:
+            await asyncio.gather(*tasks, return_exceptions=True)
+
+
+# --- typed helpers: messages instead of bytes; garbage is counted, never raised ---------------
+
+
+async def publish_message(transport: Transport, key: str, msg: Message) -> None:
+    await transport.publish(key, encode(msg))
+
+
+def subscribe_messages(
+    transport: Transport,
+    keyexpr: str,
+    handler: Callable[[str, Message], None],
+    *,
+    drops: DropCounter,
+    keys: KeySpace | None = None,
+) -> Closeable:
+    """Subscribe and decode. With `keys`, a payload on a robot's key must come from that robot."""
+
+    def on_sample(key: str, payload: bytes) -> None:
+        parsed = keys.parse_robot_key(key) if keys is not None else None
+        msg = drops.decode(payload, expect_robot=None if parsed is None else parsed[0])
+        if msg is not None:
+            handler(key, msg)
+
+    return transport.subscribe(keyexpr, on_sample)
+
+
+def serve_messages(
+    transport: Transport,
+    keyexpr: str,
+    handler: Callable[[str, Message], Awaitable[Message | None]],
+    *,
+    drops: DropCounter,
+) -> Closeable:
+    """Serve decoded requests; a request that does not decode is counted and not answered."""
+
+    async def on_query(key: str, payload: bytes) -> bytes | None:
+        request = drops.decode(payload)
+        if request is None:
+            return None
+        reply = await handler(key, request)
+        return None if reply is None else encode(reply)
+
+    return transport.serve(keyexpr, on_query)
+
+
+async def query_messages(
+    transport: Transport, key: str, request: Message, *, timeout_s: float, drops: DropCounter
+) -> list[Message]:
+    """Ask every server of `key`; the replies that decode (garbage is counted)."""
+    replies = await transport.query(key, encode(request), timeout_s=timeout_s)
+    decoded = (drops.decode(payload) for _, payload in replies)
+    return [msg for msg in decoded if msg is not None]

@@ -1,0 +1,402 @@
+"""The `bus.transport.Transport` interface over Eclipse Zenoh (zenoh-python 1.10), bridged to
+asyncio (DESIGN.md section 5).
+
+zenoh-python has no asyncio API and runs callbacks on its own threads. The rules kept here:
+
+- A Zenoh callback only copies the key and the bytes out of the sample (or query) and hands them
+  to the loop with ``loop.call_soon_threadsafe``; it makes no Zenoh call and never blocks. The
+  handlers run on the loop thread.
+- ``zenoh.open`` and ``Session.close`` block for a while: they run in a worker thread.
+- Publishers are declared once per key, cached, with ``CongestionControl.DROP``.
+- Every ``get`` (queries and liveliness queries) has an explicit timeout and uses a callback
+  handler, so no thread, least of all the loop, ever blocks iterating replies. Queries go to
+  every matching queryable (``QueryTarget.ALL``) with no consolidation: Zenoh's default
+  consolidation keeps one reply per key, which would silently merge two servers' answers.
+  Queries use ``CongestionControl.DROP``; replies inherit the query's QoS, so replying from the
+  loop thread cannot block it either.
+- A queryable's callback hands the `zenoh.Query` to the loop; the loop runs the async handler,
+  replies and then calls ``query.drop()``: zenoh-python only sends the querier its final
+  message when the Query object is finalized, and CPython finalizers are not a contract.
+
+Connecting (`open_zenoh`): a ``config_file`` (json5) is loaded first, then our overrides: the
+mode (default: the file's, else ``peer``), ``connect``/``listen`` endpoints when given, and
+multicast scouting (off unless asked for; with it off, the scouting delay defaults to 0 so
+``open`` does not wait 500 ms for scouting replies that cannot come).
+
+Pitfall: two *peers* connected to one router only exchange data if they can connect to each
+other directly (the router's gossip tells them where); a peer that listens nowhere hears no
+other peer. Peers keep Zenoh's default listener (``tcp/[::]:0``) unless ``listen`` says
+otherwise; clients need no listener, the router relays for them.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, Literal, NoReturn
+
+import zenoh
+
+from bus.transport import (
+    Closeable,
+    LivelinessHandler,
+    LoopBridge,
+    QueryHandler,
+    Registration,
+    SampleHandler,
+    TransportError,
+    check_timeout,
+    reply_key,
+)
+
+__all__ = ["ZenohTransport", "build_config", "open_zenoh"]
+
+_log = logging.getLogger(__name__)
+
+Mode = Literal["peer", "client", "router"]
+_MODES = ("peer", "client", "router")
+# How long past its own timeout we wait for Zenoh to report a get as finished.
+_GET_GRACE_S = 0.5
+_logging_initialised = False
+
+
+def build_config(
+    *,
+    mode: Mode | None = None,
+    connect: Sequence[str] = (),
+    listen: Sequence[str] = (),
+    config_file: str | Path | None = None,
+    scouting_multicast: bool | None = False,
+) -> zenoh.Config:
+    """A Zenoh config: `config_file` (json5) if given, then our overrides (module docstring)."""
+    if mode is not None and mode not in _MODES:
+        raise ValueError(f"zenoh mode must be one of {_MODES}, not {mode!r}")
+    for what, endpoints in (("connect", connect), ("listen", listen)):
+        if isinstance(endpoints, str):
+            raise ValueError(f"{what} must be a list of endpoints, not the string {endpoints!r}")
+    if config_file is not None:
+        try:
+            config = zenoh.Config.from_file(str(config_file))
+        except (zenoh.ZError, OSError) as exc:
+            raise ValueError(f"bad zenoh config file {config_file}: {exc}") from None
+    else:
+        config = zenoh.Config()
+
+    def is_set(key: str) -> bool:
+        return json.loads(config.get_json(key)) is not None
+
+    def insert(key: str, value: Any) -> None:
+        try:
+            config.insert_json5(key, json.dumps(value))
+        except zenoh.ZError as exc:
+            raise ValueError(f"bad zenoh setting {key}={value!r}: {exc}") from None
+
+    if mode is not None or not is_set("mode"):
+        insert("mode", mode or "peer")
+    if connect:
+        insert("connect/endpoints", list(connect))
+    if listen:
+        insert("listen/endpoints", list(listen))
+    if scouting_multicast is not None:
+        insert("scouting/multicast/enabled", scouting_multicast)
+    if not scouting_multicast and not is_set("scouting/delay"):
+        insert("scouting/delay", 0)
+    return config
+
+
+def _init_logging_once() -> None:
+    # Zenoh's Rust logs go to stdout only if RUST_LOG is set; handy when debugging a deployment.
+    global _logging_initialised
+    if not _logging_initialised:
+        _logging_initialised = True
+        zenoh.try_init_log_from_env()
+
+
+def open_session(config: zenoh.Config, *, what: str) -> zenoh.Session:
+    """zenoh.open, blocking; ZError becomes a TransportError naming `what` we tried."""
+    _init_logging_once()
+    try:
+        return zenoh.open(config)
+    except zenoh.ZError as exc:
+        raise TransportError(f"cannot open zenoh session ({what}): {exc}") from None
+
+
+async def open_zenoh(
+    *,
+    mode: Literal["peer", "client"] | None = None,
+    connect: Sequence[str] = (),
+    listen: Sequence[str] = (),
+    config_file: str | Path | None = None,
+    scouting_multicast: bool | None = False,
+    name: str | None = None,
+) -> ZenohTransport:
+    """Open a Zenoh session (in a worker thread) bound to the running loop.
+
+    Raises TransportError when Zenoh refuses (e.g. a client whose router is not there),
+    ValueError on a bad setting.
+    """
+    if mode == "router":
+        raise ValueError("open_zenoh is for peers and clients; use bus.router for a router")
+    config = build_config(
+        mode=mode,
+        connect=connect,
+        listen=listen,
+        config_file=config_file,
+        scouting_multicast=scouting_multicast,
+    )
+    loop = asyncio.get_running_loop()
+    what = f"mode={mode or 'from config'}, connect={list(connect)}, listen={list(listen)}"
+    session = await asyncio.to_thread(open_session, config, what=what)
+    return ZenohTransport(session, loop, name=name)
+
+
+class ZenohTransport:
+    """A Zenoh session seen through the `bus.transport.Transport` interface."""
+
+    def __init__(
+        self, session: zenoh.Session, loop: asyncio.AbstractEventLoop, *, name: str | None = None
+    ) -> None:
+        self._session = session
+        self._zid = str(session.zid())
+        self.name = name or f"zenoh-{self._zid[:8]}"
+        self._bridge = LoopBridge(loop, self.name)
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._closing: asyncio.Task[None] | None = None
+
+    def __repr__(self) -> str:
+        return f"<ZenohTransport {self.name} zid={self._zid}>"
+
+    @property
+    def zid(self) -> str:
+        return self._zid
+
+    @property
+    def handler_error(self) -> BaseException | None:
+        return self._bridge.handler_error
+
+    async def raise_handler_errors(self) -> NoReturn:
+        await self._bridge.raise_handler_errors()
+
+    # --- pub/sub ---
+
+    async def publish(self, key: str, payload: bytes) -> None:
+        self._bridge.check_open()
+        publisher = self._publishers.get(key)
+        try:
+            if publisher is None:
+                publisher = self._session.declare_publisher(
+                    key, congestion_control=zenoh.CongestionControl.DROP
+                )
+                self._publishers[key] = publisher
+            publisher.put(payload)
+        except zenoh.ZError as exc:
+            raise TransportError(f"{self.name}: cannot publish on {key!r}: {exc}") from None
+
+    def subscribe(self, keyexpr: str, handler: SampleHandler) -> Closeable:
+        bridge = self._bridge
+        reg = bridge.register(f"subscription {keyexpr}")
+
+        def on_sample(sample: zenoh.Sample) -> None:  # a Zenoh thread: copy, hand over, return
+            bridge.post(bridge.call, reg, handler, str(sample.key_expr), sample.payload.to_bytes())
+
+        sub = self._declare(reg, lambda: self._session.declare_subscriber(keyexpr, on_sample))
+        reg.set_undeclare(sub.undeclare)
+        return reg
+
+    # --- query/reply ---
+
+    async def query(self, key: str, payload: bytes, *, timeout_s: float) -> list[tuple[str, bytes]]:
+        bridge = self._bridge
+        bridge.check_open()
+        timeout_s = check_timeout(timeout_s)
+        done = bridge.loop.create_future()
+        replies: list[tuple[str, bytes]] = []
+
+        def add(item: tuple[str, bytes]) -> None:
+            if not done.done():
+                replies.append(item)
+
+        def finish() -> None:
+            if not done.done():
+                done.set_result(None)
+
+        def on_reply(reply: zenoh.Reply) -> None:  # a Zenoh thread
+            ok = reply.ok
+            if ok is not None:
+                bridge.post(add, (str(ok.key_expr), ok.payload.to_bytes()))
+
+        def on_done() -> None:  # a Zenoh thread, after the last reply
+            bridge.post(finish)
+
+        try:
+            self._session.get(
+                key,
+                zenoh.handlers.Callback(on_reply, on_done),
+                payload=payload,
+                timeout=timeout_s,
+                target=zenoh.QueryTarget.ALL,
+                consolidation=zenoh.ConsolidationMode.NONE,
+                congestion_control=zenoh.CongestionControl.DROP,
+            )
+        except zenoh.ZError as exc:
+            raise TransportError(f"{self.name}: cannot query {key!r}: {exc}") from None
+        try:
+            await asyncio.wait_for(done, timeout_s + _GET_GRACE_S)
+        except TimeoutError:
+            _log.debug("%s: query %s: zenoh never reported its end", self.name, key)
+        return list(replies)
+
+    def serve(self, keyexpr: str, handler: QueryHandler) -> Closeable:
+        bridge = self._bridge
+        reg = bridge.register(f"queryable {keyexpr}")
+
+        def on_query(query: zenoh.Query) -> None:  # a Zenoh thread: copy, hand over, return
+            body = query.payload
+            data = body.to_bytes() if body is not None else b""
+            # The Query object travels to the loop: it is what we reply through, and dropping it
+            # there finalizes the query. If the loop is gone, it is finalized when freed here.
+            bridge.post(self._on_query, reg, keyexpr, handler, query, str(query.key_expr), data)
+
+        queryable = self._declare(
+            reg, lambda: self._session.declare_queryable(keyexpr, on_query)
+        )
+        reg.set_undeclare(queryable.undeclare)
+        return reg
+
+    def _on_query(
+        self,
+        reg: Registration,
+        keyexpr: str,
+        handler: QueryHandler,
+        query: zenoh.Query,
+        key: str,
+        data: bytes,
+    ) -> None:
+        if not reg.active or self._bridge.closed:
+            _drop_query(query)
+            return
+        self._bridge.spawn(self._answer(reg, keyexpr, handler, query, key, data))
+
+    async def _answer(
+        self,
+        reg: Registration,
+        keyexpr: str,
+        handler: QueryHandler,
+        query: zenoh.Query,
+        key: str,
+        data: bytes,
+    ) -> None:
+        try:
+            try:
+                reply = await handler(key, data)
+            except Exception as exc:
+                self._bridge.record(exc, reg.description)
+                return
+            if reply is None or not reg.active or self._bridge.closed:
+                return
+            if not isinstance(reply, bytes | bytearray | memoryview):
+                self._bridge.record(
+                    TypeError(f"query handler returned {type(reply).__name__}"), reg.description
+                )
+                return
+            try:
+                query.reply(reply_key(key, keyexpr), bytes(reply))
+            except zenoh.ZError as exc:  # e.g. the session is closing; the querier times out
+                _log.debug("%s: reply to %s failed: %s", self.name, key, exc)
+        finally:
+            _drop_query(query)
+
+    # --- liveliness ---
+
+    def declare_token(self, key: str) -> Closeable:
+        reg = self._bridge.register(f"token {key}")
+        token = self._declare(reg, lambda: self._session.liveliness().declare_token(key))
+        reg.set_undeclare(token.undeclare)
+        return reg
+
+    def watch_liveliness(self, keyexpr: str, handler: LivelinessHandler) -> Closeable:
+        bridge = self._bridge
+        reg = bridge.register(f"liveliness watcher {keyexpr}")
+
+        def on_sample(sample: zenoh.Sample) -> None:  # a Zenoh thread
+            alive = sample.kind == zenoh.SampleKind.PUT
+            bridge.post(bridge.call, reg, handler, str(sample.key_expr), alive)
+
+        sub = self._declare(
+            reg,
+            lambda: self._session.liveliness().declare_subscriber(keyexpr, on_sample, history=True),
+        )
+        reg.set_undeclare(sub.undeclare)
+        return reg
+
+    async def alive_tokens(self, keyexpr: str, *, timeout_s: float) -> list[str]:
+        bridge = self._bridge
+        bridge.check_open()
+        timeout_s = check_timeout(timeout_s)
+        done = bridge.loop.create_future()
+        keys: set[str] = set()
+
+        def add(key: str) -> None:
+            if not done.done():
+                keys.add(key)
+
+        def finish() -> None:
+            if not done.done():
+                done.set_result(None)
+
+        def on_reply(reply: zenoh.Reply) -> None:  # a Zenoh thread
+            ok = reply.ok
+            if ok is not None:
+                bridge.post(add, str(ok.key_expr))
+
+        def on_done() -> None:  # a Zenoh thread
+            bridge.post(finish)
+
+        try:
+            self._session.liveliness().get(
+                keyexpr, zenoh.handlers.Callback(on_reply, on_done), timeout=timeout_s
+            )
+        except zenoh.ZError as exc:
+            raise TransportError(f"{self.name}: cannot query tokens {keyexpr!r}: {exc}") from None
+        try:
+            await asyncio.wait_for(done, timeout_s + _GET_GRACE_S)
+        except TimeoutError:
+            _log.debug("%s: liveliness get %s: zenoh never reported its end", self.name, keyexpr)
+        return sorted(keys)
+
+    # --- lifecycle ---
+
+    def _declare(self, reg: Registration, declare: Any) -> Any:
+        try:
+            return declare()
+        except zenoh.ZError as exc:
+            reg.close()
+            raise TransportError(f"{self.name}: cannot declare {reg.description}: {exc}") from None
+
+    async def close(self) -> None:
+        """Stop every handler, then close the session in a worker thread (idempotent).
+
+        Closing the session undeclares everything it declared, so watchers elsewhere see this
+        session's liveliness tokens disappear.
+        """
+        if self._closing is None:
+            self._closing = asyncio.ensure_future(self._close())
+        await asyncio.shield(self._closing)
+
+    async def _close(self) -> None:
+        await self._bridge.shutdown(undeclare=False)
+        self._publishers.clear()
+        try:
+            await asyncio.to_thread(self._session.close)
+        except zenoh.ZError as exc:
+            _log.warning("%s: closing the zenoh session failed: %s", self.name, exc)
+
+
+def _drop_query(query: zenoh.Query) -> None:
+    try:
+        query.drop()
+    except zenoh.ZError:  # already dropped or the session is gone
+        pass

@@ -1,0 +1,171 @@
+"""`sweepteam`: the command line (maps, sim, bench; the distributed commands join later).
+
+Exit codes (DESIGN.md section 6): 0 coverage complete, 1 not complete, 2 bad input with a
+one-line error naming the problem and no traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from agents.core.backtracking import CORNER_RULES
+from deploy.scenario import PLACEMENTS, ScenarioError, build_scenario
+
+EXIT_COMPLETE, EXIT_INCOMPLETE, EXIT_BAD_INPUT = 0, 1, 2
+
+
+class UsageError(Exception):
+    """Bad flags; the message is printed as one line and the exit code is 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, not usage + message
+        raise UsageError(f"{self.prog}: error: {message}")
+
+
+def _add_scenario_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--map", default="fig6", help="built-in map name or a map file (default fig6)")
+    p.add_argument(
+        "--robots", type=int, default=None, help="team size (default 4, or len(--starts))"
+    )
+    p.add_argument("--placement", choices=PLACEMENTS, default="corners", help="where robots start")
+    p.add_argument("--starts", default=None, help='explicit start cells "row,col;row,col;..."')
+    p.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
+    p.add_argument(
+        "--corner-rule",
+        choices=CORNER_RULES,
+        default="relaxed",
+        help="backtracking points: relaxed = mu(s) >= 1 (default), strict = mu(s) > 1",
+    )
+    p.add_argument("--strategy", choices=("paper",), default="paper")
+    p.add_argument("--out", type=Path, default=None, help="output directory (default out/<map>)")
+    p.add_argument("--max-ticks", type=int, default=None, help="give up after this many steps")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="sweepteam", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    p = sub.add_parser("maps", help="list the built-in maps")
+    p.add_argument("--render", type=Path, default=None, help="also draw each map as DIR/<name>.png")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+
+    p = sub.add_parser("sim", help="run a whole team in one process (deterministic, no bus)")
+    _add_scenario_flags(p)
+    p.add_argument("--quiet", action="store_true", help="no progress and no summary line")
+
+    p = sub.add_parser("bench", help="measure the planner (and later the simulator and bus)")
+    p.add_argument("what", nargs="?", choices=("planner",), default="planner")
+    p.add_argument("--quick", action="store_true", help="small sizes only (well under a minute)")
+    p.add_argument("--out", type=Path, default=None, help="also write the figures as JSON here")
+    p.add_argument("--seed", type=int, default=0)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+        return _COMMANDS[args.command](args)
+    except UsageError as err:
+        print(err, file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except ScenarioError as err:
+        print(f"sweepteam: error: {err}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("sweepteam: interrupted", file=sys.stderr)
+        return 130
+
+
+def _cmd_maps(args: argparse.Namespace) -> int:
+    from sim_world.maps import describe_builtin_maps, load_map
+
+    maps = describe_builtin_maps()
+    if args.json:
+        print(json.dumps(maps, indent=2))
+    else:
+        print(f"{'name':<10} {'size':>9} {'free cells':>10}  description")
+        for m in maps:
+            size = f"{m['rows']:>4}x{m['cols']:<4}"
+            print(f"{m['name']:<10} {size} {m['free_cells']:>10}  {m['description']}")
+    if args.render is not None:
+        from sim_world.render import render_map
+
+        args.render.mkdir(parents=True, exist_ok=True)
+        for m in maps:
+            render_map(args.render / f"{m['name']}.png", load_map(m["name"]).free, title=m["name"])
+    return EXIT_COMPLETE
+
+
+def _cmd_sim(args: argparse.Namespace) -> int:
+    from sim_world.progress import Progress
+    from sim_world.simulator import SimOptions, simulate, write_outputs
+
+    scenario = build_scenario(
+        args.map, robots=args.robots, placement=args.placement, starts=args.starts, seed=args.seed
+    )
+    if args.max_ticks is not None and args.max_ticks < 1:
+        raise UsageError(
+            f"sweepteam sim: error: --max-ticks must be at least 1, got {args.max_ticks}"
+        )
+    out = args.out if args.out is not None else Path("out") / scenario.grid_map.name
+    options = SimOptions(
+        seed=args.seed,
+        corner_rule=args.corner_rule,
+        strategy=args.strategy,
+        max_ticks=args.max_ticks,
+        placement=scenario.placement,
+    )
+    free_cells = scenario.grid_map.free_cells
+    label = f"{scenario.grid_map.name} x{scenario.robots}"
+    with Progress(free_cells, label=label, enabled=False if args.quiet else None) as progress:
+        outcome = simulate(
+            scenario.grid_map,
+            list(scenario.starts),
+            options,
+            on_tick=lambda tick, monitor: (
+                progress.update(int(monitor.covered.sum()), tick=tick) if tick % 16 == 0 else None
+            ),
+        )
+    write_outputs(outcome, out, free=scenario.grid_map.free, title=_title(outcome.result))
+    if not args.quiet:
+        print(_summary(outcome.result, out))
+    return EXIT_COMPLETE if outcome.complete else EXIT_INCOMPLETE
+
+
+def _title(result: dict) -> str:
+    lengths = ", ".join(f"{r['path_length']:.1f}" for r in result["robots"])
+    return (
+        f"{result['map']}: {len(result['robots'])} robots, "
+        f"coverage {100 * result['coverage']:.1f}%, path lengths {lengths}"
+    )
+
+
+def _summary(result: dict, out: Path) -> str:
+    return (
+        f"{result['map']}: coverage {100 * result['coverage']:.1f}% "
+        f"({result['covered_cells']}/{result['reachable_cells']} cells), "
+        f"overlap {result['overlap']:.3f}, makespan {result['makespan']} steps, "
+        f"{result['collisions']} collisions, {result['wall_time_s']:.2f} s -> {out}"
+    )
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from deploy.bench_planner import format_planner_table, run_planner_bench
+
+    result = run_planner_bench(quick=args.quick, seed=args.seed)
+    print(format_planner_table(result))
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(result, indent=2) + "\n")
+    return EXIT_COMPLETE
+
+
+_COMMANDS = {"maps": _cmd_maps, "sim": _cmd_sim, "bench": _cmd_bench}
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,249 @@
+"""coverage.png / map pictures (sim_world.render) and the progress line (sim_world.progress)."""
+
+from __future__ import annotations
+
+import io
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from sim_world.progress import Progress
+from sim_world.render import RobotTrace, render_coverage, render_map, robot_colors
+
+# 10 rows x 20 cols: a wall all round, one block at rows 2-3 / cols 3-4 (upper left, so a flipped
+# y axis would show), one at rows 6-7 / cols 13-14.
+MAP = """
+####################
+#..................#
+#..##..............#
+#..##..............#
+#..................#
+#..................#
+#............##....#
+#............##....#
+#..................#
+####################
+"""
+
+
+def parse(ascii_map: str) -> np.ndarray:
+    lines = [line for line in ascii_map.strip().splitlines()]
+    return np.array([[ch == "." for ch in line] for line in lines], dtype=bool)
+
+
+def serpentine(free: np.ndarray, cols: range) -> list[tuple[int, int]]:
+    """Up-and-down sweep of the free cells of `cols` (obstacles skipped: a jump)."""
+    points: list[tuple[int, int]] = []
+    for i, c in enumerate(cols):
+        rows = [r for r in range(free.shape[0]) if free[r, c]]
+        points += [(r, c) for r in (rows if i % 2 == 0 else rows[::-1])]
+    return points
+
+
+def two_robot_traces(free: np.ndarray) -> list[RobotTrace]:
+    left = serpentine(free, range(1, 10))
+    right = serpentine(free, range(10, 19))
+    # The jump over the upper-left block is a backtracking path.
+    jumps = [
+        (i, i + 1)
+        for i in range(len(left) - 1)
+        if abs(left[i][0] - left[i + 1][0]) + abs(left[i][1] - left[i + 1][1]) > 1
+    ]
+    return [
+        RobotTrace(robot=1, points=left, backtrack_segments=jumps, start=left[0], end=left[-1]),
+        RobotTrace(robot=2, points=right, start=right[0], end=right[-1]),
+    ]
+
+
+def load_rgb(path: Path) -> np.ndarray:
+    with Image.open(path) as im:
+        assert im.format == "PNG"
+        return np.asarray(im.convert("RGB")).astype(int)
+
+
+def map_box(rgb: np.ndarray) -> tuple[int, int, int, int]:
+    """(top, bottom, left, right) pixel box of a map with a closed wall: the outer wall rows and
+    columns are the only lines of pixels that are dark almost all the way."""
+    dark = rgb.max(axis=2) < 60
+    col_counts, row_counts = dark.sum(axis=0), dark.sum(axis=1)
+    cols = np.flatnonzero(col_counts > 0.9 * col_counts.max())
+    rows = np.flatnonzero(row_counts > 0.9 * row_counts.max())
+    return int(rows.min()), int(rows.max()), int(cols.min()), int(cols.max())
+
+
+def cell_pixels(rgb: np.ndarray, shape: tuple[int, int], cell: tuple[int, int]) -> np.ndarray:
+    """Pixels of the upper-left inner part of `cell`: clear of the path drawn through its centre
+    and of the grid lines on its edges."""
+    top, bottom, left, right = map_box(rgb)
+    h = (bottom - top + 1) / shape[0]
+    w = (right - left + 1) / shape[1]
+    r, c = cell
+    y0, y1 = int(top + (r + 0.12) * h), int(top + (r + 0.38) * h)
+    x0, x1 = int(left + (c + 0.12) * w), int(left + (c + 0.38) * w)
+    return rgb[y0 : y1 + 1, x0 : x1 + 1].reshape(-1, 3)
+
+
+def count_near(rgb: np.ndarray, color: tuple[float, float, float], tol: int = 25) -> int:
+    target = np.array(color) * 255
+    return int((np.abs(rgb - target).max(axis=2) <= tol).sum())
+
+
+def test_coverage_png_shows_map_and_each_robot(tmp_path: Path) -> None:
+    free = parse(MAP)
+    traces = two_robot_traces(free)
+    out = tmp_path / "coverage.png"
+    render_coverage(out, free, traces, covered=free.copy(), title="R1: 60.0  R2: 58.0", dpi=100)
+
+    rgb = load_rgb(out)
+    top, bottom, left, right = map_box(rgb)
+    aspect = (right - left + 1) / (bottom - top + 1)
+    assert aspect == pytest.approx(20 / 10, rel=0.03)
+    # Obstacles dark; row 0 at the top (the block is in the upper left, not the lower left).
+    assert cell_pixels(rgb, free.shape, (2, 3)).mean() < 40
+    assert cell_pixels(rgb, free.shape, (7, 3)).mean() > 200
+    assert cell_pixels(rgb, free.shape, (6, 13)).mean() < 40
+    for color in robot_colors(2):
+        assert count_near(rgb, color) > 50
+
+
+def test_missed_floor_is_marked_red(tmp_path: Path) -> None:
+    free = parse(MAP)
+    covered = free.copy()
+    covered[4:6, 8:12] = False  # a hole no robot swept
+    out = tmp_path / "coverage.png"
+    render_coverage(out, free, two_robot_traces(free), covered=covered, dpi=100)
+
+    rgb = load_rgb(out)
+    missed = cell_pixels(rgb, free.shape, (4, 9)).mean(axis=0)
+    swept = cell_pixels(rgb, free.shape, (8, 16)).mean(axis=0)
+    assert missed[0] - missed[1] > 40  # red clearly above green
+    assert abs(swept[0] - swept[1]) < 10  # gray
+
+
+def test_dead_robot_and_unreachable_floor(tmp_path: Path) -> None:
+    free = parse(MAP)
+    free[1:9, 17] = False  # wall off column 18: free but unreachable
+    traces = two_robot_traces(free)
+    dead = RobotTrace(
+        robot=2,
+        points=traces[1].points[:5],
+        start=traces[1].start,
+        end=traces[1].points[4],
+        alive=False,
+    )
+    out = tmp_path / "coverage.png"
+    render_coverage(out, free, [traces[0], dead], covered=free, dpi=100)
+    rgb = load_rgb(out)
+    assert count_near(rgb, (0.9, 0.0, 0.0), tol=30) > 20  # the red X
+    # Unreachable floor is gray, not hatched red, and not counted as missed.
+    gray = cell_pixels(rgb, free.shape, (4, 18)).mean(axis=0)
+    assert abs(gray[0] - gray[1]) < 10 and 80 < gray.mean() < 200
+
+
+def test_bad_backtrack_segment_is_an_error(tmp_path: Path) -> None:
+    free = parse(MAP)
+    trace = RobotTrace(
+        robot=1, points=[(1, 1), (1, 2)], backtrack_segments=[(0, 5)], start=(1, 1), end=(1, 2)
+    )
+    with pytest.raises(ValueError, match="robot 1"):
+        render_coverage(tmp_path / "x.png", free, [trace])
+
+
+def test_many_robots_on_a_big_map(tmp_path: Path) -> None:
+    free = np.ones((256, 256), dtype=bool)
+    free[0, :] = free[-1, :] = free[:, 0] = free[:, -1] = False
+    free[100:140, 60:200] = False
+    traces = []
+    for k in range(25):
+        c = 5 + 10 * k
+        pts = [(1, c), (99, c), (99, c + 1), (1, c + 1)]
+        traces.append(
+            RobotTrace(
+                robot=k + 1,
+                points=pts,
+                backtrack_segments=[(1, 2)],
+                start=pts[0],
+                end=pts[-1],
+                alive=k != 3,
+            )
+        )
+    out = tmp_path / "big.png"
+    render_coverage(out, free, traces, title="256x256, 25 robots", dpi=80)
+    with Image.open(out) as im:
+        width, height = im.size
+    assert max(width, height) <= 12 * 80 + 1  # the figure is capped at 12 in
+
+
+def test_render_map(tmp_path: Path) -> None:
+    free = parse(MAP)
+    out = tmp_path / "map.png"
+    render_map(out, free, starts=[(1, 1), (8, 18)], title="drawn", dpi=100)
+    rgb = load_rgb(out)
+    top, bottom, left, right = map_box(rgb)
+    assert (right - left + 1) / (bottom - top + 1) == pytest.approx(2.0, rel=0.03)
+    assert cell_pixels(rgb, free.shape, (2, 3)).mean() < 40
+    assert cell_pixels(rgb, free.shape, (5, 9)).mean() > 200
+    for color in robot_colors(2):
+        assert count_near(rgb, color) > 10
+
+
+def test_render_does_not_import_pyplot() -> None:
+    code = "import sys, sim_world.render; sys.exit('matplotlib.pyplot' in sys.modules)"
+    root = Path(__file__).resolve().parents[1]
+    assert subprocess.run([sys.executable, "-c", code], cwd=root).returncode == 0
+
+
+class FakeTTY(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def test_progress_is_silent_off_a_terminal() -> None:
+    stream = io.StringIO()
+    with Progress(100, label="sim", stream=stream) as p:
+        for i in range(100):
+            p.update(i + 1, tick=i)
+    assert stream.getvalue() == ""
+
+
+def test_progress_on_a_terminal_shows_percent_and_ends_the_line() -> None:
+    stream = FakeTTY()
+    with Progress(200, label="sim", stream=stream) as p:
+        p.update(50, tick=512, robots=4)
+    text = stream.getvalue()
+    assert text.startswith("\r")
+    assert "sim" in text and "25.0%" in text and "tick=512 robots=4" in text
+    assert text.endswith("\n") and text.count("\n") == 1
+
+
+def test_progress_redraws_at_most_ten_times_a_second() -> None:
+    stream, clock = FakeTTY(), FakeClock()
+    p = Progress(1000, label="sim", stream=stream, clock=clock)
+    for i in range(1000):
+        clock.now = i * 0.001  # 1000 updates in one second
+        p.update(i + 1)
+    p.close()
+    draws = stream.getvalue().count("\r")
+    assert 2 <= draws <= 12
+    assert "100.0%" in stream.getvalue().rsplit("\r", 1)[-1]  # close draws the final state
+    p.close()  # idempotent
+    assert stream.getvalue().count("\n") == 1
+
+
+def test_progress_forced_off_on_a_terminal() -> None:
+    stream = FakeTTY()
+    with Progress(10, label="sim", stream=stream, enabled=False) as p:
+        p.update(10)
+    assert stream.getvalue() == ""
