@@ -68,6 +68,10 @@ class BrainConfig:
     ahead_cells: int = 24  # how much of its path a robot announces in Reserve.ahead
     status_every: int = 50  # ticks between Status messages (also sent on every mode change)
     phase_timeout_s: float = 1.0  # lockstep: leave a silent peer out of the phase after this
+    lockstep: bool = True  # False: free mode, each robot steps on its own clock
+    step_period_s: float = 0.05  # free mode: one step per period
+    window_fraction: float = 0.4  # free mode: reservations settle for this part of a period
+    peer_timeout_s: float = 2.0  # free mode: a peer silent this long no longer takes part
 
 
 @dataclass(slots=True)
@@ -78,6 +82,8 @@ class PeerState:
     settled: bool = False
     pose_tick: int = -1
     reserve: Reserve | None = None
+    reserve_at: float = -1e9  # local receive time (free mode)
+    pose_at: float = -1e9
     inc: int = 0
     last_seq: dict[str, int] = field(default_factory=dict)
 
@@ -125,6 +131,8 @@ class RobotBrain:
         self._expected: set[RobotId] = set()
         self._waiting: set[RobotId] = set()  # robots whose message of the current phase is due
         self._pending_tick: Tick | None = None
+        self._next_step_at = -1e9  # free mode
+        self._step_started = 0.0
         self._intent: Step | None = None
         self._my_reserve: Reserve | None = None
         self._blocked_ticks = 0
@@ -133,6 +141,7 @@ class RobotBrain:
         self._avoid_goals: dict[Cell, int] = {}  # goal -> tick until which it is skipped
         self._settled = False
         self._was_settled = False  # what Pose(t) said: settled since the previous tick
+        self._settled_steps = 0
         self._checked_version: tuple = (-1, ())
         self._goal_announce_needed = False
         self._claim_path: tuple[Cell, ...] = ()
@@ -155,7 +164,8 @@ class RobotBrain:
                 self._on_pose(msg, now)
         elif isinstance(msg, Reserve):
             if msg.robot != self.robot and self._is_fresh(msg):
-                self._peer(msg.robot, msg.cell).reserve = msg
+                peer = self._peer(msg.robot, msg.cell)
+                peer.reserve, peer.reserve_at = msg, now
                 if self._phase == "reserves" and msg.tick == self._tick:
                     self._waiting.discard(msg.robot)
                     self._try_commit(now)
@@ -171,7 +181,11 @@ class RobotBrain:
                 self._on_moved(msg, now)
 
     def tick(self, now: float) -> None:
-        """Advance on the clock alone: leave silent peers out of a phase after its deadline."""
+        """Advance on the clock alone: free-mode steps, and (lockstep) leave silent peers out of
+        a phase after its deadline."""
+        if not self.config.lockstep:
+            self._free_tick(now)
+            return
         if (
             self._phase in ("poses", "reserves")
             and now - self._phase_since > self.config.phase_timeout_s
@@ -233,6 +247,7 @@ class RobotBrain:
         peer.mode = msg.mode
         peer.goal = msg.goal
         peer.settled = msg.settled
+        peer.pose_at = now
         if msg.tick > peer.pose_tick + 1:  # we missed some of its poses: its trail fills in
             for cell in msg.trail:
                 self.model.mark_covered(cell)
@@ -285,6 +300,7 @@ class RobotBrain:
             )
         )
         self._was_settled = self._settled
+        self._settled_steps = self._settled_steps + 1 if self._settled else 0
         self._new_obstacles = []
         self._try_decide(now)
 
@@ -293,6 +309,8 @@ class RobotBrain:
             return
         self._decide()
         self._phase, self._phase_since = "reserves", now
+        if not self.config.lockstep:
+            return  # the reservation window closes on the clock (_free_tick)
         self._waiting = {
             r
             for r in self._expected
@@ -305,8 +323,40 @@ class RobotBrain:
     def _try_commit(self, now: float) -> None:
         if self._phase != "reserves" or self._waiting:
             return
-        self._commit()
+        window_s = self.config.window_fraction * self.config.step_period_s
+        if not self.config.lockstep and now - self._step_started < window_s:
+            return
+        self._commit(now)
         self._phase, self._phase_since = "moving", now
+
+    # -- free mode: each robot on its own clock (DESIGN.md section 4) ----------------------
+
+    def _free_tick(self, now: float) -> None:
+        if self._phase == "wait_tick" and now >= self._next_step_at:
+            self._step_started = now
+            self._next_step_at = now + self.config.step_period_s
+            recent = now - self.config.peer_timeout_s
+            self._expected = {r for r, p in self.peers.items() if p.pose_at >= recent}
+            self._on_tick(Tick(seq=0, tick=self._tick + 1, robots=(self.robot, *self._expected)), now)
+            # every peer's latest pose stands in for its pose of this tick
+            self._waiting.clear()
+            self._try_decide(now)
+        elif self._phase == "reserves":
+            self._try_commit(now)
+
+    def _free_blocked(self, dst: Cell, now: float) -> bool:
+        """Free mode: a peer wins `dst` if it stands there, or holds a live reservation of it
+        that arrived before ours went out (it may have moved already) or comes from a lower id."""
+        live_since = now - self.config.step_period_s * (1 + self.config.window_fraction)
+        mine_at = self._step_started
+        for r, p in self.peers.items():
+            if p.cell == dst:
+                return True
+            res = p.reserve
+            if res is not None and res.next == dst and p.reserve_at >= live_since:
+                if p.reserve_at <= mine_at or r < self.robot:
+                    return True
+        return False
 
     def _on_moved(self, msg: MoveReply, now: float) -> None:
         if self._phase != "moving" or msg.tick != self._tick:
@@ -375,6 +425,10 @@ class RobotBrain:
             if self.mode == DONE:
                 if self._maybe_yield(others, occupied):
                     continue
+                if any(not (p.settled or p.mode == DONE) for p in others.values()):
+                    self._set_mode(IDLE)  # someone works again (a late joiner, a slow peer)
+                    self._checked_version = (-1, ())
+                    continue
                 break
             if self.mode == SWEEPING:
                 nxt = next_boustrophedon_cell(self.model, self.cell, occupied)
@@ -403,6 +457,7 @@ class RobotBrain:
                     self._settled
                     and self._was_settled
                     and all(p.settled or p.mode == DONE for p in others.values())
+                    and (self.config.lockstep or self._settled_steps >= 3)
                 ):
                     self._set_mode(DONE)
                     self._event("done")
@@ -659,8 +714,11 @@ class RobotBrain:
 
     # -- committing (phase 3) -------------------------------------------------------------
 
-    def _commit(self) -> None:
+    def _commit(self, now: float) -> None:
         assert self._my_reserve is not None
+        if not self.config.lockstep:
+            self._commit_free(now)
+            return
         reserves = {
             r: p.reserve
             for r, p in self._others().items()
@@ -688,6 +746,31 @@ class RobotBrain:
             if self.mode in (BACKTRACKING, YIELDING):
                 self._blocked_ticks += 1
             self._intent = None
+        self._send_move(dst)
+
+    def _commit_free(self, now: float) -> None:
+        """Free mode: claims are settled when they are seen (a lower id's claim on our goal makes
+        us re-plan at the next step); the cell is ours unless `_free_blocked` says otherwise."""
+        for r, p in self.peers.items():
+            if self.goal is not None and p.goal == self.goal and r < self.robot:
+                self._event("claim_lost", goal=self.goal, to=r)
+                self._release_goal()
+                self._set_mode(IDLE)
+                self._checked_version = (-1, ())
+                self._intent = None
+        dst = None
+        if self._intent is not None and self._intent.cell != self.cell:
+            if self._free_blocked(self._intent.cell, now):
+                self.waits += 1
+                self._event("conflict", cell=self.cell, wanted=self._intent.cell)
+                if self.mode in (BACKTRACKING, YIELDING):
+                    self._blocked_ticks += 1
+                self._intent = None
+            else:
+                dst = self._intent.cell
+        self._send_move(dst)
+
+    def _send_move(self, dst: Cell | None) -> None:
         if self._goal_announce_needed:
             self._send_claim()
         self._send(

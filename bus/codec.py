@@ -295,7 +295,10 @@ def encode(msg: Message, *, max_bytes: int = MAX_PAYLOAD_BYTES) -> bytes:
             body[f.name] = f.encode(getattr(msg, f.name))
         except _FieldError as exc:
             raise EncodeError(f"{type(msg).__name__}.{f.name}: {exc}") from None
-    raw = msgpack.packb(body, use_bin_type=True)
+    try:
+        raw = msgpack.packb(body, use_bin_type=True)
+    except (OverflowError, ValueError, TypeError) as exc:  # e.g. an int beyond 64 bits
+        raise EncodeError(f"{type(msg).__name__}: {exc}") from None
     if len(raw) > max_bytes:
         raise EncodeError(f"{type(msg).__name__} is {len(raw)} bytes > cap {max_bytes}")
     return raw

@@ -120,6 +120,12 @@ class KeySpace:
     def world_tick(self) -> str:
         return f"{self.root}/world/tick"
 
+    def world_info(self) -> str:
+        return f"{self.root}/world/info"
+
+    def world_log(self) -> str:
+        return f"{self.root}/world/log"
+
     def monitor_model(self) -> str:
         return f"{self.root}/monitor/model"
 

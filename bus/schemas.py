@@ -121,12 +121,17 @@ class Tick:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class SenseRequest:
-    """Robot `robot` asks the world what surrounds it."""
+    """Robot `robot` asks the world what surrounds it.
+
+    `start` is where the robot says it stands when it first joins; the world places its body
+    there (or answers with an error). A robot the world already knows keeps its position.
+    """
 
     TAG: ClassVar[str] = "sense"
     robot: int
     seq: int
     inc: int = 0
+    start: Cell | None = None
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -146,6 +151,7 @@ class SenseReply:
     occupied: tuple[Cell, ...] = ()
     shape: tuple[int, int]
     tick: int = 0
+    error: str = ""  # non-empty: the world refused to place the robot (why, in one line)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -177,8 +183,71 @@ class MoveReply:
     occupied: tuple[Cell, ...] = ()
 
 
+@dataclass(frozen=True, slots=True, kw_only=True)
+class WorldInfo:
+    """What the world says about itself (not the map: robots never learn the map)."""
+
+    TAG: ClassVar[str] = "world"
+    robot: int = WORLD_ID
+    seq: int
+    inc: int = 0
+    map_name: str
+    map_source: str
+    shape: tuple[int, int]
+    mode: str
+    tick: int
+    robots: tuple[int, ...]
+    expected_robots: int = 0
+    starts: tuple[tuple[int, int, int], ...] = ()  # (robot, row, col) where each robot joined
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class WorldLog:
+    """The moves the world applied (and refused) in tick `tick`, for the monitor's events.
+
+    Each move is (robot, src_row, src_col, dst_row, dst_col); `refusals` counts all so far.
+    """
+
+    TAG: ClassVar[str] = "worldlog"
+    robot: int = WORLD_ID
+    seq: int
+    inc: int = 0
+    tick: int
+    moves: tuple[tuple[int, int, int, int, int], ...] = ()
+    refused: tuple[tuple[int, int, int, int, int], ...] = ()
+    reasons: tuple[str, ...] = ()  # one per refused move
+    refusals: int = 0
+    positions: tuple[tuple[int, int, int], ...] = ()  # (robot, row, col) after the tick
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class RunResult:
+    """The monitor's verdict, published once the run is over."""
+
+    TAG: ClassVar[str] = "result"
+    robot: int = WORLD_ID
+    seq: int
+    inc: int = 0
+    coverage: float
+    complete: bool
+    finished: bool
+    reason: str
+    out: str = ""
+
+
 Message = (
-    Pose | GoalClaim | Reserve | Status | Tick | SenseRequest | SenseReply | MoveRequest | MoveReply
+    Pose
+    | GoalClaim
+    | Reserve
+    | Status
+    | Tick
+    | SenseRequest
+    | SenseReply
+    | MoveRequest
+    | MoveReply
+    | WorldInfo
+    | WorldLog
+    | RunResult
 )
 MESSAGE_TYPES: tuple[type, ...] = (
     Pose,
@@ -190,5 +259,8 @@ MESSAGE_TYPES: tuple[type, ...] = (
     SenseReply,
     MoveRequest,
     MoveReply,
+    WorldInfo,
+    WorldLog,
+    RunResult,
 )
 TAGS: dict[str, type] = {t.TAG: t for t in MESSAGE_TYPES}  # type: ignore[attr-defined]

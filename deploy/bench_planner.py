@@ -266,6 +266,8 @@ def run_planner_bench(
     goal_counts: Sequence[int] = (1, 10, 100, 1000),
     quick: bool = False,
     seed: int = 0,
+    *,
+    measure_cold_compile: bool = True,
 ) -> dict[str, Any]:
     """Times (ms per query) of multi-goal Theta*, the naive Theta* and m single-goal searches.
 
@@ -274,9 +276,12 @@ def run_planner_bench(
     fast search expanded at most `naive_max_expanded` nodes (it expands exactly as many), and at
     most `naive_queries` draws; the single-goal one stops after `single_budget_s` per draw and is
     extrapolated (mean per goal x m) from the goals it did run. Both caps are in the result.
+    Timings are the best of repeated calls until 50 ms are spent (5 ms with `quick`), the same
+    rule for every method. `measure_cold_compile` also times a fresh interpreter with an empty
+    numba cache (~5 s).
     """
     warmup_ms = measure_warmup_ms()
-    cold = measure_cold_compile_ms()
+    cold = measure_cold_compile_ms() if measure_cold_compile else None
     rng = np.random.default_rng(seed)
     queries = 2 if quick else 5
     naive_max_expanded = 20_000 if quick else 400_000

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -16,7 +17,7 @@ from agents.core.theta_star import (
     plan_single_goal,
     plan_to_nearest,
 )
-from deploy.bench_planner import naive_theta_star
+from deploy.bench_planner import format_planner_table, naive_theta_star, run_planner_bench
 
 
 def parse(drawing: str) -> tuple[np.ndarray, Cell, list[Cell]]:
@@ -270,3 +271,16 @@ def test_plan_holds_plain_python_values() -> None:
     assert plan is not None
     assert type(plan.cost) is float and type(plan.expanded) is int
     assert all(type(v) is int for cell in plan.waypoints for v in cell)
+
+
+def test_bench_reports_every_row_as_json() -> None:
+    result = run_planner_bench(
+        sizes=(24,), goal_counts=(1, 5), quick=True, seed=3, measure_cold_compile=False
+    )
+    assert json.loads(json.dumps(result)) == result
+    assert result["seed"] == 3
+    assert [(e["size"], e["goals"]) for e in result["entries"]] == [(24, 1), (24, 5)]
+    for entry in result["entries"]:
+        assert entry["naive_same_result"] is True
+        assert entry["multi_goal_ms"] > 0 and entry["speedup_vs_single_goal"] > 0
+    assert "x naive" in format_planner_table(result)

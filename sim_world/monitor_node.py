@@ -1,0 +1,282 @@
+"""The monitor process: the global model, metrics, the verdict and the result files.
+
+It subscribes to everything the robots publish and to the world's move log, keeps a
+`TeamMonitor` (the same model `sweepteam sim` uses), and decides when the run is over: every
+live robot has finished (Alg. 3), no robot is alive any more, or the timeout passed. Then it
+writes `result.json`, `events.jsonl` and `coverage.png` and publishes a `RunResult`, which tells
+the robots and the world that they may stop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from bus.codec import DropCounter
+from bus.keys import KeySpace
+from bus.process import EXIT_BAD_INPUT, NodeError, OneLineParser, add_bus_flags, run_node
+from bus.schemas import DONE, GoalClaim, Message, Pose, RunResult, Status, WorldInfo, WorldLog
+from bus.transport import Transport, publish_message, query_messages, subscribe_messages
+from sim_world.maps import GridMap, MapError, load_map
+from sim_world.monitor import TeamMonitor
+from sim_world.progress import Progress
+from sim_world.render import render_coverage
+
+log = logging.getLogger("sweepteam.monitor")
+
+
+class MonitorStartError(Exception):
+    """The monitor cannot start (no world, no map); one line."""
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class MonitorOptions:
+    out_dir: Path
+    map_spec: str | None = None  # default: the map the world names in world/info
+    timeout_s: float = 0.0  # 0: no limit
+    join_timeout_s: float = 60.0
+    expected_robots: int = 0  # 0: what the world expects
+    progress: bool | None = None  # None: only on a terminal
+    extra: dict = field(default_factory=dict)  # recorded in result.json (seed, placement, ...)
+
+
+def map_of(info: WorldInfo, spec: str | None) -> GridMap:
+    source = spec or info.map_source
+    if source.startswith("builtin:"):
+        source = source.removeprefix("builtin:")
+    try:
+        return load_map(source)
+    except MapError as err:
+        raise MonitorStartError(f"cannot load the world's map ({err}); pass --map") from None
+
+
+class MonitorServer:
+    def __init__(self, transport: Transport, keys: KeySpace, options: MonitorOptions) -> None:
+        self.transport = transport
+        self.keys = keys
+        self.options = options
+        self.drops = DropCounter("monitor")
+        self.model: TeamMonitor | None = None
+        self.info: WorldInfo | None = None
+        self.events: list[dict] = []
+        self.collisions = 0
+        self.refusals: dict[str, int] = {}
+        self.last_tick = 0
+        self.alive: dict[int, bool] = {}
+        self._modes: dict[int, str] = {}
+        self._started = time.monotonic()
+        self._seq = 0
+
+    async def fetch_info(self, stop: asyncio.Event) -> WorldInfo:
+        started = time.monotonic()
+        while not stop.is_set():
+            replies = await query_messages(
+                self.transport, self.keys.world_info(), WorldInfo(
+                    seq=0, map_name="", map_source="", shape=(0, 0), mode="", tick=0, robots=()
+                ),
+                timeout_s=1.0, drops=self.drops,
+            )
+            for reply in replies:
+                if isinstance(reply, WorldInfo):
+                    return reply
+            if time.monotonic() - started > self.options.join_timeout_s:
+                raise MonitorStartError(f"no world answered in {self.options.join_timeout_s:.0f} s")
+            await asyncio.sleep(0.2)
+        raise MonitorStartError("stopped before the world answered")
+
+    # -- what arrives -----------------------------------------------------------------------
+
+    def _on_robot(self, _key: str, msg: Message) -> None:
+        assert self.model is not None
+        self.model.handle(msg)
+        if isinstance(msg, Pose):
+            if self._modes.get(msg.robot) != msg.mode:
+                self._modes[msg.robot] = msg.mode
+                self.events.append({"tick": msg.tick, "robot": msg.robot, "event": "mode", "to": msg.mode})
+        elif isinstance(msg, GoalClaim):
+            self.events.append({
+                "tick": msg.tick, "robot": msg.robot, "event": "claim" if msg.goal else "release",
+                "goal": list(msg.goal) if msg.goal else None,
+                "waypoints": [list(w) for w in msg.path],
+            })
+        elif isinstance(msg, Status) and msg.robot not in self.alive:
+            self.alive[msg.robot] = True
+
+    def _on_world(self, _key: str, msg: Message) -> None:
+        if not isinstance(msg, WorldLog):
+            return
+        self.last_tick = max(self.last_tick, msg.tick)
+        self.collisions = max(self.collisions, msg.refusals)
+        for robot, sr, sc, dr, dc in msg.moves:
+            self.events.append({
+                "tick": msg.tick, "robot": robot, "event": "move", "src": [sr, sc], "dst": [dr, dc],
+                "granted": True, "reason": "",
+            })
+        for (robot, sr, sc, dr, dc), reason in zip(msg.refused, msg.reasons, strict=False):
+            self.refusals[reason] = self.refusals.get(reason, 0) + 1
+            self.events.append({
+                "tick": msg.tick, "robot": robot, "event": "move", "src": [sr, sc], "dst": [dr, dc],
+                "granted": False, "reason": reason,
+            })
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        parsed = self.keys.parse_alive_key(key)
+        if parsed is None:
+            return
+        robot = parsed[0]
+        self.alive[robot] = alive
+        if self.model is not None and robot in self.model.robots:
+            self.model.robots[robot].alive = alive
+        self.events.append({"tick": self.last_tick, "robot": robot, "event": "alive" if alive else "lost"})
+
+    # -- the verdict ------------------------------------------------------------------------
+
+    def verdict(self) -> str | None:
+        """None while the run goes on; else why it is over."""
+        assert self.model is not None and self.info is not None
+        expected = self.options.expected_robots or self.info.expected_robots
+        known = self.model.robots
+        if expected and len(known) < expected and not self._timed_out():
+            return None
+        live = [r for r in known if self.alive.get(r, True)]
+        if known and not live:
+            return "no live robot"
+        if live and all(known[r].mode == DONE for r in live):
+            return "finished"
+        if self._timed_out():
+            return "timeout"
+        return None
+
+    def _timed_out(self) -> bool:
+        return bool(self.options.timeout_s) and time.monotonic() - self._started > self.options.timeout_s
+
+    def result(self, reason: str) -> dict:
+        assert self.model is not None and self.info is not None
+        return self.model.result(
+            collisions=self.collisions,
+            refusals=self.refusals,
+            ticks=self.last_tick,
+            finished=reason == "finished",
+            verdict=reason,
+            map=self.info.map_name,
+            map_source=self.info.map_source,
+            mode=self.info.mode,
+            wall_time_s=round(time.monotonic() - self._started, 3),
+            dropped=self.drops.as_dict(),
+            **self.options.extra,
+        )
+
+    def write(self, result: dict, grid_map: GridMap) -> None:
+        assert self.model is not None
+        out = self.options.out_dir
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "result.json").write_text(json.dumps(result, indent=2) + "\n")
+        with (out / "events.jsonl").open("w") as fh:
+            for event in self.events:
+                fh.write(json.dumps(event, separators=(",", ":")) + "\n")
+        lengths = ", ".join(f"{r['path_length']:.1f}" for r in result["robots"])
+        render_coverage(
+            out / "coverage.png", grid_map.free, self.model.traces(), covered=self.model.covered,
+            reachable=self.model.reachable(),
+            title=f"{result['map']}: {len(result['robots'])} robots, coverage "
+            f"{100 * result['coverage']:.1f}%, path lengths {lengths}",
+        )
+
+    # -- running ----------------------------------------------------------------------------
+
+    async def run(self, stop: asyncio.Event) -> int:
+        keys, drops = self.keys, self.drops
+        self.info = await self.fetch_info(stop)
+        grid_map = map_of(self.info, self.options.map_spec)
+        if grid_map.free.shape != tuple(self.info.shape):
+            raise MonitorStartError(f"map {grid_map.name} is {grid_map.free.shape}, the world's is {self.info.shape}")
+        starts = {r: (row, col) for r, row, col in self.info.starts}
+        self.model = TeamMonitor(grid_map.free, starts)
+        regs = [
+            subscribe_messages(self.transport, keys.all_robot_messages(), self._on_robot, drops=drops, keys=keys),
+            subscribe_messages(self.transport, keys.world_log(), self._on_world, drops=drops),
+            self.transport.watch_liveliness(keys.all_alive(), self._on_alive),
+        ]
+        reason: str | None = None
+        try:
+            with Progress(grid_map.free_cells, label=f"{grid_map.name}", enabled=self.options.progress) as bar:
+                while not stop.is_set():
+                    await asyncio.sleep(0.05)
+                    bar.update(int(self.model.covered.sum()), tick=self.last_tick, robots=len(self.model.robots))
+                    if len(self.model.robots) < len(self.info.robots) or not starts:
+                        await self._refresh_starts()
+                    reason = self.verdict()
+                    if reason is not None:
+                        break
+            if reason is None:
+                reason = "stopped"
+            result = self.result(reason)
+            self.write(result, grid_map)
+            complete = result["coverage"] >= 1.0
+            self._seq += 1
+            await publish_message(self.transport, keys.monitor_result(), RunResult(
+                seq=self._seq, coverage=result["coverage"], complete=complete,
+                finished=reason == "finished", reason=reason, out=str(self.options.out_dir),
+            ))
+            log.info("run over (%s): coverage %.4f", reason, result["coverage"])
+            return 0 if complete else 1
+        finally:
+            for reg in regs:
+                reg.close()
+
+    async def _refresh_starts(self) -> None:
+        assert self.model is not None
+        replies = await query_messages(
+            self.transport, self.keys.world_info(),
+            WorldInfo(seq=0, map_name="", map_source="", shape=(0, 0), mode="", tick=0, robots=()),
+            timeout_s=0.5, drops=self.drops,
+        )
+        for reply in replies:
+            if isinstance(reply, WorldInfo):
+                self.info = reply
+                for r, row, col in reply.starts:
+                    self.model.add_robot(r, (row, col))
+
+
+def build_parser() -> OneLineParser:
+    p = OneLineParser(prog="sweepteam monitor", description="the monitor process (model, metrics, verdict)")
+    add_bus_flags(p)
+    p.add_argument("--out", type=Path, default=Path("out/run"), help="where the result files go")
+    p.add_argument("--map", default=None, help="the map (default: the one the world names)")
+    p.add_argument("--timeout", type=float, default=0.0, help="give up after this many seconds (0: never)")
+    p.add_argument("--robots", type=int, default=0, help="wait until this many robots have joined")
+    p.add_argument("--join-timeout", type=float, default=60.0, help="longest wait for the world (s)")
+    p.add_argument("--seed", type=int, default=None, help="recorded in result.json")
+    p.add_argument("--placement", default=None, help="recorded in result.json")
+    p.add_argument("--strategy", default="paper", help="recorded in result.json")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.timeout < 0 or args.robots < 0:
+        print("sweepteam monitor: error: --timeout and --robots must not be negative", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    extra = {"seed": args.seed, "placement": args.placement, "strategy": args.strategy}
+    options = MonitorOptions(
+        out_dir=args.out, map_spec=args.map, timeout_s=args.timeout, expected_robots=args.robots,
+        join_timeout_s=args.join_timeout, progress=False if args.quiet else None, extra=extra,
+    )
+
+    async def body(transport: Transport, keys: KeySpace, stop: asyncio.Event) -> int:
+        try:
+            return await MonitorServer(transport, keys, options).run(stop)
+        except MonitorStartError as err:
+            raise NodeError(str(err)) from None
+
+    return run_node(args, body, name="sweepteam monitor")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

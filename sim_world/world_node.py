@@ -1,0 +1,322 @@
+"""The world process: ground truth served over Zenoh (DESIGN.md sections 1 and 4).
+
+Serves `world/sense` (the 8 neighbours of the asking robot's cell; the first query of a robot
+places its body at its start) and `world/move` (validated moves, every refusal counted), and
+`world/info` (what the world is, never the map itself). In lockstep mode it is the clock: it
+publishes `Tick(t)` for the robots taking part, waits until each has sent its move of tick t (or
+the tick deadline passes: a silent robot is skipped, not waited for forever), publishes the
+tick's `WorldLog`, then starts tick t+1. In free mode moves are applied as they come.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import sys
+import time
+from dataclasses import dataclass
+
+from agents.core.grid import Cell, RobotId
+from bus.codec import DropCounter
+from bus.keys import KeySpace
+from bus.process import EXIT_BAD_INPUT, OneLineParser, add_bus_flags, run_node
+from bus.schemas import (
+    WORLD_ID,
+    Message,
+    MoveReply,
+    MoveRequest,
+    RunResult,
+    SenseReply,
+    SenseRequest,
+    Tick,
+    WorldInfo,
+    WorldLog,
+)
+from bus.transport import Transport, publish_message, serve_messages, subscribe_messages
+from sim_world.maps import GridMap, MapError, load_map
+from sim_world.world import World
+
+log = logging.getLogger("sweepteam.world")
+
+LOCKSTEP, FREE = "lockstep", "free"
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class WorldOptions:
+    mode: str = LOCKSTEP
+    expected_robots: int = 0  # lockstep: wait for this many robots before tick 0 (0: first + 1 s)
+    join_timeout_s: float = 60.0  # ... but not longer than this
+    tick_timeout_s: float = 2.0  # a robot silent this long in a tick is skipped for the tick
+    tick_resend_s: float = 0.25  # re-publish the current Tick this often while waiting
+    log_period_s: float = 0.1  # free mode: WorldLog cadence
+    max_ticks: int = 0  # 0: no limit
+
+
+class WorldServer:
+    """The world process's logic around a `World`, over any `Transport`."""
+
+    def __init__(
+        self, transport: Transport, keys: KeySpace, grid_map: GridMap, options: WorldOptions
+    ) -> None:
+        self.transport = transport
+        self.keys = keys
+        self.grid_map = grid_map
+        self.options = options
+        self.world = World(grid_map.free, {}, lockstep=options.mode == LOCKSTEP)
+        self.drops = DropCounter("world")
+        self.starts: dict[RobotId, Cell] = {}
+        self.dead: set[RobotId] = set()
+        self.tick = 0
+        self._waiting: set[RobotId] = set()
+        self._tick_done = asyncio.Event()
+        self._joined = asyncio.Event()
+        self._last_reply: dict[RobotId, tuple[int, int, MoveReply]] = {}
+        self._moves: list[tuple[int, int, int, int, int]] = []
+        self._refused: list[tuple[int, int, int, int, int]] = []
+        self._reasons: list[str] = []
+        self._seq = 0
+        self.finished = asyncio.Event()
+        self.ticks_per_s = 0.0
+
+    def _next_seq(self) -> int:
+        self._seq += 1
+        return self._seq
+
+    # -- queries --------------------------------------------------------------------------
+
+    async def on_sense(self, _key: str, msg: Message) -> Message | None:
+        if not isinstance(msg, SenseRequest):
+            self.drops.count("wrong_message", f"{msg.TAG} on world/sense")
+            return None
+        error = ""
+        if msg.robot not in self.world.positions:
+            if msg.start is None:
+                error = f"robot {msg.robot} is unknown to the world and gave no start cell"
+            else:
+                try:
+                    self.world.place(msg.robot, msg.start)
+                except ValueError as err:
+                    error = str(err)
+                else:
+                    self.starts.setdefault(msg.robot, msg.start)
+                    log.info("robot %d joined at %s", msg.robot, msg.start)
+                    self._joined.set()
+        if error:
+            return SenseReply(
+                robot=msg.robot, seq=self._next_seq(), cell=msg.start or (0, 0), obstacles=(),
+                shape=self.world.shape, tick=self.tick, error=error,
+            )
+        self.dead.discard(msg.robot)
+        cell, obstacles, occupied = self.world.sense(msg.robot)
+        return SenseReply(
+            robot=msg.robot, seq=self._next_seq(), cell=cell, obstacles=obstacles,
+            occupied=occupied, shape=self.world.shape, tick=self.tick,
+        )
+
+    async def on_move(self, _key: str, msg: Message) -> Message | None:
+        if not isinstance(msg, MoveRequest):
+            self.drops.count("wrong_message", f"{msg.TAG} on world/move")
+            return None
+        cached = self._last_reply.get(msg.robot)
+        if cached is not None and cached[:2] == (msg.inc, msg.seq):
+            return cached[2]  # a retried request: same answer, applied once
+        if msg.robot not in self.world.positions:  # world restarted: take the robot's word
+            try:
+                self.world.place(msg.robot, msg.src)
+                self.starts.setdefault(msg.robot, msg.src)
+            except ValueError as err:
+                return self._reply(msg, granted=False, reason=f"unknown robot: {err}")
+        if self.options.mode == LOCKSTEP and msg.tick != self.tick:
+            return self._reply(msg, granted=False, reason=f"stale tick {msg.tick} (now {self.tick})")
+        src = self.world.positions[msg.robot]
+        outcome = self.world.move(msg.robot, msg.dst)
+        if msg.dst is not None and msg.dst != src:
+            entry = (msg.robot, src[0], src[1], msg.dst[0], msg.dst[1])
+            if outcome.granted:
+                self._moves.append(entry)
+            else:
+                self._refused.append(entry)
+                self._reasons.append(outcome.reason)
+                log.warning("refused move of robot %d %s -> %s: %s", msg.robot, src, msg.dst, outcome.reason)
+        reply = self._reply(msg, granted=outcome.granted, reason=outcome.reason)
+        if self.options.mode == LOCKSTEP:
+            self._waiting.discard(msg.robot)
+            if not self._waiting:
+                self._tick_done.set()
+        return reply
+
+    def _reply(self, msg: MoveRequest, *, granted: bool, reason: str) -> MoveReply:
+        cell, obstacles, occupied = (
+            self.world.sense(msg.robot) if msg.robot in self.world.positions else (msg.src, (), ())
+        )
+        reply = MoveReply(
+            robot=msg.robot, seq=self._next_seq(), tick=msg.tick, granted=granted, cell=cell,
+            reason=reason, obstacles=obstacles, occupied=occupied,
+        )
+        self._last_reply[msg.robot] = (msg.inc, msg.seq, reply)
+        return reply
+
+    async def on_info(self, _key: str, _msg: Message) -> Message | None:
+        return self.info()
+
+    def info(self) -> WorldInfo:
+        return WorldInfo(
+            seq=self._next_seq(),
+            map_name=self.grid_map.name,
+            map_source=self.grid_map.source,
+            shape=self.world.shape,
+            mode=self.options.mode,
+            tick=self.tick,
+            robots=tuple(sorted(self.world.positions)),
+            expected_robots=self.options.expected_robots,
+            starts=tuple((r, c[0], c[1]) for r, c in sorted(self.starts.items())),
+        )
+
+    # -- liveliness and the end of the run ------------------------------------------------
+
+    def on_alive(self, key: str, alive: bool) -> None:
+        parsed = self.keys.parse_alive_key(key)
+        if parsed is None:
+            return
+        robot = parsed[0]
+        if alive:
+            self.dead.discard(robot)
+        else:
+            self.dead.add(robot)
+            self._waiting.discard(robot)
+            if not self._waiting:
+                self._tick_done.set()
+
+    def on_result(self, _key: str, msg: Message) -> None:
+        if isinstance(msg, RunResult):
+            self.finished.set()
+
+    # -- the clock --------------------------------------------------------------------------
+
+    def participants(self) -> tuple[RobotId, ...]:
+        return tuple(sorted(r for r in self.world.positions if r not in self.dead))
+
+    async def _wait_for_team(self, stop: asyncio.Event) -> None:
+        started = time.monotonic()
+        last_report = started
+        while not stop.is_set():
+            joined = len(self.world.positions)
+            expected = self.options.expected_robots
+            if expected and joined >= expected:
+                return
+            if not expected and joined and time.monotonic() - started > 1.0:
+                return
+            if time.monotonic() - started > self.options.join_timeout_s:
+                log.warning("starting with %d robots: join wait of %.0f s is over", joined, self.options.join_timeout_s)
+                if joined:
+                    return
+                started = time.monotonic()
+            if time.monotonic() - last_report > 5.0:
+                last_report = time.monotonic()
+                log.info("waiting for robots: %d of %s joined", joined, expected or "?")
+            await asyncio.sleep(0.01)
+
+    async def run_lockstep(self, stop: asyncio.Event) -> None:
+        await self._wait_for_team(stop)
+        t0 = time.monotonic()
+        while not stop.is_set() and not self.finished.is_set():
+            if self.options.max_ticks and self.tick >= self.options.max_ticks:
+                break
+            robots = self.participants()
+            self._waiting = set(robots)
+            self._tick_done.clear()
+            tick_msg = Tick(robot=WORLD_ID, seq=self._next_seq(), tick=self.tick, robots=robots)
+            await publish_message(self.transport, self.keys.world_tick(), tick_msg)
+            deadline = time.monotonic() + self.options.tick_timeout_s
+            while self._waiting and not stop.is_set():
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    log.warning("tick %d: skipping silent robots %s", self.tick, sorted(self._waiting))
+                    break
+                try:
+                    await asyncio.wait_for(self._tick_done.wait(), min(remaining, self.options.tick_resend_s))
+                except TimeoutError:
+                    await publish_message(self.transport, self.keys.world_tick(), tick_msg)
+            await self._publish_log()
+            self.world.end_tick()
+            self.tick += 1
+            elapsed = time.monotonic() - t0
+            self.ticks_per_s = self.tick / elapsed if elapsed > 0 else 0.0
+
+    async def run_free(self, stop: asyncio.Event) -> None:
+        while not stop.is_set() and not self.finished.is_set():
+            await asyncio.sleep(self.options.log_period_s)
+            self.tick += 1
+            await self._publish_log()
+
+    async def _publish_log(self) -> None:
+        entry = WorldLog(
+            seq=self._next_seq(),
+            tick=self.tick,
+            moves=tuple(self._moves),
+            refused=tuple(self._refused),
+            reasons=tuple(self._reasons),
+            refusals=self.world.collisions,
+            positions=tuple((r, c[0], c[1]) for r, c in sorted(self.world.positions.items())),
+        )
+        self._moves, self._refused, self._reasons = [], [], []
+        await publish_message(self.transport, self.keys.world_log(), entry)
+
+    async def run(self, stop: asyncio.Event) -> None:
+        keys, drops = self.keys, self.drops
+        regs = [
+            serve_messages(self.transport, keys.world_sense(), self.on_sense, drops=drops),
+            serve_messages(self.transport, keys.world_move(), self.on_move, drops=drops),
+            serve_messages(self.transport, keys.world_info(), self.on_info, drops=drops),
+            self.transport.watch_liveliness(keys.all_alive(), self.on_alive),
+            subscribe_messages(self.transport, keys.monitor_result(), self.on_result, drops=drops),
+        ]
+        try:
+            if self.options.mode == LOCKSTEP:
+                await self.run_lockstep(stop)
+            else:
+                await self.run_free(stop)
+            # the run is over (or we were told to stop): keep answering until stopped
+            await stop.wait()
+        finally:
+            for reg in regs:
+                reg.close()
+
+
+def build_parser() -> OneLineParser:
+    p = OneLineParser(prog="sweepteam world", description="the world process (ground truth)")
+    add_bus_flags(p)
+    p.add_argument("--map", default="fig6", help="built-in map name or a map file (default fig6)")
+    p.add_argument("--mode", choices=(LOCKSTEP, FREE), default=LOCKSTEP)
+    p.add_argument("--robots", type=int, default=0,
+                   help="lockstep: wait for this many robots before tick 0 (default: start 1 s after the first)")
+    p.add_argument("--join-timeout", type=float, default=60.0, help="longest wait for the team (s)")
+    p.add_argument("--tick-timeout", type=float, default=2.0, help="skip a robot silent this long in a tick (s)")
+    p.add_argument("--max-ticks", type=int, default=0, help="stop the clock after this many ticks (0: never)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        grid_map = load_map(args.map)
+    except MapError as err:
+        print(f"sweepteam world: error: {err}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    if args.robots < 0 or args.tick_timeout <= 0 or args.join_timeout <= 0:
+        print("sweepteam world: error: --robots, --tick-timeout and --join-timeout must be positive", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    options = WorldOptions(
+        mode=args.mode, expected_robots=args.robots, join_timeout_s=args.join_timeout,
+        tick_timeout_s=args.tick_timeout, max_ticks=args.max_ticks,
+    )
+
+    async def body(transport: Transport, keys: KeySpace, stop: asyncio.Event) -> int:
+        await WorldServer(transport, keys, grid_map, options).run(stop)
+        return 0
+
+    return run_node(args, body, name="sweepteam world")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,444 @@
+"""Whole missions in-process (`sim_world.simulator.simulate`): property and simulation layers.
+
+Every run is checked from its events (enough to check every invariant offline, DESIGN.md
+section 6): no two robots in one cell at any tick, no swap, no chain, every move between
+8-adjacent free cells without squeezing between two obstacles; no goal held by two robots; every
+Theta* plan starts at the robot, ends at its goal, costs the sum of its segments, sees along every
+segment over M, and is no longer than an 8-connected A* over the same cells.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from unittest import mock
+
+import numpy as np
+import pytest
+
+import agents.brain as brain_module
+from agents.brain import RobotBrain
+from agents.core.line_of_sight import has_line_of_sight
+from agents.core.theta_star import astar_8_connected_cost
+from deploy.scenario import build_scenario
+from sim_world import simulator
+from sim_world.maps import GridMap, largest_component_mask, parse_ascii_map, reachable_mask
+from sim_world.simulator import SimOptions, SimOutcome, simulate
+
+Cell = tuple[int, int]
+# Events that end a robot's hold on its goal (agents/brain.py); a new "backtrack" replaces it.
+HOLD_ENDS = frozenset({"arrived", "goal_lost", "claim_lost", "yield", "replan_blocked"})
+
+
+# -- running with probes ---------------------------------------------------------------------
+
+
+@dataclass
+class PlanCall:
+    passable: np.ndarray
+    start: Cell
+    goals: tuple[Cell, ...]
+    plan: object  # Plan | None
+
+
+@dataclass
+class Probe:
+    """What a run looked like from inside: the brains, their goals after every tick, the plans."""
+
+    brains: list[RobotBrain] = field(default_factory=list)
+    goals_after: dict[int, dict[int, Cell | None]] = field(default_factory=dict)
+    plans: list[PlanCall] = field(default_factory=list)
+
+
+@contextmanager
+def probing() -> Iterator[Probe]:
+    probe = Probe()
+    real_plan = brain_module.plan_to_nearest
+
+    def make_brain(*args: object, **kwargs: object) -> RobotBrain:
+        brain = RobotBrain(*args, **kwargs)
+        probe.brains.append(brain)
+        return brain
+
+    def record_plan(passable: np.ndarray, start: Cell, goals: object) -> object:
+        goals = tuple(tuple(int(x) for x in g) for g in goals)
+        plan = real_plan(passable, start, goals)
+        probe.plans.append(PlanCall(np.array(passable, dtype=bool), tuple(start), goals, plan))
+        return plan
+
+    with (
+        mock.patch.object(simulator, "RobotBrain", make_brain),
+        mock.patch.object(brain_module, "plan_to_nearest", record_plan),
+    ):
+        yield probe
+
+
+def run(grid_map: GridMap, starts: list[Cell], options: SimOptions = SimOptions()) -> tuple[SimOutcome, Probe]:
+    with probing() as probe:
+
+        def on_tick(tick: int, monitor: object) -> None:
+            probe.goals_after[tick - 1] = {b.robot: b.goal for b in probe.brains}
+
+        outcome = simulate(grid_map, starts, options, on_tick=on_tick)
+    assert len(probe.brains) == len(starts), "the probe did not see the team being built"
+    return outcome, probe
+
+
+# -- invariants from the events --------------------------------------------------------------
+
+
+def positions_by_tick(outcome: SimOutcome, free: np.ndarray) -> dict[int, dict[int, Cell]]:
+    """Replay the move events; check every move on the way. {tick: positions at its start}."""
+    events = outcome.events
+    pos = {e["robot"]: tuple(e["cell"]) for e in events if e["event"] == "start"}
+    assert len(set(pos.values())) == len(pos)
+    moves: dict[int, list[dict]] = {}
+    for e in events:
+        if e["event"] == "move":
+            moves.setdefault(e["tick"], []).append(e)
+    last_tick = max((e["tick"] for e in events), default=0)
+    history = {}
+    rows, cols = free.shape
+    for tick in range(last_tick + 1):
+        history[tick] = dict(pos)
+        at_start = dict(pos)
+        occupied_at_start = {c: r for r, c in at_start.items()}
+        entered: set[Cell] = set()
+        for e in moves.get(tick, []):
+            src, dst = tuple(e["src"]), tuple(e["dst"])
+            assert e["granted"], f"refused move {e}"
+            robot = e["robot"]
+            assert at_start[robot] == src, f"move from a cell the robot is not in: {e}"
+            dr, dc = dst[0] - src[0], dst[1] - src[1]
+            assert max(abs(dr), abs(dc)) == 1, f"not 8-adjacent: {e}"
+            assert 0 <= dst[0] < rows and 0 <= dst[1] < cols and free[dst], f"into an obstacle: {e}"
+            if dr and dc:
+                assert free[src[0] + dr, src[1]] or free[src[0], src[1] + dc], f"squeeze: {e}"
+            holder = occupied_at_start.get(dst)
+            assert holder is None, f"tick {tick}: robot {robot} enters the cell of robot {holder}"
+            assert dst not in entered, f"tick {tick}: two robots enter {dst}"
+            entered.add(dst)
+            pos[robot] = dst
+        cells = list(pos.values())
+        assert len(cells) == len(set(cells)), f"tick {tick}: two robots share a cell: {pos}"
+        for robot, dst in pos.items():  # no swap: A->B and B->A in one tick
+            src = at_start[robot]
+            if src != dst:
+                other = occupied_at_start.get(dst)
+                assert other is None or pos[other] != src, f"tick {tick}: swap {robot}<->{other}"
+    history[last_tick + 1] = dict(pos)
+    return history
+
+
+def holds_by_tick(outcome: SimOutcome, history: dict[int, dict[int, Cell]]) -> dict[int, dict[int, Cell]]:
+    """Who holds which goal after each tick, from the brain events alone."""
+    holds: dict[int, Cell] = {}
+    by_tick: dict[int, dict[int, Cell]] = {}
+    brain_events = [e for e in outcome.events if e["robot"] != 0 and e["event"] not in ("move", "start")]
+    ticks = sorted({e["tick"] for e in outcome.events})
+    i = 0
+    for tick in ticks:
+        while i < len(brain_events) and brain_events[i]["tick"] <= tick:
+            e = brain_events[i]
+            i += 1
+            robot = e["robot"]
+            if e["event"] == "backtrack":
+                goal = tuple(e["goal"])
+                if goal == history[e["tick"]][robot]:  # a new region right here: nothing held
+                    holds.pop(robot, None)
+                else:
+                    holds[robot] = goal
+            elif e["event"] in HOLD_ENDS:
+                holds.pop(robot, None)
+        by_tick[tick] = dict(holds)
+    return by_tick
+
+
+def check_goal_holds(outcome: SimOutcome, probe: Probe, history: dict[int, dict[int, Cell]]) -> None:
+    # From the brains themselves, after every tick.
+    for tick, goals in probe.goals_after.items():
+        held = [g for g in goals.values() if g is not None]
+        assert len(held) == len(set(held)), f"tick {tick}: a goal held by two robots: {goals}"
+    # From the events alone (offline check), and they agree with the brains.
+    from_events = holds_by_tick(outcome, history)
+    for tick, holds in from_events.items():
+        assert len(set(holds.values())) == len(holds), f"tick {tick}: shared goal {holds}"
+        if tick in probe.goals_after:
+            brains = {r: g for r, g in probe.goals_after[tick].items() if g is not None}
+            assert holds == brains, f"tick {tick}: events say {holds}, brains hold {brains}"
+
+
+def _segments(waypoints: tuple[Cell, ...]) -> float:
+    return sum(math.dist(a, b) for a, b in zip(waypoints, waypoints[1:], strict=False))
+
+
+def check_plans(outcome: SimOutcome, probe: Probe, free: np.ndarray, history: dict[int, dict[int, Cell]]) -> int:
+    """Every Theta* call of the run against an 8-connected A* over the same cells."""
+    for call in probe.plans:
+        assert not (call.passable & ~free).any(), "M contains a cell that is not free floor"
+        reference = astar_8_connected_cost(call.passable, call.start, call.goals)
+        plan = call.plan
+        if plan is None:
+            assert reference is None, f"Theta* found no path from {call.start}, A* did"
+            continue
+        wps = tuple(plan.waypoints)
+        assert wps[0] == call.start and wps[-1] == plan.goal
+        assert plan.goal in call.goals
+        assert all(call.passable[w] for w in wps)
+        for a, b in zip(wps, wps[1:], strict=False):
+            assert has_line_of_sight(call.passable, a, b), f"no line of sight {a}->{b} over M"
+        assert plan.cost == pytest.approx(_segments(wps), abs=1e-9)
+        assert reference is not None
+        assert plan.cost <= reference + 1e-9, f"Theta* {plan.cost} longer than A* {reference}"
+        assert plan.cost >= math.dist(call.start, plan.goal) - 1e-9
+    # The plans the events report are plans the planner made, from the robot's cell.
+    found = [c for c in probe.plans if c.plan is not None]
+    backtracks = [e for e in outcome.events if e["event"] == "backtrack"]
+    assert len(found) >= len(backtracks)
+    for e in backtracks:
+        wps = tuple(tuple(w) for w in e["waypoints"])
+        assert wps[0] == history[e["tick"]][e["robot"]], f"plan does not start at the robot: {e}"
+        assert wps[-1] == tuple(e["goal"])
+        assert e["cost"] == pytest.approx(_segments(wps), abs=1e-5)
+        assert any(tuple(c.plan.waypoints) == wps for c in found)
+    return len(backtracks)
+
+
+def check_mission(outcome: SimOutcome, probe: Probe, free: np.ndarray) -> None:
+    result = outcome.result
+    assert result["coverage"] == 1.0, result
+    assert result["covered_cells"] == result["reachable_cells"]
+    assert result["collisions"] == 0
+    assert result["finished"] is True
+    assert outcome.events[-1]["event"] == "end" and outcome.events[-1]["finished"] is True
+    assert not any(e["event"] in ("stalled", "move_refused") for e in outcome.events)
+    history = positions_by_tick(outcome, free)
+    # the world agrees with the replay
+    assert history[max(history)] == dict(outcome.world.positions)
+    check_goal_holds(outcome, probe, history)
+    check_plans(outcome, probe, free, history)
+    # every reachable cell was visited by some robot (from the replay, not the monitor)
+    visited = np.zeros_like(free)
+    for positions in history.values():
+        for cell in positions.values():
+            visited[cell] = True
+    starts = list(history[0].values())
+    assert (visited == reachable_mask(free, starts)).all()
+
+
+# -- property: random connected maps ---------------------------------------------------------
+
+
+def random_case(seed: int) -> tuple[GridMap, list[Cell]]:
+    rng = np.random.default_rng(seed)
+    rows, cols = (int(x) for x in rng.integers(12, 21, size=2))
+    density = float(rng.uniform(0.1, 0.35))
+    free = largest_component_mask(rng.random((rows, cols)) > density)
+    cells = np.argwhere(free)
+    n = int(rng.integers(1, 9))
+    picks = rng.choice(len(cells), size=min(n, len(cells)), replace=False)
+    starts = [(int(r), int(c)) for r, c in cells[picks]]
+    return GridMap(name=f"random{seed}", free=free, source=f"seed:{seed}"), starts
+
+
+@pytest.mark.parametrize("seed", range(30))
+def test_random_connected_map_is_covered_safely(seed: int) -> None:
+    grid_map, starts = random_case(seed)
+    outcome, probe = run(grid_map, starts)
+    check_mission(outcome, probe, np.asarray(grid_map.free))
+
+
+def test_random_cases_span_team_sizes_and_need_backtracking() -> None:
+    sizes = {len(random_case(seed)[1]) for seed in range(30)}
+    assert sizes == set(range(1, 9))
+    grid_map, starts = random_case(3)
+    outcome, _ = run(grid_map, starts)
+    assert any(e["event"] == "backtrack" for e in outcome.events)
+
+
+# -- drawn maps ------------------------------------------------------------------------------
+
+CORRIDOR = """
+###########
+#.........#
+###########
+"""
+
+# One-cell corridor with a dead end to the north-east and a side pocket off its middle; the
+# robots start at the two ends of the long run.
+DEAD_END_AND_POCKET = """
+##########
+#.......##
+#.#####..#
+#.#####.##
+#.......##
+#####.####
+#####.####
+##########
+"""
+
+CORRIDOR_WITH_ROOMS = """
+#############
+#...#####...#
+#...........#
+#...#####...#
+#############
+"""
+
+T_JUNCTION = """
+###########
+#.........#
+#####.#####
+#####.#####
+#####.#####
+###########
+"""
+
+
+def _free(drawing: str) -> np.ndarray:
+    return parse_ascii_map(drawing.strip() + "\n")
+
+
+@pytest.mark.parametrize(
+    ("drawing", "starts"),
+    [
+        pytest.param(CORRIDOR, [(1, 1), (1, 9)], id="corridor_head_on"),
+        pytest.param(CORRIDOR, [(1, 4), (1, 5)], id="corridor_back_to_back"),
+        pytest.param(DEAD_END_AND_POCKET, [(1, 1), (4, 7)], id="dead_end_and_side_pocket"),
+        pytest.param(DEAD_END_AND_POCKET, [(6, 5), (1, 1), (2, 8)], id="three_in_dead_ends"),
+        pytest.param(CORRIDOR_WITH_ROOMS, [(2, 5), (2, 7)], id="corridor_between_rooms"),
+        pytest.param(T_JUNCTION, [(1, 1), (1, 9), (4, 5)], id="t_junction_three_ends"),
+    ],
+)
+def test_corridors_finish_without_collision(drawing: str, starts: list[Cell]) -> None:
+    free = _free(drawing)
+    outcome, probe = run(GridMap(name="drawn", free=free, source="test"), starts)
+    check_mission(outcome, probe, free)
+    assert outcome.result["unreachable_cells"] == 0
+
+
+UNREACHABLE_ROOM = """
+##########
+#....#...#
+#....#...#
+#....#...#
+##########
+"""
+
+
+def test_unreachable_region_is_reported_not_failed() -> None:
+    free = _free(UNREACHABLE_ROOM)
+    outcome, probe = run(GridMap(name="split", free=free, source="test"), [(1, 1), (3, 4)])
+    check_mission(outcome, probe, free)
+    result = outcome.result
+    assert result["unreachable_cells"] == 9
+    assert result["reachable_cells"] == int(free.sum()) - 9
+    assert result["coverage"] == 1.0
+    assert not outcome.monitor.covered[1:4, 6:9].any()
+
+
+BOXED = """
+#######
+#.#...#
+###...#
+#.....#
+#######
+"""
+
+
+def test_robot_alone_in_a_one_cell_pocket() -> None:
+    # Robot 1 starts in a sealed single cell (1,1): its part is done at once; robot 2 sweeps
+    # the rest. Both parts are reachable from some start.
+    free = _free(BOXED)
+    outcome, probe = run(GridMap(name="boxed", free=free, source="test"), [(1, 1), (3, 1)])
+    check_mission(outcome, probe, free)
+    assert outcome.result["unreachable_cells"] == 0
+    rec = outcome.result["robots"][0]
+    assert rec["path_length"] == 0.0 and rec["end"] == [1, 1]
+
+
+POCKET_MOUTH = """
+######
+#.####
+#....#
+#....#
+######
+"""
+
+
+def test_robot_boxed_in_a_pocket_by_a_teammate() -> None:
+    # Robot 2 starts in a dead-end pocket whose only exit is robot 1's cell.
+    free = _free(POCKET_MOUTH)
+    outcome, probe = run(GridMap(name="mouth", free=free, source="test"), [(2, 1), (1, 1)])
+    check_mission(outcome, probe, free)
+
+
+def test_single_free_cell_map() -> None:
+    free = _free("###\n#.#\n###")
+    outcome, probe = run(GridMap(name="one", free=free, source="test"), [(1, 1)])
+    check_mission(outcome, probe, free)
+    assert outcome.result["total_path_length"] == 0.0
+
+
+# -- determinism, corner rule, built-in figures ----------------------------------------------
+
+
+def _without_wall_time(result: dict) -> dict:
+    return {k: v for k, v in result.items() if k != "wall_time_s"}
+
+
+@pytest.mark.parametrize("seed", [4, 11])
+def test_same_scenario_same_trace(seed: int) -> None:
+    grid_map, starts = random_case(seed)
+    first = simulate(grid_map, starts, SimOptions(seed=seed))
+    second = simulate(grid_map, starts, SimOptions(seed=seed))
+    assert first.events == second.events
+    assert _without_wall_time(first.result) == _without_wall_time(second.result)
+    assert "wall_time_s" in first.result
+
+
+def test_fig6_same_trace_twice() -> None:
+    scenario = build_scenario("fig6", robots=4, placement="corners")
+    a = simulate(scenario.grid_map, list(scenario.starts))
+    b = simulate(scenario.grid_map, list(scenario.starts))
+    assert a.events == b.events
+    assert _without_wall_time(a.result) == _without_wall_time(b.result)
+
+
+def test_strict_corner_rule_completes_through_the_fallback() -> None:
+    scenario = build_scenario("fig6", robots=4, placement="corners")
+    free = np.asarray(scenario.grid_map.free)
+    outcome, probe = run(scenario.grid_map, list(scenario.starts), SimOptions(corner_rule="strict"))
+    check_mission(outcome, probe, free)
+    assert outcome.result["corner_rule"] == "strict"
+    fallbacks = sum(r["fallbacks"] for r in outcome.result["robots"])
+    assert fallbacks > 0
+    assert fallbacks == sum(
+        1 for e in outcome.events if e["event"] == "backtrack" and e["fallback"]
+    )
+    # The relaxed default finds its corners without the fallback on the same map.
+    relaxed = simulate(scenario.grid_map, list(scenario.starts))
+    assert relaxed.result["coverage"] == 1.0
+    assert sum(r["fallbacks"] for r in relaxed.result["robots"]) < fallbacks
+
+
+@pytest.mark.parametrize(
+    ("name", "robots", "placement"),
+    [
+        pytest.param("fig5", 2, "side-by-side", id="fig5_side_by_side"),
+        pytest.param("fig6", 4, "corners", id="fig6_corners"),
+    ],
+)
+def test_builtin_figures(name: str, robots: int, placement: str) -> None:
+    scenario = build_scenario(name, robots=robots, placement=placement)
+    free = np.asarray(scenario.grid_map.free)
+    outcome, probe = run(scenario.grid_map, list(scenario.starts))
+    check_mission(outcome, probe, free)
+    result = outcome.result
+    assert len(result["robots"]) == robots
+    assert [r["start"] for r in result["robots"]] == [list(s) for s in scenario.starts]
+    assert result["lower_bound"] == result["reachable_cells"] - robots
+    assert result["overlap"] == pytest.approx(result["total_path_length"] / result["lower_bound"], abs=1e-3)
+    assert result["overlap"] <= 1.3, f"{name}: overlap {result['overlap']}"
