@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import asyncio
 import functools
+import heapq
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import NoReturn
@@ -151,6 +152,10 @@ class InProcBus:
         self._hub = _Hub()
         self._joined = 0
         self._loop: asyncio.AbstractEventLoop | None = None
+        self._delayed: list[tuple[float, int, _Entry, str, bytes]] = []  # a heap
+        self._seq = 0
+        self._frame: float | None = None
+        self._timer: asyncio.TimerHandle | None = None
         self.stats: Counter[str] = Counter()  # published, delivered, dropped, duplicated, ...
 
     @property
@@ -209,10 +214,43 @@ class InProcBus:
     def _deliver(self, entry: _Entry, key: str, payload: bytes, delay_s: float) -> None:
         bridge = entry.transport._bridge
         self.stats["delivered"] += 1
-        if delay_s > 0:
-            bridge.loop.call_later(delay_s, bridge.call, entry.reg, entry.handler, key, payload)
-        else:
+        if delay_s <= 0:
             bridge.loop.call_soon(bridge.call, entry.reg, entry.handler, key, payload)
+            return
+        # Delayed deliveries wait in one heap ordered by (due, seq), not in per-message loop
+        # timers: the loop orders timers by wall-clock time only, so the same seed could give a
+        # different order. `due` counts from the time frozen for this loop iteration, so a burst
+        # published in one iteration comes out in an order fixed by the draws alone.
+        self._seq += 1
+        due = self._frame_time(bridge.loop) + delay_s
+        heapq.heappush(self._delayed, (due, self._seq, entry, key, payload))
+        self._arm_timer(bridge.loop)
+
+    def _frame_time(self, loop: asyncio.AbstractEventLoop) -> float:
+        if self._frame is None:
+            self._frame = loop.time()
+            loop.call_soon(self._end_frame)  # runs in the next loop iteration
+        return self._frame
+
+    def _end_frame(self) -> None:
+        self._frame = None
+
+    def _arm_timer(self, loop: asyncio.AbstractEventLoop) -> None:
+        due = self._delayed[0][0]
+        if self._timer is not None and self._timer.when() <= due:
+            return
+        if self._timer is not None:
+            self._timer.cancel()
+        self._timer = loop.call_at(due, self._release_due, loop)
+
+    def _release_due(self, loop: asyncio.AbstractEventLoop) -> None:
+        self._timer = None
+        now = loop.time()
+        while self._delayed and self._delayed[0][0] <= now:
+            _, _, entry, key, payload = heapq.heappop(self._delayed)
+            entry.transport._bridge.call(entry.reg, entry.handler, key, payload)
+        if self._delayed:
+            self._arm_timer(loop)
 
     def _servers_for(self, key: str) -> list[_Entry]:
         return [e for e in self._hub.servers.values() if intersects(e.keyexpr, key)]

@@ -58,6 +58,19 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scenario_flags(p)
     p.add_argument("--quiet", action="store_true", help="no progress and no summary line")
 
+    p = sub.add_parser("run", help="a whole team as separate processes over Zenoh on this machine")
+    _add_scenario_flags(p)
+    p.add_argument("--mode", choices=("lockstep", "free"), default="lockstep")
+    p.add_argument("--step-period", type=float, default=0.05, help="free mode: seconds per step")
+    p.add_argument("--listen", default=None, help="router endpoint (default tcp/127.0.0.1:<free port>)")
+    p.add_argument("--namespace", default=None, help="key prefix (default: a unique one)")
+    p.add_argument("--zenoh-config", default=None, help="Zenoh json5 config for every process")
+    p.add_argument("--timeout", type=float, default=600.0, help="give up after this many seconds")
+    p.add_argument("--quiet", action="store_true", help="no progress and no summary line")
+
+    for name, what in NODE_COMMANDS.items():
+        sub.add_parser(name, help=what, add_help=False)
+
     p = sub.add_parser("bench", help="measure the planner (and later the simulator and bus)")
     p.add_argument("what", nargs="?", choices=("planner",), default="planner")
     p.add_argument("--quick", action="store_true", help="small sizes only (well under a minute)")
@@ -66,7 +79,33 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+NODE_COMMANDS = {
+    "router": "a Zenoh router (Python, no zenohd needed)",
+    "world": "the world process (ground truth, sensors, moves, lockstep clock)",
+    "monitor": "the monitor process (global model, metrics, verdict, result files)",
+    "robot": "one robot process",
+}
+
+
+def _run_node_command(name: str, argv: list[str]) -> int:
+    if name == "router":
+        from bus.router import main as node_main
+    elif name == "world":
+        from sim_world.world_node import main as node_main
+    elif name == "monitor":
+        from sim_world.monitor_node import main as node_main
+    else:
+        from agents.robot_node import main as node_main
+    try:
+        return int(node_main(argv) or 0)
+    except SystemExit as exc:  # argparse inside the node
+        return int(exc.code or 0)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in NODE_COMMANDS:  # each process has its own flags and parser
+        return _run_node_command(argv[0], argv[1:])
     try:
         args = build_parser().parse_args(argv)
         return _COMMANDS[args.command](args)
@@ -165,7 +204,63 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return EXIT_COMPLETE
 
 
-_COMMANDS = {"maps": _cmd_maps, "sim": _cmd_sim, "bench": _cmd_bench}
+def _cmd_run(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from deploy.launcher import Team, TeamConfig
+
+    scenario = build_scenario(
+        args.map, robots=args.robots, placement=args.placement, starts=args.starts, seed=args.seed
+    )
+    if args.step_period <= 0 or args.timeout <= 0:
+        raise UsageError("sweepteam run: error: --step-period and --timeout must be positive")
+    out = args.out if args.out is not None else Path("out") / f"run-{scenario.grid_map.name}"
+    config = TeamConfig(
+        scenario=scenario, out_dir=out, mode=args.mode, step_period_s=args.step_period,
+        listen=args.listen, timeout_s=args.timeout, corner_rule=args.corner_rule,
+        strategy=args.strategy, zenoh_config=args.zenoh_config,
+    )
+    if args.namespace:
+        config.namespace = args.namespace
+    return asyncio.run(_run_team(Team(config), quiet=args.quiet))
+
+
+async def _run_team(team, *, quiet: bool) -> int:
+    import asyncio
+    import signal
+
+    from sim_world.progress import Progress
+
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    free_cells = team.config.scenario.grid_map.free_cells
+    label = f"{team.config.scenario.grid_map.name} x{team.config.scenario.robots} ({team.config.mode})"
+    try:
+        await team.start()
+        with Progress(free_cells, label=label, enabled=False if quiet else None) as progress:
+            deadline = loop.time() + team.config.timeout_s + 15.0
+            while team.monitor.returncode() is None and not stop.is_set() and loop.time() < deadline:
+                progress.update(int(team.coverage * free_cells))
+                await asyncio.sleep(0.1)
+        if stop.is_set():
+            print("sweepteam run: interrupted; stopping the team", file=sys.stderr)
+            return 130
+        if team.monitor.returncode() is None:
+            print("sweepteam run: the monitor gave no verdict in time; stopping the team", file=sys.stderr)
+            return EXIT_INCOMPLETE
+        outcome = await team.wait_done(timeout_s=1.0)
+    finally:
+        await team.close()
+    if outcome.result and not quiet:
+        print(_summary(outcome.result, team.out_dir))
+    elif not outcome.result:
+        print(f"sweepteam run: no result; see the logs in {team.out_dir / 'logs'}", file=sys.stderr)
+    return EXIT_COMPLETE if outcome.exit_code == 0 and outcome.complete else EXIT_INCOMPLETE
+
+
+_COMMANDS = {"maps": _cmd_maps, "sim": _cmd_sim, "run": _cmd_run, "bench": _cmd_bench}
 
 if __name__ == "__main__":
     sys.exit(main())

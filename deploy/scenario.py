@@ -8,6 +8,7 @@ on one cell, starts in separate parts of the floor, a malformed --starts string)
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -38,6 +39,13 @@ class Scenario:
     @property
     def robots(self) -> int:
         return len(self.starts)
+
+
+def map_spec(grid_map: GridMap) -> str:
+    """What to pass as --map to another process for the same map (a name or an absolute path)."""
+    if grid_map.source.startswith("builtin:"):
+        return grid_map.source.removeprefix("builtin:")
+    return str(Path(grid_map.source).resolve())
 
 
 def parse_starts(text: str) -> list[Cell]:

@@ -208,10 +208,18 @@ def check_plans(outcome: SimOutcome, probe: Probe, free: np.ndarray, history: di
 
 def check_mission(outcome: SimOutcome, probe: Probe, free: np.ndarray) -> None:
     result = outcome.result
-    assert result["coverage"] == 1.0, result
+    state = {r: (b.mode, b.cell, b.goal) for r, b in sorted(outcome.brains.items())}
+    stalled = [e for e in outcome.events if e["event"] == "stalled"]
+    assert result["collisions"] == 0, result["refusals"]
+    assert result["coverage"] == 1.0, (
+        f"coverage {result['coverage']} after {result['ticks']} ticks, stalled={bool(stalled)}, "
+        f"robots (mode, cell, goal): {state}"
+    )
     assert result["covered_cells"] == result["reachable_cells"]
-    assert result["collisions"] == 0
-    assert result["finished"] is True
+    assert result["finished"] is True, (
+        f"full coverage but the team never finished (stalled={bool(stalled)} at tick "
+        f"{result['ticks']}); robots (mode, cell, goal): {state}"
+    )
     assert outcome.events[-1]["event"] == "end" and outcome.events[-1]["finished"] is True
     assert not any(e["event"] in ("stalled", "move_refused") for e in outcome.events)
     history = positions_by_tick(outcome, free)
@@ -246,6 +254,45 @@ def random_case(seed: int) -> tuple[GridMap, list[Cell]]:
 @pytest.mark.parametrize("seed", range(30))
 def test_random_connected_map_is_covered_safely(seed: int) -> None:
     grid_map, starts = random_case(seed)
+    outcome, probe = run(grid_map, starts)
+    check_mission(outcome, probe, np.asarray(grid_map.free))
+
+
+def maze_case(seed: int) -> tuple[GridMap, list[Cell]]:
+    """A one-cell-wide maze (recursive backtracker) with a few walls knocked out, 2..5 robots."""
+    rng = np.random.default_rng(10_000 + seed)
+    h, w = (int(x) for x in rng.integers(3, 8, size=2))
+    free = np.zeros((2 * h + 1, 2 * w + 1), dtype=bool)
+    free[1, 1] = True
+    seen = {(0, 0)}
+    stack = [(0, 0)]
+    while stack:
+        r, c = stack[-1]
+        options = [
+            (r + dr, c + dc)
+            for dr, dc in ((0, 1), (1, 0), (0, -1), (-1, 0))
+            if 0 <= r + dr < h and 0 <= c + dc < w and (r + dr, c + dc) not in seen
+        ]
+        if not options:
+            stack.pop()
+            continue
+        nr, nc = options[int(rng.integers(len(options)))]
+        seen.add((nr, nc))
+        free[2 * nr + 1, 2 * nc + 1] = True
+        free[r + nr + 1, c + nc + 1] = True
+        stack.append((nr, nc))
+    for _ in range(int(rng.integers(0, 5))):
+        free[int(rng.integers(1, 2 * h)), int(rng.integers(1, 2 * w))] = True
+    free = largest_component_mask(free)
+    cells = np.argwhere(free)
+    picks = rng.choice(len(cells), size=int(rng.integers(2, 6)), replace=False)
+    starts = [(int(r), int(c)) for r, c in cells[picks]]
+    return GridMap(name=f"maze{seed}", free=free, source=f"maze-seed:{seed}"), starts
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_random_one_cell_maze_is_covered_safely(seed: int) -> None:
+    grid_map, starts = maze_case(seed)
     outcome, probe = run(grid_map, starts)
     check_mission(outcome, probe, np.asarray(grid_map.free))
 
@@ -297,6 +344,45 @@ T_JUNCTION = """
 """
 
 
+# Found by the searches behind this file; each of these three is a liveness bug of the brain
+# (see the test ids): the team must still finish (DESIGN.md section 3.7).
+
+# Robot 1 gives up a goal that idle robot 2 blocks and skips it for 8*patience ticks; robot 2
+# covers the rest, but robot 1 never re-checks after the skip expires: never settled, never done.
+SHORT_CORRIDOR = """
+#######
+#.....#
+#######
+"""
+
+# Robot 4 stands idle in a dead end right below the last uncovered corner; robot 3 (below it)
+# holds the claim on that corner but can never pass robot 4, and Eq. 4 keeps robot 4 from taking
+# the claimed goal itself: the claim is renewed for ever and (3,1) is never covered.
+DEAD_END_QUEUE = """
+######
+#....#
+####.#
+#..#.#
+##.#.#
+##.#.#
+##.#.#
+#....#
+######
+"""
+
+# Robots 3 and 4 both step aside (yield) and each one's sidestep target is the other's cell;
+# a blocked *yielding* robot never gives up, so both wait for ever and (5,2) is never covered.
+CROSSED_YIELDS = """
+#####
+#...#
+###.#
+#...#
+#.###
+#..##
+#####
+"""
+
+
 def _free(drawing: str) -> np.ndarray:
     return parse_ascii_map(drawing.strip() + "\n")
 
@@ -310,6 +396,12 @@ def _free(drawing: str) -> np.ndarray:
         pytest.param(DEAD_END_AND_POCKET, [(6, 5), (1, 1), (2, 8)], id="three_in_dead_ends"),
         pytest.param(CORRIDOR_WITH_ROOMS, [(2, 5), (2, 7)], id="corridor_between_rooms"),
         pytest.param(T_JUNCTION, [(1, 1), (1, 9), (4, 5)], id="t_junction_three_ends"),
+        pytest.param(SHORT_CORRIDOR, [(1, 4), (1, 2)], id="corridor_idle_teammate_in_the_way"),
+        pytest.param(T_JUNCTION, [(1, 8), (1, 6)], id="t_junction_idle_teammate_in_the_way"),
+        pytest.param(
+            DEAD_END_QUEUE, [(1, 1), (6, 2), (1, 3), (3, 2)], id="dead_end_queue_behind_idle_robot"
+        ),
+        pytest.param(CROSSED_YIELDS, [(1, 2), (1, 1), (3, 3), (5, 1)], id="crossed_yields"),
     ],
 )
 def test_corridors_finish_without_collision(drawing: str, starts: list[Cell]) -> None:

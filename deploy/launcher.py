@@ -1,0 +1,358 @@
+"""Start a whole team as separate OS processes, as a library first (`launch_team`) and a command
+second (`sweepteam run`).
+
+```python
+async with launch_team(map="fig6", robots=4, placement="corners", mode="lockstep") as team:
+    await team.wait_until(coverage=0.5)
+    team.kill(robot=2)              # by pid, SIGKILL; also stop/resume/restart
+    result = await team.wait_done(timeout_s=60)
+    assert result.coverage == 1.0
+```
+
+The launcher starts a Zenoh router (a Python session in router mode), the world, the monitor
+and one process per robot, each with its own log file under `<out>/logs/`, and writes
+`<out>/processes.json` (role, robot id, pid) as soon as they are started. Leaving the context,
+a timeout, Ctrl-C or SIGTERM stops every process it started (SIGTERM, then SIGKILL after a grace
+period), and only those, by pid.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from bus.codec import DropCounter
+from bus.keys import KeySpace
+from bus.router import free_tcp_port
+from bus.transport import Transport, subscribe_messages
+from deploy.scenario import Scenario, build_scenario, map_spec
+from sim_world.monitor import TeamMonitor
+
+STOP_GRACE_S = 2.0
+
+
+class LaunchError(RuntimeError):
+    """A process of the team could not be started."""
+
+
+@dataclass(slots=True)
+class ProcessInfo:
+    role: str  # router | world | monitor | robot
+    robot: int | None
+    argv: list[str]
+    log_path: Path
+    popen: subprocess.Popen | None = None
+    started_at: float = 0.0
+
+    @property
+    def pid(self) -> int | None:
+        return self.popen.pid if self.popen is not None else None
+
+    def returncode(self) -> int | None:
+        return None if self.popen is None else self.popen.poll()
+
+
+@dataclass(frozen=True, slots=True)
+class RunOutcome:
+    """What `wait_done` gives: the monitor's exit code and its result.json."""
+
+    exit_code: int
+    result: dict
+    out_dir: Path
+
+    @property
+    def coverage(self) -> float:
+        return float(self.result.get("coverage", 0.0))
+
+    @property
+    def collisions(self) -> int:
+        return int(self.result.get("collisions", -1))
+
+    @property
+    def complete(self) -> bool:
+        return self.coverage >= 1.0
+
+
+@dataclass(slots=True, kw_only=True)
+class TeamConfig:
+    scenario: Scenario
+    out_dir: Path
+    mode: str = "lockstep"
+    step_period_s: float = 0.05
+    namespace: str = field(default_factory=lambda: f"sweepteam-{uuid.uuid4().hex[:8]}")
+    listen: str | None = None  # default: tcp/127.0.0.1:<free port>
+    timeout_s: float = 0.0  # the monitor's timeout (0: none)
+    corner_rule: str = "relaxed"
+    strategy: str = "paper"
+    zenoh_config: str | None = None
+    tick_timeout_s: float = 2.0
+    log_level: str = "INFO"
+    python: str = sys.executable
+
+
+class Team:
+    """A running team: its processes, a view of its progress, and fault injection by pid."""
+
+    def __init__(self, config: TeamConfig) -> None:
+        self.config = config
+        self.out_dir = config.out_dir
+        self.listen = config.listen or f"tcp/127.0.0.1:{free_tcp_port()}"
+        self.keys = KeySpace(config.namespace)
+        self.processes: list[ProcessInfo] = []
+        self._observer: Transport | None = None
+        self._model: TeamMonitor | None = None
+        self._regs: list = []
+        self.drops = DropCounter("launcher")
+
+    # -- starting ---------------------------------------------------------------------------
+
+    def _bus_args(self) -> list[str]:
+        args = ["--connect", self.listen, "--namespace", self.config.namespace, "--log-level", self.config.log_level]
+        if self.config.zenoh_config:
+            args += ["--zenoh-config", self.config.zenoh_config]
+        return args
+
+    def _robot_argv(self, robot: int, start: tuple[int, int] | None) -> list[str]:
+        c = self.config
+        argv = [c.python, "-m", "agents.robot_node", *self._bus_args(), "--id", str(robot),
+                "--mode", c.mode, "--step-period", str(c.step_period_s), "--corner-rule", c.corner_rule,
+                "--strategy", c.strategy]
+        if start is not None:
+            argv += ["--start", f"{start[0]},{start[1]}"]
+        return argv
+
+    def planned(self) -> list[ProcessInfo]:
+        c, s = self.config, self.config.scenario
+        logs = self.out_dir / "logs"
+        router = [c.python, "-m", "bus.router", "--listen", self.listen]
+        if c.zenoh_config:
+            router += ["--config", c.zenoh_config]
+        world = [c.python, "-m", "sim_world.world_node", *self._bus_args(), "--map", map_spec(s.grid_map),
+                 "--mode", c.mode, "--robots", str(s.robots), "--tick-timeout", str(c.tick_timeout_s)]
+        monitor = [c.python, "-m", "sim_world.monitor_node", *self._bus_args(), "--out", str(self.out_dir),
+                   "--map", map_spec(s.grid_map), "--robots", str(s.robots), "--seed", str(s.seed),
+                   "--placement", s.placement, "--strategy", c.strategy, "--quiet"]
+        if c.timeout_s:
+            monitor += ["--timeout", str(c.timeout_s)]
+        plan = [
+            ProcessInfo("router", None, router, logs / "router.log"),
+            ProcessInfo("world", None, world, logs / "world.log"),
+            ProcessInfo("monitor", None, monitor, logs / "monitor.log"),
+        ]
+        for k, start in enumerate(s.starts, start=1):
+            plan.append(ProcessInfo("robot", k, self._robot_argv(k, start), logs / f"robot{k}.log"))
+        return plan
+
+    def spawn(self, info: ProcessInfo) -> ProcessInfo:
+        info.log_path.parent.mkdir(parents=True, exist_ok=True)
+        env = dict(os.environ)
+        env.setdefault("PYTHONUNBUFFERED", "1")
+        with info.log_path.open("ab") as log:
+            info.popen = subprocess.Popen(
+                info.argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
+                start_new_session=True,  # our signals (Ctrl-C on a terminal) reach the launcher only
+            )
+        info.started_at = time.time()
+        if info not in self.processes:
+            self.processes.append(info)
+        self.write_processes()
+        return info
+
+    def write_processes(self) -> None:
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        rows = [
+            {"role": p.role, "robot": p.robot, "pid": p.pid, "argv": p.argv, "log": str(p.log_path),
+             "started_at": round(p.started_at, 3)}
+            for p in self.processes
+        ]
+        doc = {"namespace": self.config.namespace, "router": self.listen, "processes": rows}
+        tmp = self.out_dir / "processes.json.tmp"
+        tmp.write_text(json.dumps(doc, indent=2) + "\n")
+        tmp.replace(self.out_dir / "processes.json")
+
+    async def start(self, order: list[str] | None = None) -> None:
+        """Start every process; `order` (roles, e.g. ["robot", "monitor", "world", "router"])
+        scrambles the start order to prove that nobody depends on it."""
+        plan = self.planned()
+        roles = order or ["router", "world", "monitor", "robot"]
+        for role in roles:
+            for info in (p for p in plan if p.role == role):
+                self.spawn(info)
+            if role == "router":
+                await self._wait_router()
+        await self._open_observer()
+
+    async def _wait_router(self, timeout_s: float = 10.0) -> None:
+        host, port = self.listen.split("/", 1)[1].rsplit(":", 1)
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            router = next(p for p in self.processes if p.role == "router")
+            if router.returncode() is not None:
+                raise LaunchError(f"the router exited with {router.returncode()}; see {router.log_path}")
+            with contextlib.suppress(OSError):
+                _, writer = await asyncio.open_connection(host if host != "0.0.0.0" else "127.0.0.1", int(port))
+                writer.close()
+                return
+            await asyncio.sleep(0.05)
+        raise LaunchError(f"the router did not listen on {self.listen} within {timeout_s:.0f} s")
+
+    async def _open_observer(self) -> None:
+        from bus.zenoh_transport import open_zenoh
+
+        s = self.config.scenario
+        self._model = TeamMonitor(s.grid_map.free, dict(enumerate(s.starts, start=1)))
+        for _ in range(100):
+            try:
+                self._observer = await open_zenoh(mode="client", connect=[self.listen], name="launcher")
+                break
+            except Exception:  # the router may still be coming up (scrambled order)
+                await asyncio.sleep(0.1)
+        if self._observer is None:
+            raise LaunchError(f"cannot connect to the router at {self.listen}")
+        model = self._model
+        self._regs.append(subscribe_messages(
+            self._observer, self.keys.all_robot_messages(), lambda _k, m: model.handle(m),
+            drops=self.drops, keys=self.keys,
+        ))
+
+    # -- watching ---------------------------------------------------------------------------
+
+    @property
+    def coverage(self) -> float:
+        """Coverage so far, as the robots report it."""
+        return self._model.coverage() if self._model is not None else 0.0
+
+    async def wait_until(self, *, coverage: float, timeout_s: float = 120.0) -> float:
+        deadline = time.monotonic() + timeout_s
+        while self.coverage < coverage:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"coverage {self.coverage:.3f} < {coverage} after {timeout_s} s")
+            if self.monitor.returncode() is not None:
+                raise LaunchError(f"the monitor exited ({self.monitor.returncode()}) before coverage {coverage}")
+            await asyncio.sleep(0.02)
+        return self.coverage
+
+    @property
+    def monitor(self) -> ProcessInfo:
+        return next(p for p in self.processes if p.role == "monitor")
+
+    def process(self, role: str, robot: int | None = None) -> ProcessInfo:
+        for p in reversed(self.processes):
+            if p.role == role and (robot is None or p.robot == robot):
+                return p
+        raise KeyError(f"no {role} process" + (f" for robot {robot}" if robot is not None else ""))
+
+    async def wait_done(self, timeout_s: float = 300.0) -> RunOutcome:
+        """Wait for the monitor's verdict (its exit) and read result.json."""
+        monitor = self.monitor
+        deadline = time.monotonic() + timeout_s
+        while monitor.returncode() is None:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"the team did not finish within {timeout_s} s (coverage {self.coverage:.3f})")
+            await asyncio.sleep(0.05)
+        path = self.out_dir / "result.json"
+        result = json.loads(path.read_text()) if path.exists() else {}
+        return RunOutcome(exit_code=int(monitor.returncode() or 0), result=result, out_dir=self.out_dir)
+
+    # -- faults, by pid -----------------------------------------------------------------------
+
+    def _signal(self, role: str, robot: int | None, sig: signal.Signals) -> int:
+        info = self.process(role, robot)
+        if info.pid is None or info.returncode() is not None:
+            raise LaunchError(f"{role} {robot or ''} is not running")
+        os.kill(info.pid, sig)
+        return info.pid
+
+    def kill(self, robot: int | None = None, *, role: str = "robot") -> int:
+        return self._signal(role, robot, signal.SIGKILL)
+
+    def stop(self, robot: int | None = None, *, role: str = "robot") -> int:
+        return self._signal(role, robot, signal.SIGSTOP)
+
+    def resume(self, robot: int | None = None, *, role: str = "robot") -> int:
+        return self._signal(role, robot, signal.SIGCONT)
+
+    async def restart(self, robot: int | None = None, *, role: str = "robot") -> ProcessInfo:
+        old = self.process(role, robot)
+        if old.returncode() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(old.pid, signal.SIGKILL)  # type: ignore[arg-type]
+            await asyncio.to_thread(old.popen.wait)  # type: ignore[union-attr]
+        argv = list(old.argv)
+        if role == "robot":  # a restarted robot learns its position from the world
+            i = argv.index("--start") if "--start" in argv else -1
+            if i >= 0:
+                del argv[i : i + 2]
+        return self.spawn(ProcessInfo(role, robot, argv, old.log_path))
+
+    # -- stopping -----------------------------------------------------------------------------
+
+    async def close(self) -> None:
+        for reg in self._regs:
+            reg.close()
+        if self._observer is not None:
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(self._observer.close(), 2.0)
+        await asyncio.to_thread(self.stop_all)
+
+    def stop_all(self, grace_s: float = STOP_GRACE_S) -> None:
+        """SIGCONT + SIGTERM to every process we started, SIGKILL to what is left after `grace_s`."""
+        live = [p for p in self.processes if p.popen is not None and p.returncode() is None]
+        for p in reversed(live):  # robots first, router last
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(p.pid, signal.SIGCONT)  # type: ignore[arg-type]
+                os.kill(p.pid, signal.SIGTERM)  # type: ignore[arg-type]
+        deadline = time.monotonic() + grace_s
+        for p in live:
+            remaining = max(0.0, deadline - time.monotonic())
+            try:
+                p.popen.wait(remaining)  # type: ignore[union-attr]
+            except subprocess.TimeoutExpired:
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(p.pid, signal.SIGKILL)  # type: ignore[arg-type]
+                p.popen.wait()  # type: ignore[union-attr]
+
+
+@asynccontextmanager
+async def launch_team(
+    *,
+    map: str = "fig6",  # noqa: A002 - the user-facing name of the flag
+    robots: int | None = 4,
+    placement: str = "corners",
+    starts: str | list[tuple[int, int]] | None = None,
+    seed: int = 0,
+    mode: str = "lockstep",
+    step_period_s: float = 0.05,
+    out: str | os.PathLike[str] | None = None,
+    namespace: str | None = None,
+    listen: str | None = None,
+    timeout_s: float = 0.0,
+    order: list[str] | None = None,
+    **options: object,
+) -> AsyncIterator[Team]:
+    """A running team for the duration of the block; every process is stopped on the way out."""
+    scenario = build_scenario(map, robots=robots, placement=placement, starts=starts, seed=seed)
+    out_dir = Path(out) if out is not None else Path("out") / f"run-{uuid.uuid4().hex[:6]}"
+    config = TeamConfig(
+        scenario=scenario, out_dir=out_dir, mode=mode, step_period_s=step_period_s,
+        listen=listen, timeout_s=timeout_s, **options,  # type: ignore[arg-type]
+    )
+    if namespace is not None:
+        config.namespace = namespace
+    team = Team(config)
+    try:
+        await team.start(order)
+        yield team
+    finally:
+        await team.close()
