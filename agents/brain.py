@@ -72,6 +72,7 @@ class BrainConfig:
     step_period_s: float = 0.05  # free mode: one step per period
     window_fraction: float = 0.4  # free mode: reservations settle for this part of a period
     peer_timeout_s: float = 2.0  # free mode: a peer silent this long no longer takes part
+    resend_s: float = 0.1  # lockstep: re-publish our message of a phase this often while waiting
 
 
 @dataclass(slots=True)
@@ -128,7 +129,13 @@ class RobotBrain:
         self._tick = -1
         self._phase = "wait_tick"  # wait_tick | poses | reserves | moving
         self._phase_since = 0.0
-        self._expected: set[RobotId] = set()
+        self._expected: set[RobotId] = set()  # whom we wait for in this phase
+        self._team: set[RobotId] = set()  # the live peers of this tick (the world's Tick.robots)
+        self._world_inc = -1
+        self.excluded_ticks = 0  # consecutive ticks the world left us out of (presumed dead)
+        self._bodies: set[Cell] = set()  # robot bodies we sensed that no live peer explains
+        self._phase_msg: Message | None = None
+        self._phase_sent_at = 0.0
         self._waiting: set[RobotId] = set()  # robots whose message of the current phase is due
         self._pending_tick: Tick | None = None
         self._next_step_at = -1e9  # free mode
@@ -139,6 +146,7 @@ class RobotBrain:
         self._yield_from: RobotId | None = None
         self._hold_ticks = 0
         self._avoid_goals: dict[Cell, int] = {}  # goal -> tick until which it is skipped
+        self._giveups: dict[Cell, int] = {}  # goal -> how often we gave it up, blocked
         self._settled = False
         self._was_settled = False  # what Pose(t) said: settled since the previous tick
         self._settled_steps = 0
@@ -175,7 +183,7 @@ class RobotBrain:
                 peer.goal = msg.goal
         elif isinstance(msg, SenseReply):
             if msg.robot == self.robot:
-                self._on_sensed(msg.cell, msg.obstacles)
+                self._on_sensed(msg.cell, msg.obstacles, msg.occupied)
         elif isinstance(msg, MoveReply):
             if msg.robot == self.robot:
                 self._on_moved(msg, now)
@@ -186,6 +194,13 @@ class RobotBrain:
         if not self.config.lockstep:
             self._free_tick(now)
             return
+        if (
+            self._phase in ("poses", "reserves")
+            and self._phase_msg is not None
+            and now - self._phase_sent_at >= self.config.resend_s
+        ):  # a lost message must not stall the tick: the same message again (same seq)
+            self._phase_sent_at = now
+            self._send(self._phase_msg)
         if (
             self._phase in ("poses", "reserves")
             and now - self._phase_since > self.config.phase_timeout_s
@@ -204,6 +219,29 @@ class RobotBrain:
     def finished(self) -> bool:
         """The team is done as far as this robot knows (Alg. 3, step 3.2 ii)."""
         return self.mode == DONE
+
+    def rejoin(self, incarnation: int) -> None:
+        """After being presumed dead (or fenced): drop our claim and plans, take a new
+        incarnation, and wait for the next tick. What we know of the floor stays valid."""
+        self._event("rejoin", inc=incarnation)
+        self.inc = incarnation
+        self._release_goal()
+        self._send_claim()
+        self.route, self.route_index = [], 0
+        self._intent = None
+        self._yield_from = None
+        self._set_mode(IDLE)
+        self._checked_version = (-1, ())
+        self._phase, self._phase_msg = "wait_tick", None
+        self._pending_tick = None
+        self.excluded_ticks = 0
+
+    def merge_model(self, covered: list[Cell], obstacles: list[Cell]) -> None:
+        """Take in a snapshot of M (from the monitor or a peer) when (re)joining a run."""
+        for cell in covered:
+            self.model.mark_covered(cell)
+        for cell in obstacles:
+            self.model.mark_obstacle(cell)
 
     def drain_outbox(self) -> list[Message]:
         out, self._outbox = self._outbox, []
@@ -258,12 +296,27 @@ class RobotBrain:
             self._waiting.discard(msg.robot)
             self._try_decide(now)
 
-    def _on_sensed(self, cell: Cell, obstacles: tuple[Cell, ...]) -> None:
+    def _on_sensed(self, cell: Cell, obstacles: tuple[Cell, ...], occupied: tuple[Cell, ...] = ()) -> None:
         for n in obstacles:
             if self.model.mark_obstacle(n):
                 self._new_obstacles.append(n)
+        # robot bodies around us: a live peer's, or one we know nothing of (a dead robot)
+        r, c = cell
+        around = {(r + dr, c + dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1)} - {cell}
+        peer_cells = {self.peers[p].cell for p in self._team if p in self.peers}
+        self._bodies -= around
+        self._bodies |= {o for o in occupied if o not in peer_cells}
 
     def _on_tick(self, msg: Tick, now: float) -> None:
+        if msg.inc < self._world_inc:
+            return  # a world that has been replaced
+        if msg.inc > self._world_inc:
+            if self._world_inc >= 0:  # the world restarted: its clock starts again
+                self._event("world_restarted", tick=msg.tick)
+                self._tick = min(self._tick, msg.tick - 1)
+                if self._phase != "moving":
+                    self._phase = "wait_tick"
+            self._world_inc = msg.inc
         if msg.tick <= self._tick:
             return
         if self._phase != "wait_tick":
@@ -273,9 +326,12 @@ class RobotBrain:
             self._event("tick_overrun", phase=self._phase)
         self._tick = msg.tick
         if self.robot not in msg.robots:
+            self.excluded_ticks += 1
             self._phase = "wait_tick"
             return
+        self.excluded_ticks = 0
         self._expected = {r for r in msg.robots if r != self.robot}
+        self._team = set(self._expected)
         self._phase, self._phase_since = "poses", now
         self._waiting = {
             r for r in self._expected if r not in self.peers or self.peers[r].pose_tick < self._tick
@@ -302,6 +358,7 @@ class RobotBrain:
         self._was_settled = self._settled
         self._settled_steps = self._settled_steps + 1 if self._settled else 0
         self._new_obstacles = []
+        self._phase_msg, self._phase_sent_at = self._outbox[-1], now
         self._try_decide(now)
 
     def _try_decide(self, now: float) -> None:
@@ -337,6 +394,7 @@ class RobotBrain:
             self._next_step_at = now + self.config.step_period_s
             recent = now - self.config.peer_timeout_s
             self._expected = {r for r, p in self.peers.items() if p.pose_at >= recent}
+            self._world_inc = max(self._world_inc, 0)
             self._on_tick(Tick(seq=0, tick=self._tick + 1, robots=(self.robot, *self._expected)), now)
             # every peer's latest pose stands in for its pose of this tick
             self._waiting.clear()
@@ -372,7 +430,7 @@ class RobotBrain:
             self._event(
                 "move_refused", cell=self.cell, dst=step.cell if step else None, reason=msg.reason
             )
-        self._on_sensed(msg.cell, msg.obstacles)
+        self._on_sensed(msg.cell, msg.obstacles, msg.occupied)
         self._phase = "wait_tick"
         if self._pending_tick is not None:
             pending, self._pending_tick = self._pending_tick, None
@@ -415,11 +473,13 @@ class RobotBrain:
     # -- deciding (phase 2) ---------------------------------------------------------------
 
     def _others(self) -> dict[RobotId, PeerState]:
-        return {r: self.peers[r] for r in sorted(self._expected) if r in self.peers}
+        """The live peers: their claims, sweeps and modes count, even when one of them missed
+        this phase (a short freeze is not a death)."""
+        return {r: self.peers[r] for r in sorted(self._team) if r in self.peers}
 
     def _decide(self) -> None:
         others = self._others()
-        occupied = {p.cell for p in self.peers.values()}
+        occupied = {p.cell for p in self.peers.values()} | self._bodies
         step: Step | None = None
         for _ in range(4):  # a decision may pass through a few modes (sweep -> plan -> follow)
             if self.mode == DONE:
@@ -482,12 +542,15 @@ class RobotBrain:
             ahead=ahead if self.mode in (BACKTRACKING, YIELDING) else (),
         )
         self._send(self._my_reserve)
+        self._phase_msg = self._my_reserve
         self._maybe_status()
 
     def _needs_check(self, others: dict[RobotId, PeerState]) -> bool:
         signature = (
             self.model.version,
             tuple((r, p.mode, p.goal, p.cell) for r, p in others.items()),
+            # a goal we skipped for a while comes back when its time is up
+            tuple(sorted(g for g, until in self._avoid_goals.items() if until >= self._tick)),
         )
         if signature == self._checked_version:
             return False
@@ -654,12 +717,24 @@ class RobotBrain:
         if head_on and self.robot > blocker:
             if self._start_yield(blocker, others, occupied):
                 return
+        if self._blocked_ticks >= 2 * patience and self.mode == YIELDING:
+            # blocked while stepping aside (e.g. by another yielding robot): stop and stand
+            self._event("yield_blocked", blocker=blocker)
+            self._yield_from = None
+            self._blocked_ticks = 0
+            self.route, self.route_index = [], 0
+            self._set_mode(IDLE)
+            self._checked_version = (-1, ())
+            return
         if self._blocked_ticks >= 2 * patience and self.mode == BACKTRACKING:
             self._event("replan_blocked", blocker=blocker, goal=self.goal)
             goal = self.goal
             self._release_goal()
             if self._blocked_ticks >= 4 * patience and goal is not None:
-                self._avoid_goals[goal] = self._tick + 8 * patience
+                # skip it for a while, longer each time (exponential backoff), so that a robot
+                # that stands nearer (e.g. the one blocking the only corridor) can take it
+                tries = self._giveups[goal] = self._giveups.get(goal, 0) + 1
+                self._avoid_goals[goal] = self._tick + 8 * patience * 2 ** min(tries, 6)
             self._blocked_ticks = 0 if self._blocked_ticks >= 4 * patience else self._blocked_ticks
             self._begin_backtrack(others, occupied)
             if self.mode == BACKTRACKING and self.route and self.route[0].cell in occupied:
@@ -669,7 +744,8 @@ class RobotBrain:
         """An idle robot on a working robot's path steps aside."""
         for r, p in others.items():
             if (
-                p.mode in (BACKTRACKING, YIELDING)
+                # yielding robots give way to each other by id, or two of them circle forever
+                (p.mode == BACKTRACKING or (p.mode == YIELDING and r < self.robot))
                 and p.reserve is not None
                 and self.cell in p.reserve.ahead
             ):

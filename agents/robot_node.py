@@ -172,7 +172,10 @@ class RobotNode:
         keys, opts = self.keys, self.options
         token = self.transport.declare_token(keys.alive(opts.robot, self.transport.zid))
         regs = [
-            subscribe_messages(self.transport, keys.all_robot_messages(), self._on_message, drops=self.drops, keys=keys),
+            *(  # what the brain uses; peers' Status messages are for the monitor
+                subscribe_messages(self.transport, keys.all_of_kind(kind), self._on_message, drops=self.drops, keys=keys)
+                for kind in ("pose", "claim", "reserve")
+            ),
             subscribe_messages(self.transport, keys.world_tick(), self._on_message, drops=self.drops),
             subscribe_messages(self.transport, keys.monitor_result(), self._on_message, drops=self.drops),
         ]

@@ -63,7 +63,7 @@ __all__ = [
 _log = logging.getLogger(__name__)
 
 SCHEMA_VERSION = 1
-MAX_PAYLOAD_BYTES = 64 * 1024  # a pose or a claim is < 1 KiB; a bigger payload is an attack or a bug
+MAX_PAYLOAD_BYTES = 64 * 1024  # a pose is < 1 KiB; anything this big is an attack or a bug
 MAX_LIST_LEN = 16_384  # per array, checked while parsing, so absurd lengths never get allocated
 _MAX_MAP_LEN = 64  # fields per message (ours have <= 14), plus room for newer senders' extras
 
@@ -236,7 +236,9 @@ def _converter(hint: Any, *, decoding: bool) -> _Conv:
     if origin is tuple:
         if len(args) == 2 and args[1] is Ellipsis:
             return _var_tuple(_converter(args[0], decoding=decoding), decoding=decoding)
-        return _fixed_tuple(tuple(_converter(a, decoding=decoding) for a in args), decoding=decoding)
+        return _fixed_tuple(
+            tuple(_converter(a, decoding=decoding) for a in args), decoding=decoding
+        )
     raise TypeError(f"bus.codec cannot put {hint!r} on the wire; extend the codec first")
 
 
@@ -364,7 +366,9 @@ def _decode_body(body: Mapping[str, Any], expect_robot: int | None) -> Message:
             raise DecodeError(WRONG_TYPE, f"{tag}.{f.name}: {exc}") from None
     msg = schema.cls(**kwargs)
     if expect_robot is not None and msg.robot != expect_robot:
-        raise DecodeError(SENDER_MISMATCH, f"{tag} from robot {msg.robot} on robot {expect_robot}'s key")
+        raise DecodeError(
+            SENDER_MISMATCH, f"{tag} from robot {msg.robot} on robot {expect_robot}'s key"
+        )
     return msg  # type: ignore[no-any-return]
 
 

@@ -3,8 +3,9 @@
 
 - Key expressions: ``*`` matches exactly one chunk, ``**`` any number of chunks (zero too), as
   in Zenoh; a publication reaches every intersecting subscription, the publisher's own too.
-- Delivery always goes through the event loop (``call_soon``/``call_later``), never inside
-  `publish`, so code that works here does not rely on synchronous delivery Zenoh will not give.
+- Delivery always goes through the event loop (``call_soon``, or a timer for delayed ones),
+  never inside `publish`, so code that works here does not rely on synchronous delivery Zenoh
+  will not give. Undelayed deliveries keep publication order.
 - Queries reach every intersecting server (like Zenoh with target ALL and no consolidation);
   replies that are not back within ``timeout_s`` are lost.
 - Liveliness tokens vanish when their transport closes, as when a Zenoh session dies.
@@ -12,7 +13,10 @@
   each (publication, matching subscription) pair independently is dropped, duplicated, delayed
   by U(delay_s), or held back by an extra ``reorder_hold_s`` so later ones overtake it. Draws
   happen in publication order and subscription-creation order, so a deterministic program sees a
-  deterministic fault pattern. Queries and liveliness are not subject to chaos.
+  deterministic fault pattern; delayed deliveries of publications made in one loop iteration
+  come out in an order fixed by the draws alone (not by wall-clock jitter). `InProcBus.stats`
+  counts published/delivered/dropped/duplicated/delayed/reordered. `chaos` may be replaced
+  mid-run. Queries and liveliness are not subject to chaos.
 
 All participants must share one event loop (the one running when `InProcBus.join` is called).
 """
@@ -105,7 +109,9 @@ class ChaosConfig:
                 raise ValueError(f"chaos {name} must be a probability in [0, 1], not {p!r}")
         lo, hi = self.delay_s
         if not 0.0 <= lo <= hi:
-            raise ValueError(f"chaos delay_s must be (lo, hi) with 0 <= lo <= hi, not {self.delay_s}")
+            raise ValueError(
+                f"chaos delay_s must be (lo, hi) with 0 <= lo <= hi, not {self.delay_s}"
+            )
         if self.reorder_hold_s < 0:
             raise ValueError(f"chaos reorder_hold_s must be >= 0, not {self.reorder_hold_s}")
         if self.families is not None:
@@ -113,9 +119,7 @@ class ChaosConfig:
 
     @property
     def is_noop(self) -> bool:
-        return (
-            self.drop == 0 and self.duplicate == 0 and self.reorder == 0 and self.delay_s[1] == 0
-        )
+        return self.drop == 0 and self.duplicate == 0 and self.reorder == 0 and self.delay_s[1] == 0
 
     def applies_to(self, key: str) -> bool:
         return self.families is None or key.rsplit("/", 1)[-1] in self.families
@@ -241,11 +245,12 @@ class InProcBus:
             return
         if self._timer is not None:
             self._timer.cancel()
-        self._timer = loop.call_at(due, self._release_due, loop)
+        self._timer = loop.call_at(due, self._release_due, loop, due)
 
-    def _release_due(self, loop: asyncio.AbstractEventLoop) -> None:
+    def _release_due(self, loop: asyncio.AbstractEventLoop, armed_due: float) -> None:
         self._timer = None
-        now = loop.time()
+        # asyncio may run a timer up to one clock resolution early: release what it was set for.
+        now = max(loop.time(), armed_due)
         while self._delayed and self._delayed[0][0] <= now:
             _, _, entry, key, payload = heapq.heappop(self._delayed)
             entry.transport._bridge.call(entry.reg, entry.handler, key, payload)
@@ -374,4 +379,3 @@ class InProcTransport:
 
     async def close(self) -> None:
         await self._bridge.shutdown()
-

@@ -13,6 +13,7 @@ import contextlib
 import logging
 import signal
 import sys
+import time
 from collections.abc import Awaitable, Callable
 
 from bus.keys import KeySpace
@@ -20,6 +21,12 @@ from bus.transport import Transport, TransportError
 
 EXIT_BAD_INPUT = 2
 CLOSE_TIMEOUT_S = 2.0
+# A client started before its router (any start order must work) retries this long, reporting it.
+CONNECT_WAIT_S = 30.0
+CONNECT_RETRY_S = 0.25
+CONNECT_REPORT_S = 5.0
+
+log = logging.getLogger("sweepteam.process")
 
 NodeBody = Callable[[Transport, KeySpace, asyncio.Event], Awaitable[int]]
 
@@ -86,12 +93,31 @@ async def _main(args: argparse.Namespace, body: NodeBody, keys: KeySpace, name: 
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
     mode = args.zenoh_mode or ("client" if args.connect else "peer")
-    try:
-        transport = await open_zenoh(
-            mode=mode, connect=args.connect, listen=args.listen, config_file=args.zenoh_config, name=name
-        )
-    except (TransportError, ValueError) as err:
-        raise NodeError(str(err)) from None
+    started = time.monotonic()
+    reported = 0.0
+    while True:
+        try:
+            transport = await open_zenoh(
+                mode=mode, connect=args.connect, listen=args.listen, config_file=args.zenoh_config, name=name
+            )
+            break
+        except ValueError as err:
+            raise NodeError(str(err)) from None
+        except TransportError as err:
+            # Only a client waits: its router may not be up yet. Anything else fails at once.
+            waited = time.monotonic() - started
+            if mode != "client" or not args.connect or waited > CONNECT_WAIT_S:
+                raise NodeError(f"{err} (waited {waited:.1f} s)" if waited > 1 else str(err)) from None
+            if not reported or waited - reported >= CONNECT_REPORT_S:
+                reported = max(waited, 1e-9)
+                log.warning("waiting for the router at %s (%.1f s so far, giving up after %.0f s)",
+                            " ".join(args.connect), waited, CONNECT_WAIT_S)
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(stop.wait(), CONNECT_RETRY_S)
+        if stop.is_set():
+            return 0
+    if reported:
+        log.info("connected to the router after %.1f s", time.monotonic() - started)
     try:
         work = asyncio.create_task(body(transport, keys, stop))
         stopper = asyncio.create_task(stop.wait())

@@ -95,7 +95,8 @@ async def _serve(listen: list[str], config_file: str | None) -> None:
         loop.add_signal_handler(sig, stop.set)
 
     def ready(_: zenoh.Session) -> None:
-        print(f"router listening on {' '.join(listen)}", flush=True)
+        where = " ".join(listen) if listen else f"the endpoints of {config_file}"
+        print(f"router listening on {where}", flush=True)
 
     await run_router(listen, stop=stop, config_file=config_file, on_ready=ready)
 

@@ -218,6 +218,7 @@ class WorldLog:
     reasons: tuple[str, ...] = ()  # one per refused move
     refusals: int = 0
     positions: tuple[tuple[int, int, int], ...] = ()  # (robot, row, col) after the tick
+    elapsed_s: float = 0.0  # seconds since tick 0 (lockstep) or since the world started (free)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

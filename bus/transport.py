@@ -22,6 +22,15 @@ Interface (all handlers run on the event loop thread, never on a Zenoh thread)::
         async def raise_handler_errors() -> NoReturn       # raises the first handler exception
         async def close() -> None                          # idempotent
 
+Typed helpers (messages instead of bytes; a payload that does not decode is counted in a
+`bus.codec.DropCounter`, never raised): `publish_message`, `subscribe_messages` (with a
+`KeySpace`, a payload on robot k's key must come from robot k), `serve_messages`,
+`query_messages`.
+
+Errors: `TransportError` when Zenoh refuses (cannot open, connect, declare, publish);
+`TransportClosedError` (a subclass) for use after `close()`; `ValueError` for bad arguments
+(a non-positive timeout, an invalid key expression).
+
 Semantics common to both implementations:
 
 - A publication reaches every matching subscription, the publisher's own included. Delivery
@@ -30,6 +39,9 @@ Semantics common to both implementations:
   seq numbers and retries, never from blocking.
 - Keys of `publish`/`query` should be concrete; wildcards `*` (one chunk) and `**` (any number
   of chunks, zero included) are for `subscribe`/`serve`/liveliness.
+- Queries and `alive_tokens` are snapshots of what this session's routing knows: right after
+  a session (or a server, or a token) appears they may come back empty for a few ms although
+  a `watch_liveliness` already reported the token. Retry; track liveliness with the watcher.
 - A query reply carries the query's key (or the server's key expression when the query key
   has wildcards and the server's has none).
 - A handler that raises is our bug: the exception is logged, kept in `handler_error`, and
@@ -98,8 +110,9 @@ class Transport(Protocol):
 
     def subscribe(self, keyexpr: str, handler: SampleHandler) -> Closeable: ...
 
-    async def query(self, key: str, payload: bytes, *, timeout_s: float) -> list[tuple[str, bytes]]:
-        ...
+    async def query(
+        self, key: str, payload: bytes, *, timeout_s: float
+    ) -> list[tuple[str, bytes]]: ...
 
     def serve(self, keyexpr: str, handler: QueryHandler) -> Closeable: ...
 

@@ -260,9 +260,7 @@ class ZenohTransport:
             # there finalizes the query. If the loop is gone, it is finalized when freed here.
             bridge.post(self._on_query, reg, keyexpr, handler, query, str(query.key_expr), data)
 
-        queryable = self._declare(
-            reg, lambda: self._session.declare_queryable(keyexpr, on_query)
-        )
+        queryable = self._declare(reg, lambda: self._session.declare_queryable(keyexpr, on_query))
         reg.set_undeclare(queryable.undeclare)
         return reg
 

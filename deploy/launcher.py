@@ -99,6 +99,7 @@ class TeamConfig:
     tick_timeout_s: float = 2.0
     log_level: str = "INFO"
     python: str = sys.executable
+    start_gap_s: float = 0.0  # pause between starting one role and the next (a late router, say)
 
 
 class Team:
@@ -186,7 +187,9 @@ class Team:
         scrambles the start order to prove that nobody depends on it."""
         plan = self.planned()
         roles = order or ["router", "world", "monitor", "robot"]
-        for role in roles:
+        for i, role in enumerate(roles):
+            if i and self.config.start_gap_s > 0:
+                await asyncio.sleep(self.config.start_gap_s)
             for info in (p for p in plan if p.role == role):
                 self.spawn(info)
             if role == "router":
@@ -222,7 +225,7 @@ class Team:
             raise LaunchError(f"cannot connect to the router at {self.listen}")
         model = self._model
         self._regs.append(subscribe_messages(
-            self._observer, self.keys.all_robot_messages(), lambda _k, m: model.handle(m),
+            self._observer, self.keys.all_poses(), lambda _k, m: model.handle(m),
             drops=self.drops, keys=self.keys,
         ))
 

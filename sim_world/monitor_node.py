@@ -67,6 +67,7 @@ class MonitorServer:
         self.collisions = 0
         self.refusals: dict[str, int] = {}
         self.last_tick = 0
+        self.world_elapsed_s = 0.0
         self.alive: dict[int, bool] = {}
         self._modes: dict[int, str] = {}
         self._started = time.monotonic()
@@ -110,6 +111,8 @@ class MonitorServer:
     def _on_world(self, _key: str, msg: Message) -> None:
         if not isinstance(msg, WorldLog):
             return
+        if msg.tick >= self.last_tick:
+            self.world_elapsed_s = msg.elapsed_s
         self.last_tick = max(self.last_tick, msg.tick)
         self.collisions = max(self.collisions, msg.refusals)
         for robot, sr, sc, dr, dc in msg.moves:
@@ -167,6 +170,8 @@ class MonitorServer:
             map_source=self.info.map_source,
             mode=self.info.mode,
             wall_time_s=round(time.monotonic() - self._started, 3),
+            world_elapsed_s=round(self.world_elapsed_s, 3),
+            ticks_per_s=round(self.last_tick / self.world_elapsed_s, 1) if self.world_elapsed_s else None,
             dropped=self.drops.as_dict(),
             **self.options.extra,
         )
@@ -198,7 +203,10 @@ class MonitorServer:
         starts = {r: (row, col) for r, row, col in self.info.starts}
         self.model = TeamMonitor(grid_map.free, starts)
         regs = [
-            subscribe_messages(self.transport, keys.all_robot_messages(), self._on_robot, drops=drops, keys=keys),
+            *(  # reservations are the robots' business
+                subscribe_messages(self.transport, keys.all_of_kind(kind), self._on_robot, drops=drops, keys=keys)
+                for kind in ("pose", "claim", "status")
+            ),
             subscribe_messages(self.transport, keys.world_log(), self._on_world, drops=drops),
             self.transport.watch_liveliness(keys.all_alive(), self._on_alive),
         ]

@@ -77,6 +77,7 @@ class WorldServer:
         self._seq = 0
         self.finished = asyncio.Event()
         self.ticks_per_s = 0.0
+        self._clock_start = time.monotonic()
 
     def _next_seq(self) -> int:
         self._seq += 1
@@ -218,7 +219,7 @@ class WorldServer:
 
     async def run_lockstep(self, stop: asyncio.Event) -> None:
         await self._wait_for_team(stop)
-        t0 = time.monotonic()
+        t0 = self._clock_start = time.monotonic()
         while not stop.is_set() and not self.finished.is_set():
             if self.options.max_ticks and self.tick >= self.options.max_ticks:
                 break
@@ -258,6 +259,7 @@ class WorldServer:
             reasons=tuple(self._reasons),
             refusals=self.world.collisions,
             positions=tuple((r, c[0], c[1]) for r, c in sorted(self.world.positions.items())),
+            elapsed_s=round(time.monotonic() - self._clock_start, 6),
         )
         self._moves, self._refused, self._reasons = [], [], []
         await publish_message(self.transport, self.keys.world_log(), entry)

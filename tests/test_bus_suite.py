@@ -10,6 +10,9 @@ must arrive did.
 from __future__ import annotations
 
 import asyncio
+import signal
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Awaitable, Callable
@@ -21,15 +24,18 @@ import zenoh
 from bus.codec import DropCounter, encode
 from bus.inproc import ChaosConfig, InProcBus, intersects, validate_keyexpr
 from bus.keys import KeySpace
+from bus.router import free_tcp_port, open_router
 from bus.schemas import Pose, SenseReply, SenseRequest
 from bus.transport import (
     Transport,
     TransportClosedError,
+    TransportError,
     publish_message,
     query_messages,
     serve_messages,
     subscribe_messages,
 )
+from bus.zenoh_transport import open_zenoh
 from tests.conftest import TransportFactory
 
 pytestmark = pytest.mark.timeout(30)
@@ -52,6 +58,17 @@ async def eventually(
         if poke is not None:
             await poke()
         await asyncio.sleep(0.01)
+
+
+async def eventually_tokens(transport: Transport, keyexpr: str, expected: list[str]) -> None:
+    """alive_tokens is a snapshot: right after connecting, Zenoh may not route it yet."""
+    tokens: list[str] = []
+
+    async def ask() -> None:
+        tokens[:] = await transport.alive_tokens(keyexpr, timeout_s=1.0)
+
+    await ask()
+    await eventually(lambda: tokens == expected, poke=ask, what=f"tokens {expected}")
 
 
 def pose(robot: int, seq: int = 1, cell: tuple[int, int] = (0, 0)) -> Pose:
@@ -267,9 +284,7 @@ async def test_typed_helpers_round_trip(transports: TransportFactory, keys: KeyS
         )
 
     await eventually(lambda: bool(replies), poke=ask, what="a sense reply")
-    assert replies == [
-        SenseReply(robot=4, seq=9, cell=(2, 3), obstacles=((1, 3),), shape=(30, 30))
-    ]
+    assert replies == [SenseReply(robot=4, seq=9, cell=(2, 3), obstacles=((1, 3),), shape=(30, 30))]
     # A request that does not decode is counted and not answered.
     assert await robot.query(keys.world_sense(), b"\xc1junk", timeout_s=0.3) == []
     assert drops["malformed"] == 1
@@ -295,13 +310,13 @@ async def test_liveliness_appear_disappear_and_history(
     # A watcher declared after the token sees it through history.
     late.watch_liveliness(keys.all_alive(), lambda k, alive: events_late.append((k, alive)))
     await eventually(lambda: (key, True) in events_late, what="history for the late watcher")
-    assert await late.alive_tokens(keys.all_alive(), timeout_s=1.0) == [key]
+    await eventually_tokens(late, keys.all_alive(), [key])
 
     token.close()
     await eventually(
         lambda: (key, False) in events_early and (key, False) in events_late, what="disappearance"
     )
-    assert await late.alive_tokens(keys.all_alive(), timeout_s=1.0) == []
+    await eventually_tokens(late, keys.all_alive(), [])
     assert events_early == [(key, True), (key, False)]
 
 
@@ -321,8 +336,9 @@ async def test_token_dies_with_its_transport(transports: TransportFactory, keys:
 
 
 async def test_namespaces_do_not_see_each_other(transports: TransportFactory) -> None:
-    team_a, team_b = KeySpace("test_iso_a_" + str(id(transports))), KeySpace(
-        "test_iso_b_" + str(id(transports))
+    team_a, team_b = (
+        KeySpace("test_iso_a_" + str(id(transports))),
+        KeySpace("test_iso_b_" + str(id(transports))),
     )
     pub = await transports.make()
     sub = await transports.make()
@@ -335,7 +351,7 @@ async def test_namespaces_do_not_see_each_other(transports: TransportFactory) ->
     await eventually(
         lambda: bool(got_a), poke=lambda: pub.publish(team_a.pose(1), b"x"), what="team a"
     )
-    assert await sub.alive_tokens(team_a.all_alive(), timeout_s=1.0) == [team_a.alive(1, pub.zid)]
+    await eventually_tokens(sub, team_a.all_alive(), [team_a.alive(1, pub.zid)])
     assert await sub.alive_tokens(team_b.all_alive(), timeout_s=0.3) == []
     await asyncio.sleep(0.05)
     assert got_b == []
@@ -357,11 +373,13 @@ async def test_garbage_is_dropped_and_counted(transports: TransportFactory, keys
         await pub.publish(keys.pose(1), encode(pose(2)))  # robot 2 on robot 1's key
         await publish_message(pub, keys.pose(1), good)
 
-    await eventually(lambda: bool(got), poke=publish_mix, what="the good pose")
-    await eventually(lambda: drops["sender_mismatch"] >= len(got), what="counts")
+    await eventually(
+        lambda: bool(got) and drops["malformed"] >= 1 and drops["sender_mismatch"] >= 1,
+        poke=publish_mix,
+        what="the good pose and both kinds of garbage",
+    )
     assert all(msg == good for msg in got)
-    assert drops["malformed"] >= 1
-    assert drops["sender_mismatch"] >= 1
+    assert set(drops.as_dict()) == {"malformed", "sender_mismatch"}
     assert sub.handler_error is None
 
 
@@ -423,6 +441,78 @@ async def test_bad_arguments_are_loud(transports: TransportFactory, keys: KeySpa
         await a.query(keys.world_sense(), b"", timeout_s=0)
     with pytest.raises(ValueError, match="timeout_s"):
         await a.alive_tokens(keys.all_alive(), timeout_s=-1)
+
+
+# --- the router ------------------------------------------------------------------------------
+
+
+async def test_client_and_peer_meet_through_the_router(zenoh_router: str, keys: KeySpace) -> None:
+    client = await open_zenoh(mode="client", connect=[zenoh_router])
+    peer = await open_zenoh(mode="peer", connect=[zenoh_router], listen=["tcp/127.0.0.1:0"])
+    try:
+        at_client: list[bytes] = []
+        at_peer: list[bytes] = []
+        client.subscribe(keys.pose(2), lambda key, payload: at_client.append(payload))
+        peer.subscribe(keys.pose(1), lambda key, payload: at_peer.append(payload))
+
+        async def both_ways() -> None:
+            await client.publish(keys.pose(1), b"from client")
+            await peer.publish(keys.pose(2), b"from peer")
+
+        await eventually(lambda: bool(at_client and at_peer), poke=both_ways, what="both ways")
+        assert at_client[0] == b"from peer" and at_peer[0] == b"from client"
+    finally:
+        await client.close()
+        await peer.close()
+
+
+def test_router_command_runs_and_stops_on_sigterm(keys: KeySpace) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "bus.router", "--listen", endpoint],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert proc.stdout is not None
+        assert proc.stdout.readline().strip() == f"router listening on {endpoint}"
+
+        async def talk_through_it() -> list[bytes]:
+            a = await open_zenoh(mode="client", connect=[endpoint])
+            b = await open_zenoh(mode="client", connect=[endpoint])
+            got: list[bytes] = []
+            try:
+                b.subscribe(keys.world_tick(), lambda key, payload: got.append(payload))
+                await eventually(lambda: bool(got), poke=lambda: a.publish(keys.world_tick(), b"t"))
+            finally:
+                await a.close()
+                await b.close()
+            return got
+
+        assert asyncio.run(talk_through_it())[0] == b"t"
+        start = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=5) == 0
+        assert time.monotonic() - start < 1.0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        for stream in (proc.stdout, proc.stderr):
+            if stream is not None:
+                stream.close()
+
+
+def test_router_refuses_a_taken_port(zenoh_router: str) -> None:
+    with pytest.raises(TransportError, match="Address already in use"):
+        open_router([zenoh_router])
+
+
+async def test_client_without_router_fails_fast() -> None:
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    with pytest.raises(TransportError, match="cannot open zenoh session"):
+        await asyncio.wait_for(open_zenoh(mode="client", connect=[endpoint]), 10)
 
 
 # --- the in-process bus's own features -------------------------------------------------------
@@ -514,4 +604,3 @@ def test_chaos_config_is_validated() -> None:
         ChaosConfig(delay_s=(0.2, 0.1))
     with pytest.raises(ValueError, match="Generator"):
         InProcBus(chaos=ChaosConfig(drop=0.1))
-

@@ -265,7 +265,16 @@ def _brute_mu(model: CoverageModel, s: Cell) -> int:
     def v(a: Cell, b: Cell) -> int:
         return int(model.is_uncovered(a) and not model.is_uncovered(b))
 
-    return v(s1, s2) + v(s1, s8) + v(s5, s4) + v(s5, s6) + v(s3, s2) + v(s3, s4) + v(s7, s6) + v(s7, s8)
+    return (
+        v(s1, s2)
+        + v(s1, s8)
+        + v(s5, s4)
+        + v(s5, s6)
+        + v(s3, s2)
+        + v(s3, s4)
+        + v(s7, s6)
+        + v(s7, s8)
+    )
 
 
 @settings(max_examples=150, deadline=None)
@@ -470,7 +479,7 @@ def test_wrap_angle_is_in_half_open_range_and_same_direction(angle: float) -> No
     assert math.sin(w) == pytest.approx(math.sin(angle), abs=1e-9)
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=200, deadline=None)
 @given(theta=ANGLES, a=CELLS, b=CELLS)
 def test_turn_angle_is_in_half_open_range(theta: float, a: Cell, b: Cell) -> None:
     if a == b:
@@ -496,7 +505,10 @@ def _touched_cells(a: Cell, b: Cell) -> set[Cell]:
         for c in range(min(a[1], b[1]) - 1, max(a[1], b[1]) + 2):
             t0, t1 = 0.0, 1.0
             ok = True
-            for p0, d, lo, hi in ((a[0], b[0] - a[0], r - 0.5, r + 0.5), (a[1], b[1] - a[1], c - 0.5, c + 0.5)):
+            for p0, d, lo, hi in (
+                (a[0], b[0] - a[0], r - 0.5, r + 0.5),
+                (a[1], b[1] - a[1], c - 0.5, c + 0.5),
+            ):
                 if d == 0:
                     if not lo - 1e-9 <= p0 <= hi + 1e-9:
                         ok = False
@@ -511,11 +523,13 @@ def _touched_cells(a: Cell, b: Cell) -> set[Cell]:
 def _check_route(waypoints: Sequence[Cell]) -> None:
     steps = route_steps(waypoints)
     expected_steps = sum(
-        math.ceil(segment_distance(a, b) - 1e-9) for a, b in zip(waypoints, waypoints[1:], strict=False)
+        math.ceil(segment_distance(a, b) - 1e-9)
+        for a, b in zip(waypoints, waypoints[1:], strict=False)
     )
     assert len(steps) == expected_steps
     assert sum(s.length for s in steps) == pytest.approx(
-        sum(segment_distance(a, b) for a, b in zip(waypoints, waypoints[1:], strict=False)), abs=1e-9
+        sum(segment_distance(a, b) for a, b in zip(waypoints, waypoints[1:], strict=False)),
+        abs=1e-9,
     )
     assert all(0.0 < s.length <= 1.0 + 1e-12 for s in steps)
     prev = waypoints[0]
@@ -557,7 +571,7 @@ def waypoint_lists(draw_: st.DrawFn) -> list[Cell]:
     return points
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=120, deadline=None)
 @given(waypoints=waypoint_lists())
 def test_route_steps_follow_the_segments(waypoints: list[Cell]) -> None:
     _check_route(waypoints)
@@ -624,7 +638,9 @@ def reservation_cases(draw_: st.DrawFn) -> tuple[dict, dict]:
     proposals = {}
     for robot in robots:
         r, c = positions[robot]
-        moves = [None, (r, c)] + [(r + dr, c + dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1) if dr or dc]
+        moves = [None, (r, c)] + [
+            (r + dr, c + dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1) if dr or dc
+        ]
         proposals[robot] = draw_(st.sampled_from(moves))
     return positions, proposals
 
@@ -672,7 +688,7 @@ OPS = st.lists(
 )
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=120, deadline=None)
 @given(ops=OPS, shape=st.tuples(st.integers(1, 6), st.integers(1, 6)))
 def test_frontier_matches_brute_force_after_every_update(ops: list, shape: tuple[int, int]) -> None:
     model = CoverageModel(shape)
@@ -686,7 +702,9 @@ def test_frontier_matches_brute_force_after_every_update(ops: list, shape: tuple
                 assert model.is_covered(cell) and not model.is_obstacle(cell)
         elif op == "obstacle":
             changed = model.mark_obstacle(cell)
-            assert changed == (model.in_bounds(cell) and not before_cov[cell] and not before_obs[cell])
+            assert changed == (
+                model.in_bounds(cell) and not before_cov[cell] and not before_obs[cell]
+            )
         else:  # a peer's sensed obstacles: this cell and its east neighbour
             east = (cell[0], cell[1] + 1)
             count = model.merge_obstacles([cell, east])

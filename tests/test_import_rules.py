@@ -165,9 +165,11 @@ def test_core_uses_only_stdlib_numpy_numba_and_itself() -> None:
 WALKER_TREE = {
     "agents/__init__.py": "",
     "agents/core/__init__.py": "",
-    "agents/core/pure.py": "from __future__ import annotations\nfrom . import helper\nimport numpy\n",
+    "agents/core/pure.py": "from __future__ import annotations\n"
+    "from . import helper\nimport numpy\n",
     "agents/core/helper.py": "def f():\n    from agents.core.deep import g\n    return g\n",
-    "agents/core/deep.py": "import importlib\nclock = importlib.import_module('time')\nimport json\n",
+    "agents/core/deep.py": "import importlib\n"
+    "clock = importlib.import_module('time')\nimport json\n",
     "agents/core/clean.py": "import math\n",
 }
 
@@ -193,7 +195,8 @@ _PROBE = textwrap.dedent(
     baseline = set(sys.modules)
     import agents.brain
     after = set(sys.modules)
-    print(json.dumps({"start": sorted(at_start), "baseline": sorted(baseline), "after": sorted(after)}))
+    seen = {"start": at_start, "baseline": baseline, "after": after}
+    print(json.dumps({k: sorted(v) for k, v in seen.items()}))
     """
 )
 
@@ -212,7 +215,9 @@ def _top(names: set[str]) -> set[str]:
 
 
 @pytest.mark.parametrize("name", ["zenoh", "asyncio", "msgpack"])
-def test_importing_the_brain_loads_no_transport(loaded_modules: dict[str, set[str]], name: str) -> None:
+def test_importing_the_brain_loads_no_transport(
+    loaded_modules: dict[str, set[str]], name: str
+) -> None:
     assert name not in _top(loaded_modules["start"]), "loaded before the probe ran"
     assert name not in _top(loaded_modules["after"])
 
