@@ -32,7 +32,9 @@ from bus.schemas import (
     SenseReply,
     SenseRequest,
     Status,
+    Tick,
 )
+from bus.snapshot import fetch_model, serve_model
 from bus.transport import Transport, publish_message, query_messages, subscribe_messages
 
 log = logging.getLogger("sweepteam.robot")
@@ -54,6 +56,10 @@ class RobotOptions:
     query_timeout_s: float = 1.0
     query_retries: int = 5
     tick_period_s: float = 0.01  # how often the brain sees the clock alone (deadlines, free steps)
+    fence_after_s: float = 1.5  # a loop stalled this long fences itself: drops claims and token
+    world_silence_s: float = 1.0  # lockstep: no tick for this long -> ping the world (restarted?)
+    rejoin_after_ticks: int = 3  # left out of this many ticks in a row -> we were presumed dead
+    chaos: str | None = None  # seeded message chaos on what we publish (bus.chaos spec)
 
 
 class RobotNode:
@@ -68,11 +74,31 @@ class RobotNode:
         self.result: RunResult | None = None
         self.incarnation = time.time_ns() // 1_000_000  # a restarted robot gets a larger one
         self.sent = 0
+        self.token = None
+        self.fences = 0
+        self.rejoins = 0
+        self._last_tick_at = 0.0
 
     def now(self) -> float:
         return self._loop.time()
 
     # -- joining ----------------------------------------------------------------------------
+
+    async def check_unique_id(self) -> None:
+        """Two live processes claiming one id: the later one (we) refuses to run.
+
+        A killed predecessor's token vanishes as soon as its connection drops; wait a moment
+        for that before concluding that the id is taken."""
+        for attempt in range(3):
+            others = [
+                k for k in await self.transport.alive_tokens(self.keys.alive_of(self.options.robot), timeout_s=0.5)
+                if not k.endswith("/" + self.transport.zid)
+            ]
+            if not others:
+                return
+            if attempt < 2:
+                await asyncio.sleep(0.75)
+        raise RobotStartError(f"robot id {self.options.robot} is already taken by a live process ({others[0]})")
 
     async def join(self, stop: asyncio.Event) -> SenseReply:
         """Ask the world where we are, waiting (bounded, reported) until it answers."""
@@ -106,6 +132,8 @@ class RobotNode:
             return
         if self.brain is None:
             return
+        if isinstance(msg, Tick):
+            self._last_tick_at = self.now()
         self.brain.handle(msg, self.now())
         self._flush()
 
@@ -161,16 +189,62 @@ class RobotNode:
         self._flush()
 
     async def _clock(self, stop: asyncio.Event) -> None:
+        opts = self.options
+        last = self.now()
+        last_ping = last
         while not stop.is_set() and self.result is None:
             assert self.brain is not None
-            self.brain.tick(self.now())
+            now = self.now()
+            if now - last > opts.fence_after_s:
+                await self._fence(now - last)  # our own loop stalled (SIGSTOP, a stuck call)
+            elif self.brain.excluded_ticks >= opts.rejoin_after_ticks:
+                await self._rejoin("the world left us out of its ticks (presumed dead)")
+            elif opts.lockstep and now - max(self._last_tick_at, last_ping) > opts.world_silence_s:
+                last_ping = now
+                await self._ping_world()
+            self.brain.tick(now)
             self._flush()
-            await asyncio.sleep(self.options.tick_period_s)
+            last = self.now()
+            await asyncio.sleep(opts.tick_period_s)
         stop.set()
+
+    async def _fence(self, stalled_s: float) -> None:
+        """Our loop stalled past the bound: whatever we claimed may have been given away. Drop
+        the token and the claims, then rejoin with a new incarnation."""
+        self.fences += 1
+        log.warning("robot %d: loop stalled %.1f s: fencing myself and resynchronising", self.options.robot, stalled_s)
+        if self.token is not None:
+            self.token.close()
+            self.token = None
+        await self._rejoin(f"loop stalled {stalled_s:.1f} s")
+
+    async def _rejoin(self, why: str) -> None:
+        assert self.brain is not None
+        self.rejoins += 1
+        self.incarnation = max(self.incarnation + 1, time.time_ns() // 1_000_000)
+        log.warning("robot %d: rejoining with incarnation %d: %s", self.options.robot, self.incarnation, why)
+        self.brain.rejoin(self.incarnation)
+        self._flush()
+        await self._ping_world()
+        if self.token is None:
+            self.token = self.transport.declare_token(self.keys.alive(self.options.robot, self.transport.zid))
+
+    async def _ping_world(self) -> None:
+        """Tell the world where we are (it may have restarted and forgotten us)."""
+        assert self.brain is not None
+        request = SenseRequest(robot=self.options.robot, seq=0, inc=self.incarnation, start=self.brain.cell)
+        replies = await query_messages(
+            self.transport, self.keys.world_sense(), request, timeout_s=self.options.query_timeout_s, drops=self.drops
+        )
+        for reply in replies:
+            if isinstance(reply, SenseReply) and reply.robot == self.options.robot and not reply.error:
+                self.brain.handle(reply, self.now())
+                self._flush()
 
     async def run(self, stop: asyncio.Event) -> int:
         keys, opts = self.keys, self.options
-        token = self.transport.declare_token(keys.alive(opts.robot, self.transport.zid))
+        await self.check_unique_id()
+        self.token = self.transport.declare_token(keys.alive(opts.robot, self.transport.zid))
         regs = [
             *(  # what the brain uses; peers' Status messages are for the monitor
                 subscribe_messages(self.transport, keys.all_of_kind(kind), self._on_message, drops=self.drops, keys=keys)
@@ -186,6 +260,13 @@ class RobotNode:
                 lockstep=opts.lockstep, step_period_s=opts.step_period_s,
             )
             self.brain = RobotBrain(opts.robot, config=config, start=sensed.cell, incarnation=self.incarnation)
+            regs.append(serve_model(
+                self.transport, keys.robot_model(opts.robot), opts.robot,
+                lambda: (self.brain.model.covered, self.brain.model.obstacle) if self.brain else None,
+                drops=self.drops,
+            ))
+            if sensed.tick > 0:  # the run is under way (a restart, a late join): catch up
+                await self._catch_up()
             self.brain.handle(sensed, self.now())
             self._flush()
             log.info("robot %d: at %s, map %dx%d", opts.robot, sensed.cell, *sensed.shape)
@@ -201,7 +282,34 @@ class RobotNode:
         finally:
             for reg in regs:
                 reg.close()
-            token.close()
+            if self.token is not None:
+                self.token.close()
+
+    async def _catch_up(self) -> None:
+        """Rebuild M from the monitor's snapshot, or from the peers' models if it is down."""
+        assert self.brain is not None
+        for key in (self.keys.monitor_model(), self.keys.all_robot_models()):
+            model = await fetch_model(self.transport, key, self.options.robot, timeout_s=1.0, drops=self.drops)
+            if model is not None and model[0].shape == self.brain.model.shape:
+                covered, obstacle = model
+                self.brain.merge_model(
+                    [(int(r), int(c)) for r, c in zip(*covered.nonzero(), strict=True)],
+                    [(int(r), int(c)) for r, c in zip(*obstacle.nonzero(), strict=True)],
+                )
+                log.info("robot %d: caught up from %s (%d covered cells)", self.options.robot, key, int(covered.sum()))
+                return
+
+
+def wrap_with_chaos(transport: Transport, spec: str) -> Transport:
+    import numpy as np
+
+    from bus.chaos import ChaosTransport, parse_chaos_spec
+
+    try:
+        config, seed = parse_chaos_spec(spec)
+    except ValueError as err:
+        raise NodeError(f"--chaos: {err}") from None
+    return ChaosTransport(transport, config, np.random.default_rng(seed))
 
 
 def build_parser() -> OneLineParser:
@@ -214,6 +322,8 @@ def build_parser() -> OneLineParser:
     p.add_argument("--corner-rule", choices=("relaxed", "strict"), default="relaxed")
     p.add_argument("--strategy", choices=("paper",), default="paper")
     p.add_argument("--join-timeout", type=float, default=60.0, help="longest wait for the world (s)")
+    p.add_argument("--chaos", default=None, metavar="SPEC",
+                   help='seeded chaos on what this robot publishes, e.g. "drop=0.1,families=pose,seed=3"')
     return p
 
 
@@ -237,6 +347,8 @@ def main(argv: list[str] | None = None) -> int:
     )
 
     async def body(transport: Transport, keys: KeySpace, stop: asyncio.Event) -> int:
+        if args.chaos:
+            transport = wrap_with_chaos(transport, args.chaos)
         try:
             return await RobotNode(transport, keys, options).run(stop)
         except RobotStartError as err:

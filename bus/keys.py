@@ -110,6 +110,13 @@ class KeySpace:
         robot = _parse_id(parts[0])
         return None if robot is None else (robot, parts[1])
 
+    def robot_model(self, robot: int) -> str:
+        """Queryable: robot `robot`'s model M (for a restarted monitor or a late peer)."""
+        return f"{self.root}/robot/{_robot_id(robot)}/model"
+
+    def all_robot_models(self) -> str:
+        return f"{self.root}/robot/*/model"
+
     # --- world and monitor ---
     def world_sense(self) -> str:
         return f"{self.root}/world/sense"
@@ -137,6 +144,10 @@ class KeySpace:
         if not zid or not zid.isascii() or not zid.isalnum():
             raise ValueError(f"zid must be a non-empty alphanumeric string, not {zid!r}")
         return f"{self.root}/alive/{_robot_id(robot)}/{zid}"
+
+    def alive_of(self, robot: int) -> str:
+        """Every liveliness token of robot `robot` (one per live process claiming the id)."""
+        return f"{self.root}/alive/{_robot_id(robot)}/*"
 
     def all_alive(self) -> str:
         return f"{self.root}/alive/**"

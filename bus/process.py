@@ -98,7 +98,8 @@ async def _main(args: argparse.Namespace, body: NodeBody, keys: KeySpace, name: 
     while True:
         try:
             transport = await open_zenoh(
-                mode=mode, connect=args.connect, listen=args.listen, config_file=args.zenoh_config, name=name
+                mode=mode, connect=args.connect, listen=args.listen,
+                config_file=args.zenoh_config, name=name,
             )
             break
         except ValueError as err:
@@ -107,7 +108,8 @@ async def _main(args: argparse.Namespace, body: NodeBody, keys: KeySpace, name: 
             # Only a client waits: its router may not be up yet. Anything else fails at once.
             waited = time.monotonic() - started
             if mode != "client" or not args.connect or waited > CONNECT_WAIT_S:
-                raise NodeError(f"{err} (waited {waited:.1f} s)" if waited > 1 else str(err)) from None
+                detail = f" (waited {waited:.1f} s)" if waited > 1 else ""
+                raise NodeError(f"{err}{detail}") from None
             if not reported or waited - reported >= CONNECT_REPORT_S:
                 reported = max(waited, 1e-9)
                 log.warning("waiting for the router at %s (%.1f s so far, giving up after %.0f s)",

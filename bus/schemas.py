@@ -236,6 +236,36 @@ class RunResult:
     out: str = ""
 
 
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ModelRequest:
+    """Robot `robot` asks for the rows [row_from, row_to) of someone's model M."""
+
+    TAG: ClassVar[str] = "modelreq"
+    robot: int
+    seq: int
+    inc: int = 0
+    row_from: int = 0
+    row_to: int = 0
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ModelSnapshot:
+    """Rows [row_from, row_to) of a model M, run-length encoded row-major (see bus.snapshot).
+
+    `covered` and `obstacles` are run lengths alternating absent/present, starting with absent.
+    """
+
+    TAG: ClassVar[str] = "model"
+    robot: int
+    seq: int
+    inc: int = 0
+    shape: tuple[int, int]
+    row_from: int
+    row_to: int
+    covered: tuple[int, ...] = ()
+    obstacles: tuple[int, ...] = ()
+
+
 Message = (
     Pose
     | GoalClaim
@@ -249,6 +279,8 @@ Message = (
     | WorldInfo
     | WorldLog
     | RunResult
+    | ModelRequest
+    | ModelSnapshot
 )
 MESSAGE_TYPES: tuple[type, ...] = (
     Pose,
@@ -263,5 +295,7 @@ MESSAGE_TYPES: tuple[type, ...] = (
     WorldInfo,
     WorldLog,
     RunResult,
+    ModelRequest,
+    ModelSnapshot,
 )
 TAGS: dict[str, type] = {t.TAG: t for t in MESSAGE_TYPES}  # type: ignore[attr-defined]

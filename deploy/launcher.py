@@ -99,6 +99,10 @@ class TeamConfig:
     tick_timeout_s: float = 2.0
     log_level: str = "INFO"
     python: str = sys.executable
+    # per robot: extra flags (e.g. ["--chaos", "drop=0.1,families=pose,seed=3"]) and another
+    # endpoint to connect to (e.g. a fault proxy in front of the router)
+    robot_args: dict[int, list[str]] = field(default_factory=dict)
+    robot_connect: dict[int, str] = field(default_factory=dict)
     start_gap_s: float = 0.0  # pause between starting one role and the next (a late router, say)
 
 
@@ -118,20 +122,26 @@ class Team:
 
     # -- starting ---------------------------------------------------------------------------
 
-    def _bus_args(self) -> list[str]:
-        args = ["--connect", self.listen, "--namespace", self.config.namespace, "--log-level", self.config.log_level]
+    def _bus_args(self, connect: str | None = None) -> list[str]:
+        args = ["--connect", connect or self.listen, "--namespace", self.config.namespace,
+                "--log-level", self.config.log_level]
         if self.config.zenoh_config:
             args += ["--zenoh-config", self.config.zenoh_config]
         return args
 
     def _robot_argv(self, robot: int, start: tuple[int, int] | None) -> list[str]:
         c = self.config
-        argv = [c.python, "-m", "agents.robot_node", *self._bus_args(), "--id", str(robot),
+        argv = [c.python, "-m", "agents.robot_node", *self._bus_args(c.robot_connect.get(robot)), "--id", str(robot),
                 "--mode", c.mode, "--step-period", str(c.step_period_s), "--corner-rule", c.corner_rule,
                 "--strategy", c.strategy]
         if start is not None:
             argv += ["--start", f"{start[0]},{start[1]}"]
-        return argv
+        return argv + list(c.robot_args.get(robot, []))
+
+    def add_robot(self, robot: int, start: tuple[int, int]) -> ProcessInfo:
+        """Start one more robot mid-run (a late joiner)."""
+        log = self.out_dir / "logs" / f"robot{robot}.log"
+        return self.spawn(ProcessInfo("robot", robot, self._robot_argv(robot, start), log))
 
     def planned(self) -> list[ProcessInfo]:
         c, s = self.config, self.config.scenario

@@ -43,6 +43,7 @@ class TeamMonitor:
     def __init__(self, free: np.ndarray, starts: dict[RobotId, Cell]) -> None:
         self.free = np.asarray(free, dtype=bool)
         self.covered = np.zeros(self.free.shape, dtype=bool)
+        self.obstacle = np.zeros(self.free.shape, dtype=bool)  # as the robots sensed them
         self.robots: dict[RobotId, RobotRecord] = {}
         self.starts = dict(starts)
         for robot, cell in sorted(starts.items()):
@@ -83,6 +84,9 @@ class TeamMonitor:
         rec.last_pose_tick = msg.tick
         for cell in (*msg.trail, msg.cell):
             self._cover(cell)
+        for r, c in msg.obstacles:
+            if 0 <= r < self.obstacle.shape[0] and 0 <= c < self.obstacle.shape[1]:
+                self.obstacle[r, c] = True
         point = msg.point if msg.point is not None else (float(msg.cell[0]), float(msg.cell[1]))
         if point != rec.points[-1]:
             rec.points.append(point)
@@ -99,13 +103,21 @@ class TeamMonitor:
 
     # -- results --------------------------------------------------------------------------
 
-    def reachable(self, *, alive_only: bool = False) -> np.ndarray:
-        starts = [
-            rec.cell if alive_only else rec.start
-            for rec in self.robots.values()
-            if rec.alive or not alive_only
-        ]
-        return reachable_mask(self.free, starts)
+    def reachable(self) -> np.ndarray:
+        """The free cells the team can cover: 4-connected to a start; once robots have died,
+        to a survivor's cell, with the dead robots' bodies as obstacles."""
+        if all(rec.alive for rec in self.robots.values()):
+            return reachable_mask(self.free, [rec.start for rec in self.robots.values()])
+        floor = self.free.copy()
+        for rec in self.robots.values():
+            if not rec.alive:
+                floor[rec.cell] = False
+        return reachable_mask(floor, [rec.cell for rec in self.robots.values() if rec.alive])
+
+    def merge_model(self, covered: np.ndarray, obstacle: np.ndarray) -> None:
+        """A restarted monitor takes in what the robots know."""
+        self.covered |= covered & self.free
+        self.obstacle |= obstacle
 
     def coverage(self) -> float:
         reachable = self.reachable()
@@ -137,6 +149,12 @@ class TeamMonitor:
         n = len(self.robots)
         total = sum(rec.path_length for rec in self.robots.values())
         lower_bound = max(reachable_cells - n, 1)
+        if not reachable_cells and self.robots:  # nobody left to cover anything: report what was done
+            everything = reachable_mask(self.free, [rec.start for rec in self.robots.values()])
+            reachable_cells = int(everything.sum())
+            covered_cells = int((self.covered & everything).sum())
+            lower_bound = max(reachable_cells - n, 1)
+            reachable = everything
         return {
             "coverage": round(covered_cells / reachable_cells, 6) if reachable_cells else 1.0,
             "reachable_cells": reachable_cells,

@@ -20,7 +20,18 @@ from pathlib import Path
 from bus.codec import DropCounter
 from bus.keys import KeySpace
 from bus.process import EXIT_BAD_INPUT, NodeError, OneLineParser, add_bus_flags, run_node
-from bus.schemas import DONE, GoalClaim, Message, Pose, RunResult, Status, WorldInfo, WorldLog
+from bus.schemas import (
+    DONE,
+    WORLD_ID,
+    GoalClaim,
+    Message,
+    Pose,
+    RunResult,
+    Status,
+    WorldInfo,
+    WorldLog,
+)
+from bus.snapshot import fetch_model, serve_model
 from bus.transport import Transport, publish_message, query_messages, subscribe_messages
 from sim_world.maps import GridMap, MapError, load_map
 from sim_world.monitor import TeamMonitor
@@ -132,6 +143,8 @@ class MonitorServer:
         if parsed is None:
             return
         robot = parsed[0]
+        if robot == WORLD_ID:  # a monitor's own token (ours or another's)
+            return
         self.alive[robot] = alive
         if self.model is not None and robot in self.model.robots:
             self.model.robots[robot].alive = alive
@@ -202,6 +215,12 @@ class MonitorServer:
             raise MonitorStartError(f"map {grid_map.name} is {grid_map.free.shape}, the world's is {self.info.shape}")
         starts = {r: (row, col) for r, row, col in self.info.starts}
         self.model = TeamMonitor(grid_map.free, starts)
+        if self.info.tick > 0:  # a restarted monitor: rebuild the global model from the robots
+            model = await fetch_model(self.transport, keys.all_robot_models(), 0, timeout_s=1.0, drops=drops)
+            if model is not None and model[0].shape == grid_map.free.shape:
+                self.model.merge_model(*model)
+                self.events.append({"tick": self.info.tick, "robot": 0, "event": "monitor_rebuilt",
+                                    "covered": int(self.model.covered.sum())})
         regs = [
             *(  # reservations are the robots' business
                 subscribe_messages(self.transport, keys.all_of_kind(kind), self._on_robot, drops=drops, keys=keys)
@@ -209,7 +228,11 @@ class MonitorServer:
             ),
             subscribe_messages(self.transport, keys.world_log(), self._on_world, drops=drops),
             self.transport.watch_liveliness(keys.all_alive(), self._on_alive),
+            serve_model(self.transport, keys.monitor_model(), 0,
+                        lambda: (self.model.covered, self.model.obstacle) if self.model else None, drops=drops),
         ]
+        # Declared after the subscriptions: the world places robots once it sees this token.
+        regs.append(self.transport.declare_token(keys.alive(WORLD_ID, self.transport.zid)))
         reason: str | None = None
         try:
             with Progress(grid_map.free_cells, label=f"{grid_map.name}", enabled=self.options.progress) as bar:

@@ -50,6 +50,11 @@ class WorldOptions:
     tick_resend_s: float = 0.25  # re-publish the current Tick this often while waiting
     log_period_s: float = 0.1  # free mode: WorldLog cadence
     max_ticks: int = 0  # 0: no limit
+    presume_dead_after: int = 2  # lockstep: ticks missed in a row before a robot is left out
+    quiet_start_s: float = 3.0  # lockstep: start without the missing robots after this quiet
+    # Robots are placed only once the monitor is watching (its liveliness token, id 0), so that it
+    # sees every move from the first; after this long without a monitor they are placed anyway.
+    monitor_wait_s: float = 60.0  # 0: do not wait for a monitor
 
 
 class WorldServer:
@@ -75,9 +80,15 @@ class WorldServer:
         self._refused: list[tuple[int, int, int, int, int]] = []
         self._reasons: list[str] = []
         self._seq = 0
+        self.inc = time.time_ns() // 1_000_000  # a restarted world's ticks are told apart
+        self._missed: dict[RobotId, int] = {}
+        self._last_join = time.monotonic()
         self.finished = asyncio.Event()
         self.ticks_per_s = 0.0
         self._clock_start = time.monotonic()
+        self._started = time.monotonic()
+        self._monitor_seen = False  # latched: a monitor's liveliness token appeared once
+        self._monitor_wait_reported = False
 
     def _next_seq(self) -> int:
         self._seq += 1
@@ -90,6 +101,8 @@ class WorldServer:
             self.drops.count("wrong_message", f"{msg.TAG} on world/sense")
             return None
         error = ""
+        if msg.robot not in self.world.positions and not self._monitor_ready():
+            return None  # no answer yet: the robot asks again (a bounded, reported wait)
         if msg.robot not in self.world.positions:
             if msg.start is None:
                 error = f"robot {msg.robot} is unknown to the world and gave no start cell"
@@ -101,13 +114,17 @@ class WorldServer:
                 else:
                     self.starts.setdefault(msg.robot, msg.start)
                     log.info("robot %d joined at %s", msg.robot, msg.start)
+                    self._last_join = time.monotonic()
                     self._joined.set()
         if error:
             return SenseReply(
                 robot=msg.robot, seq=self._next_seq(), cell=msg.start or (0, 0), obstacles=(),
                 shape=self.world.shape, tick=self.tick, error=error,
             )
+        if msg.robot in self.dead:
+            log.info("robot %d is back", msg.robot)
         self.dead.discard(msg.robot)
+        self._missed.pop(msg.robot, None)
         cell, obstacles, occupied = self.world.sense(msg.robot)
         return SenseReply(
             robot=msg.robot, seq=self._next_seq(), cell=cell, obstacles=obstacles,
@@ -129,6 +146,9 @@ class WorldServer:
                 return self._reply(msg, granted=False, reason=f"unknown robot: {err}")
         if self.options.mode == LOCKSTEP and msg.tick != self.tick:
             return self._reply(msg, granted=False, reason=f"stale tick {msg.tick} (now {self.tick})")
+        if self.options.mode == LOCKSTEP and msg.robot in self.dead:
+            return self._reply(msg, granted=False, reason="presumed dead: rejoin first")
+        self._missed.pop(msg.robot, None)
         src = self.world.positions[msg.robot]
         outcome = self.world.move(msg.robot, msg.dst)
         if msg.dst is not None and msg.dst != src:
@@ -175,11 +195,31 @@ class WorldServer:
 
     # -- liveliness and the end of the run ------------------------------------------------
 
+    def _monitor_ready(self) -> bool:
+        """May robots be placed? Once a monitor watches, or its wait is over (both latch)."""
+        if self._monitor_seen:
+            return True
+        wait_s = self.options.monitor_wait_s
+        if wait_s > 0 and time.monotonic() - self._started <= wait_s:
+            if not self._monitor_wait_reported:
+                self._monitor_wait_reported = True
+                log.warning("a robot asks to join: waiting for the monitor (up to %.0f s)", wait_s)
+            return False
+        if wait_s > 0:
+            log.warning("no monitor after %.0f s: placing robots anyway", wait_s)
+        self._monitor_seen = True
+        return True
+
     def on_alive(self, key: str, alive: bool) -> None:
         parsed = self.keys.parse_alive_key(key)
         if parsed is None:
             return
         robot = parsed[0]
+        if robot == WORLD_ID:  # the monitor's token, not a robot's
+            if alive and not self._monitor_seen:
+                self._monitor_seen = True
+                log.info("the monitor is watching: robots may join")
+            return
         if alive:
             self.dead.discard(robot)
         else:
@@ -205,6 +245,9 @@ class WorldServer:
             expected = self.options.expected_robots
             if expected and joined >= expected:
                 return
+            if expected and joined and time.monotonic() - self._last_join > self.options.quiet_start_s:
+                log.warning("starting with %d of %d robots (no one joined for %.0f s)", joined, expected, self.options.quiet_start_s)
+                return
             if not expected and joined and time.monotonic() - started > 1.0:
                 return
             if time.monotonic() - started > self.options.join_timeout_s:
@@ -226,13 +269,18 @@ class WorldServer:
             robots = self.participants()
             self._waiting = set(robots)
             self._tick_done.clear()
-            tick_msg = Tick(robot=WORLD_ID, seq=self._next_seq(), tick=self.tick, robots=robots)
+            tick_msg = Tick(robot=WORLD_ID, seq=self._next_seq(), inc=self.inc, tick=self.tick, robots=robots)
             await publish_message(self.transport, self.keys.world_tick(), tick_msg)
             deadline = time.monotonic() + self.options.tick_timeout_s
             while self._waiting and not stop.is_set():
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     log.warning("tick %d: skipping silent robots %s", self.tick, sorted(self._waiting))
+                    for robot in self._waiting:  # an application heartbeat: moves are expected
+                        self._missed[robot] = self._missed.get(robot, 0) + 1
+                        if self._missed[robot] >= self.options.presume_dead_after:
+                            log.warning("robot %d missed %d ticks: presumed dead", robot, self._missed[robot])
+                            self.dead.add(robot)
                     break
                 try:
                     await asyncio.wait_for(self._tick_done.wait(), min(remaining, self.options.tick_resend_s))
@@ -295,6 +343,8 @@ def build_parser() -> OneLineParser:
     p.add_argument("--join-timeout", type=float, default=60.0, help="longest wait for the team (s)")
     p.add_argument("--tick-timeout", type=float, default=2.0, help="skip a robot silent this long in a tick (s)")
     p.add_argument("--max-ticks", type=int, default=0, help="stop the clock after this many ticks (0: never)")
+    p.add_argument("--monitor-wait", type=float, default=60.0,
+                   help="place robots once a monitor watches; wait at most this long (s; 0: never)")
     return p
 
 
@@ -311,6 +361,7 @@ def main(argv: list[str] | None = None) -> int:
     options = WorldOptions(
         mode=args.mode, expected_robots=args.robots, join_timeout_s=args.join_timeout,
         tick_timeout_s=args.tick_timeout, max_ticks=args.max_ticks,
+        monitor_wait_s=max(args.monitor_wait, 0.0),
     )
 
     async def body(transport: Transport, keys: KeySpace, stop: asyncio.Event) -> int:

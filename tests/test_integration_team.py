@@ -1,0 +1,401 @@
+"""Whole teams as real OS processes over real Zenoh on 127.0.0.1 (DESIGN.md section 6, last layer).
+
+Every test starts its own router on a free port, uses a namespace of its own (multicast scouting
+is off in every process), and stops only the processes it started, by pid: `launch_team`'s exit
+does that for a team, the test itself for anything else it runs.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import random
+import re
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+import uuid
+from pathlib import Path
+
+import msgpack  # the garbage below is crafted by hand, past the codec
+import pytest
+
+from bus.codec import MAX_PAYLOAD_BYTES, encode
+from bus.keys import KeySpace
+from bus.schemas import Pose, Status
+from deploy.launcher import RunOutcome, Team, launch_team
+from deploy.scenario import build_scenario
+from sim_world.simulator import SimOptions, simulate, write_outputs
+
+pytestmark = pytest.mark.integration
+
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+WATCH_POSITIONS = ROOT / "deploy" / "examples" / "watch_positions.py"
+FIG6_ROBOTS = 4
+
+
+def unique_namespace() -> str:
+    return f"sweepteam-test-{uuid.uuid4().hex[:8]}"
+
+
+def assert_team_done(outcome: RunOutcome) -> None:
+    """Full coverage, no world refusal, every robot finished (Alg. 3)."""
+    result = outcome.result
+    assert result, f"no result.json in {outcome.out_dir}"
+    assert outcome.coverage == 1.0, f"coverage {outcome.coverage}: {result.get('verdict')}"
+    assert outcome.collisions == 0, result.get("refusals")
+    assert len(result["robots"]) == FIG6_ROBOTS
+    assert all(r["finished"] for r in result["robots"]), result["robots"]
+    assert outcome.exit_code == 0
+
+
+def granted_moves(events_path: Path) -> dict[int, list[tuple[int, tuple[int, ...], tuple[int, ...]]]]:
+    """Per robot, the ordered (tick, src, dst) of every granted move in an events.jsonl."""
+    moves: dict[int, list[tuple[int, tuple[int, ...], tuple[int, ...]]]] = {}
+    for line in events_path.read_text().splitlines():
+        event = json.loads(line)
+        if event["event"] == "move" and event["granted"]:
+            moves.setdefault(event["robot"], []).append(
+                (event["tick"], tuple(event["src"]), tuple(event["dst"]))
+            )
+    for trace in moves.values():
+        trace.sort(key=lambda m: m[0])  # the monitor logs a tick's moves when its WorldLog comes
+    return moves
+
+
+def is_alive(pid: int) -> bool:
+    """Whether `pid` runs; a zombie (exited, not yet reaped by whoever adopted it) is dead."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process now has that pid: ours is gone
+        return False
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    state = re.search(r"^State:\s+(\S)", status, re.MULTILINE)
+    return state is None or state.group(1) not in ("Z", "X")
+
+
+# --- whole missions ---------------------------------------------------------------------------
+
+
+@pytest.mark.timeout(90)
+@pytest.mark.parametrize(
+    ("mode", "step_period_s"), [("lockstep", 0.05), ("free", 0.02)], ids=["lockstep", "free"]
+)
+async def test_four_robots_cover_fig6(tmp_path: Path, mode: str, step_period_s: float) -> None:
+    async with launch_team(
+        map="fig6", robots=FIG6_ROBOTS, mode=mode, step_period_s=step_period_s, out=tmp_path,
+        namespace=unique_namespace(), timeout_s=75,
+    ) as team:
+        outcome = await team.wait_done(timeout_s=80)
+    assert_team_done(outcome)
+    assert outcome.result["mode"] == mode
+
+
+@pytest.mark.timeout(90)
+async def test_lockstep_over_zenoh_gives_the_simulation_paths(tmp_path: Path) -> None:
+    scenario = build_scenario("fig6", robots=FIG6_ROBOTS, placement="corners", seed=0)
+    sim = simulate(
+        scenario.grid_map, list(scenario.starts),
+        SimOptions(seed=0, placement=scenario.placement),
+    )
+    write_outputs(sim, tmp_path / "sim", free=scenario.grid_map.free, title="fig6 (sim)")
+    async with launch_team(
+        map="fig6", robots=FIG6_ROBOTS, placement="corners", seed=0, mode="lockstep",
+        out=tmp_path / "zenoh", namespace=unique_namespace(), timeout_s=75,
+    ) as team:
+        outcome = await team.wait_done(timeout_s=80)
+    assert_team_done(outcome)
+
+    sim_robots = {r["id"]: r for r in sim.result["robots"]}
+    for robot in outcome.result["robots"]:
+        expected = sim_robots[robot["id"]]
+        assert robot["start"] == expected["start"]
+        assert robot["path_length"] == pytest.approx(expected["path_length"], abs=1e-6)
+        assert robot["end"] == expected["end"], f"robot {robot['id']}"
+        assert robot["regions"] == expected["regions"], f"robot {robot['id']}"
+        assert robot["backtracks"] == expected["backtracks"], f"robot {robot['id']}"
+    sim_moves = granted_moves(tmp_path / "sim" / "events.jsonl")
+    zenoh_moves = granted_moves(tmp_path / "zenoh" / "events.jsonl")
+    assert sorted(zenoh_moves) == sorted(sim_moves) == list(range(1, FIG6_ROBOTS + 1))
+    for robot, trace in sim_moves.items():
+        assert zenoh_moves[robot] == trace, f"robot {robot}: first difference at move " + str(
+            next(i for i, (a, b) in enumerate(zip(zenoh_moves[robot] + [None], trace + [None],
+                                                   strict=False)) if a != b)
+        )
+
+
+@pytest.mark.timeout(120)
+async def test_scrambled_start_order_still_covers(tmp_path: Path) -> None:
+    """Robots first, router last, each role 1.5 s after the previous one: every client waits for
+    the router (bounded, and said in its log), robots wait for the world, the world for the
+    monitor; the team still finishes."""
+    async with launch_team(
+        map="fig6", robots=FIG6_ROBOTS, out=tmp_path, namespace=unique_namespace(), timeout_s=100,
+        order=["robot", "monitor", "world", "router"], start_gap_s=1.5,
+    ) as team:
+        assert [p.role for p in team.processes] == [
+            "robot", "robot", "robot", "robot", "monitor", "world", "router"
+        ]
+        outcome = await team.wait_done(timeout_s=100)
+    assert_team_done(outcome)
+    logs = {p.log_path.name: p.log_path.read_text() for p in team.processes}
+    # the monitor started ~3 s before the router listened: it must have said it was waiting
+    assert "waiting for the router" in logs["monitor.log"], logs["monitor.log"]
+    assert "giving up after" in logs["monitor.log"]  # the wait is bounded, and says so
+    for name, text in logs.items():
+        if "waiting for the router" in text:
+            assert "connected to the router after" in text, name
+
+
+# --- garbage on the wire ----------------------------------------------------------------------
+
+
+def garbage_payloads(rng: random.Random, robot: int) -> dict[str, bytes]:
+    """One payload per drop reason the codec knows, for keys of robot `robot`."""
+    valid = encode(Pose(robot=robot, seq=1, tick=0, cell=(1, 1)))
+    impostor = robot % FIG6_ROBOTS + 1  # a real robot id, but not the key's
+    return {
+        "malformed": bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 64))) + b"\xc1",
+        "truncated": valid[: len(valid) // 2],
+        "oversize": b"\x00" * (MAX_PAYLOAD_BYTES + 1024),
+        "unknown_tag": msgpack.packb({"t": "teleport", "v": 1, "robot": robot, "seq": 1}),
+        "bad_version": msgpack.packb({"t": "pose", "v": 0, "robot": robot, "seq": 1, "tick": 0,
+                                      "cell": [1, 1]}),
+        "missing_field": msgpack.packb({"t": "pose", "v": 1, "robot": robot}),
+        "wrong_type": msgpack.packb({"t": "pose", "v": 1, "robot": robot, "seq": 1, "tick": 0,
+                                     "cell": [1, 1, 1]}),
+        "sender_mismatch": encode(
+            Status(robot=impostor, seq=10**9, tick=0, mode="done", cell=(1, 1), path_length=0.0,
+                   regions=0, backtracks=0, finished=True)
+        ),
+    }
+
+
+async def publish_garbage(team: Team, stop: asyncio.Event) -> int:
+    """Until `stop`: every 50 ms, every kind of garbage on one robot's keys and on world/tick."""
+    from bus.zenoh_transport import open_zenoh
+
+    rng = random.Random(7)
+    keys: KeySpace = team.keys
+    client = await open_zenoh(mode="client", connect=[team.listen], name="garbage")
+    sent = 0
+    try:
+        round_ = 0
+        while not stop.is_set():
+            robot = round_ % FIG6_ROBOTS + 1
+            round_ += 1
+            targets = [keys.pose(robot), keys.claim(robot), keys.reserve(robot),
+                       keys.status(robot), keys.world_tick()]
+            for name, payload in garbage_payloads(rng, robot).items():
+                for key in targets:
+                    if name == "oversize" and key != keys.pose(robot):
+                        continue  # one big payload a round is plenty
+                    await client.publish(key, payload)
+                    sent += 1
+            try:
+                await asyncio.wait_for(stop.wait(), 0.05)
+            except TimeoutError:
+                pass
+    finally:
+        await client.close()
+    return sent
+
+
+@pytest.mark.timeout(120)
+async def test_garbage_published_into_a_running_team_is_counted_and_survived(
+    tmp_path: Path,
+) -> None:
+    async with launch_team(
+        map="fig6", robots=FIG6_ROBOTS, out=tmp_path, namespace=unique_namespace(), timeout_s=100,
+    ) as team:
+        stop = asyncio.Event()
+        flood = asyncio.create_task(publish_garbage(team, stop))
+        try:
+            outcome = await team.wait_done(timeout_s=100)
+        finally:
+            stop.set()
+            sent = await flood
+        launcher_drops = team.drops.as_dict()
+    assert sent > 0
+    assert_team_done(outcome)
+    dropped = outcome.result["dropped"]
+    for reason in ("malformed", "oversize", "unknown_tag", "bad_version", "missing_field",
+                   "wrong_type", "sender_mismatch"):
+        assert dropped.get(reason, 0) > 0, f"monitor counted no {reason}: {dropped}"
+    # the launcher's own observer (poses only, in this process) counted them as well
+    assert launcher_drops.get("malformed", 0) > 0, launcher_drops
+    assert launcher_drops.get("sender_mismatch", 0) > 0, launcher_drops
+    for robot in range(1, FIG6_ROBOTS + 1):  # every robot kept running until the verdict
+        assert "Traceback" not in (tmp_path / "logs" / f"robot{robot}.log").read_text()
+
+
+# --- stopping -----------------------------------------------------------------------------------
+
+
+def sweepteam_command() -> list[str]:
+    script = Path(sys.executable).with_name("sweepteam")
+    return [str(script)] if script.exists() else [sys.executable, "-m", "deploy.cli"]
+
+
+@pytest.mark.timeout(90)
+def test_sigterm_stops_sweepteam_run_and_every_process_it_started(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    # free mode at 10 steps/s: a run of half a minute, so the signal lands while robots move
+    argv = [*sweepteam_command(), "run", "--map", "fig6", "--robots", "4", "--mode", "free",
+            "--step-period", "0.1", "--out", str(out), "--quiet", "--timeout", "60"]
+    with (tmp_path / "run.log").open("wb") as log:
+        proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 60
+        pids: list[int] = []
+        while time.monotonic() < deadline and proc.poll() is None:
+            doc = _read_processes(out)
+            if doc is not None and len(doc["processes"]) == 3 + FIG6_ROBOTS:
+                logs = [out / "logs" / f"robot{k}.log" for k in range(1, FIG6_ROBOTS + 1)]
+                if all(p.exists() and " at (" in p.read_text() for p in logs):  # all joined
+                    pids = [row["pid"] for row in doc["processes"]]
+                    break
+            time.sleep(0.1)
+        assert pids, f"the team never got going; see {tmp_path / 'run.log'}"
+        assert all(is_alive(pid) for pid in pids)
+        time.sleep(0.5)  # robots are moving now
+        sent = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(timeout=4.0)  # 3 s, and a second of slack
+        took = time.monotonic() - sent
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert rc == 130, (tmp_path / "run.log").read_text()
+    assert took <= 4.0
+    alive = [pid for pid in pids if is_alive(pid)]
+    assert not alive, f"still running after sweepteam run exited: {alive}"
+
+
+def _read_processes(out: Path) -> dict | None:
+    try:
+        return json.loads((out / "processes.json").read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None
+
+
+# --- what the README promises to other clients and to users -----------------------------------
+
+
+POSITION_LINE = re.compile(r"^tick (\d+) robot (\d+) cell \[(\d+), (\d+)\] (\w+)$")
+
+
+@pytest.mark.timeout(90)
+async def test_watch_positions_example_prints_a_running_teams_positions(tmp_path: Path) -> None:
+    grid = build_scenario("fig6", robots=FIG6_ROBOTS).grid_map.free
+    lines: list[str] = []
+    async with launch_team(
+        map="fig6", robots=FIG6_ROBOTS, out=tmp_path, namespace=unique_namespace(), timeout_s=75,
+    ) as team:
+        watcher = await asyncio.create_subprocess_exec(
+            sys.executable, str(WATCH_POSITIONS), team.listen, team.config.namespace,
+            stdin=asyncio.subprocess.DEVNULL, stdout=asyncio.subprocess.PIPE,
+            stderr=asyncio.subprocess.PIPE,
+        )
+        try:
+            assert watcher.stdout is not None
+            seen: set[int] = set()
+            deadline = time.monotonic() + 45
+            while time.monotonic() < deadline and (len(seen) < FIG6_ROBOTS or len(lines) < 40):
+                try:
+                    raw = await asyncio.wait_for(watcher.stdout.readline(), 1.0)
+                except TimeoutError:
+                    continue
+                if not raw:
+                    break  # the script ended
+                lines.append(raw.decode().rstrip("\n"))
+                match = POSITION_LINE.match(lines[-1])
+                if match:
+                    seen.add(int(match.group(2)))
+        finally:
+            if watcher.returncode is None:
+                watcher.terminate()  # our own child, by pid
+            _, err = await watcher.communicate()
+        outcome = await team.wait_done(timeout_s=80)
+    assert not err.strip() or b"Traceback" not in err, err.decode()
+    assert lines, "watch_positions.py printed nothing"
+    assert seen == set(range(1, FIG6_ROBOTS + 1)), lines[:20]
+    for line in lines:
+        match = POSITION_LINE.match(line)
+        assert match, f"not a position line: {line!r}"
+        row, col = int(match.group(3)), int(match.group(4))
+        assert grid[row, col], f"robot on an obstacle: {line}"
+    assert_team_done(outcome)
+
+
+def readme_section(title: str) -> str:
+    text = README.read_text()
+    start = text.index(f"\n{title}\n")
+    end = text.find("\n## ", start + 1)
+    return text[start : end if end >= 0 else len(text)]
+
+
+def readme_python_block(title: str) -> str:
+    section = readme_section(title)
+    match = re.search(r"```python\n(.*?)```", section, re.DOTALL)
+    assert match, f"no python block under {title}"
+    return match.group(1)
+
+
+def test_readme_shows_watch_positions_in_full() -> None:
+    shown = readme_python_block("## Wire contract")
+    assert shown == WATCH_POSITIONS.read_text()
+    assert "sweepteam" not in re.sub(r"[\"'].*?[\"']|#.*", "", shown).replace("import", ""), (
+        "the example must not import sweepteam"
+    )
+
+
+def test_readme_wire_contract_names_every_message_field() -> None:
+    """The wire contract lists every tag and every field (tags and fields are the contract)."""
+    import dataclasses
+
+    from bus.schemas import MESSAGE_TYPES
+
+    section = readme_section("## Wire contract")
+    for cls in MESSAGE_TYPES:
+        tag = cls.TAG  # type: ignore[attr-defined]
+        row = re.search(rf"^\| `{tag}` \|.*$", section, re.MULTILINE)
+        assert row, f"no row for tag {tag!r} ({cls.__name__})"
+        for f in dataclasses.fields(cls):
+            assert f"`{f.name}`" in row.group(0), f"{tag}: field {f.name} is not documented"
+
+
+@pytest.mark.timeout(150)
+def test_readme_user_test_passes_with_the_plugin(tmp_path: Path) -> None:
+    """The README's example test file, run by pytest in a fresh project directory as a user runs
+    it: the fixtures come from the installed `sweepteam` plugin (entry point pytest11),
+    asyncio_mode is auto and warnings are errors."""
+    project = tmp_path / "user_project"
+    project.mkdir()
+    (project / "pyproject.toml").write_text(textwrap.dedent("""\
+        [tool.pytest.ini_options]
+        asyncio_mode = "auto"
+        asyncio_default_fixture_loop_scope = "function"
+        filterwarnings = ["error"]
+    """))
+    (project / "test_my_team.py").write_text(readme_python_block("## Testing your own team"))
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PYTEST_")}
+    done = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "test_my_team.py"],
+        cwd=project, env=env, stdin=subprocess.DEVNULL, capture_output=True, text=True,
+        timeout=140,
+    )
+    report = done.stdout + done.stderr
+    assert done.returncode == 0, report
+    assert re.search(r"\b2 passed\b", report), report
+    assert "warning" not in report.lower(), report
