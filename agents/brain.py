@@ -216,6 +216,10 @@ class RobotBrain:
                     self._try_commit(now)
 
     @property
+    def tick_seen(self) -> int:
+        return self._tick
+
+    @property
     def finished(self) -> bool:
         """The team is done as far as this robot knows (Alg. 3, step 3.2 ii)."""
         return self.mode == DONE

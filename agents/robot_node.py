@@ -232,7 +232,9 @@ class RobotNode:
     async def _ping_world(self) -> None:
         """Tell the world where we are (it may have restarted and forgotten us)."""
         assert self.brain is not None
-        request = SenseRequest(robot=self.options.robot, seq=0, inc=self.incarnation, start=self.brain.cell)
+        request = SenseRequest(
+            robot=self.options.robot, seq=0, inc=self.incarnation, start=self.brain.cell, tick=self.brain.tick_seen
+        )
         replies = await query_messages(
             self.transport, self.keys.world_sense(), request, timeout_s=self.options.query_timeout_s, drops=self.drops
         )

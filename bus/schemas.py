@@ -132,6 +132,7 @@ class SenseRequest:
     seq: int
     inc: int = 0
     start: Cell | None = None
+    tick: int = -1  # the last tick the robot saw (a restarted world continues the clock from it)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

@@ -258,7 +258,8 @@ class Team:
 
     @property
     def monitor(self) -> ProcessInfo:
-        return next(p for p in self.processes if p.role == "monitor")
+        """The current monitor process (the latest one, after a restart)."""
+        return self.process("monitor")
 
     def process(self, role: str, robot: int | None = None) -> ProcessInfo:
         for p in reversed(self.processes):

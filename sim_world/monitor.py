@@ -35,6 +35,9 @@ class RobotRecord:
     last_move_tick: int = 0
     last_pose_tick: int = -1
     claims: int = 0
+    inc: int | None = None
+    length_base: float = 0.0  # path of earlier incarnations (a restarted process starts at 0)
+    length_now: float = 0.0
 
 
 class TeamMonitor:
@@ -70,16 +73,30 @@ class TeamMonitor:
             self._on_pose(msg)
         elif isinstance(msg, Status):
             rec = self.add_robot(msg.robot, msg.cell)
-            rec.path_length = max(rec.path_length, msg.path_length)
+            self._add_length(rec, msg.inc, msg.path_length)
             rec.regions, rec.backtracks, rec.fallbacks = msg.regions, msg.backtracks, msg.fallbacks
             rec.waits, rec.yields = msg.waits, msg.yields
             rec.mode, rec.finished = msg.mode, msg.finished
         elif isinstance(msg, GoalClaim) and msg.goal is not None:
             self.add_robot(msg.robot, msg.path[0] if msg.path else msg.goal).claims += 1
 
+    @staticmethod
+    def _add_length(rec: RobotRecord, inc: int, length: float) -> None:
+        """Path lengths are cumulative per process; a restarted robot starts again from 0."""
+        if rec.inc is not None and inc != rec.inc:
+            if inc < rec.inc:
+                return  # a stale message of an earlier incarnation
+            if length < rec.length_now:  # a new process, not a rejoin of the same one
+                rec.length_base += rec.length_now
+                rec.length_now = 0.0
+        rec.inc = inc
+        rec.length_now = max(rec.length_now, length)
+        rec.path_length = rec.length_base + rec.length_now
+
     def _on_pose(self, msg: Pose) -> None:
         rec = self.add_robot(msg.robot, msg.cell)
-        if msg.tick <= rec.last_pose_tick:
+        newer_process = rec.inc is not None and msg.inc > rec.inc
+        if msg.tick <= rec.last_pose_tick and not newer_process:
             return
         rec.last_pose_tick = msg.tick
         for cell in (*msg.trail, msg.cell):
@@ -99,7 +116,7 @@ class TeamMonitor:
                     rec.dashed.append((i, i + 1))
         rec.cell = msg.cell
         rec.mode = msg.mode
-        rec.path_length = max(rec.path_length, msg.path_length)
+        self._add_length(rec, msg.inc, msg.path_length)
 
     # -- results --------------------------------------------------------------------------
 

@@ -82,6 +82,7 @@ class WorldServer:
         self._seq = 0
         self.inc = time.time_ns() // 1_000_000  # a restarted world's ticks are told apart
         self._missed: dict[RobotId, int] = {}
+        self._clock_running = False
         self._last_join = time.monotonic()
         self.finished = asyncio.Event()
         self.ticks_per_s = 0.0
@@ -101,6 +102,8 @@ class WorldServer:
             self.drops.count("wrong_message", f"{msg.TAG} on world/sense")
             return None
         error = ""
+        if not self._clock_running and msg.tick >= self.tick:
+            self.tick = msg.tick + 1  # a restarted world continues the team's clock
         if msg.robot not in self.world.positions and not self._monitor_ready():
             return None  # no answer yet: the robot asks again (a bounded, reported wait)
         if msg.robot not in self.world.positions:
@@ -262,7 +265,9 @@ class WorldServer:
 
     async def run_lockstep(self, stop: asyncio.Event) -> None:
         await self._wait_for_team(stop)
+        self._clock_running = True
         t0 = self._clock_start = time.monotonic()
+        first_tick = self.tick
         while not stop.is_set() and not self.finished.is_set():
             if self.options.max_ticks and self.tick >= self.options.max_ticks:
                 break
@@ -290,7 +295,7 @@ class WorldServer:
             self.world.end_tick()
             self.tick += 1
             elapsed = time.monotonic() - t0
-            self.ticks_per_s = self.tick / elapsed if elapsed > 0 else 0.0
+            self.ticks_per_s = (self.tick - first_tick) / elapsed if elapsed > 0 else 0.0
 
     async def run_free(self, stop: asyncio.Event) -> None:
         while not stop.is_set() and not self.finished.is_set():

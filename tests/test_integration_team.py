@@ -36,6 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 WATCH_POSITIONS = ROOT / "deploy" / "examples" / "watch_positions.py"
 FIG6_ROBOTS = 4
+Move = tuple[int, tuple[int, ...], tuple[int, ...]]  # (tick, src, dst)
 
 
 def unique_namespace() -> str:
@@ -53,9 +54,9 @@ def assert_team_done(outcome: RunOutcome) -> None:
     assert outcome.exit_code == 0
 
 
-def granted_moves(events_path: Path) -> dict[int, list[tuple[int, tuple[int, ...], tuple[int, ...]]]]:
+def granted_moves(events_path: Path) -> dict[int, list[Move]]:
     """Per robot, the ordered (tick, src, dst) of every granted move in an events.jsonl."""
-    moves: dict[int, list[tuple[int, tuple[int, ...], tuple[int, ...]]]] = {}
+    moves: dict[int, list[Move]] = {}
     for line in events_path.read_text().splitlines():
         event = json.loads(line)
         if event["event"] == "move" and event["granted"]:
@@ -127,9 +128,12 @@ async def test_lockstep_over_zenoh_gives_the_simulation_paths(tmp_path: Path) ->
     zenoh_moves = granted_moves(tmp_path / "zenoh" / "events.jsonl")
     assert sorted(zenoh_moves) == sorted(sim_moves) == list(range(1, FIG6_ROBOTS + 1))
     for robot, trace in sim_moves.items():
-        assert zenoh_moves[robot] == trace, f"robot {robot}: first difference at move " + str(
-            next(i for i, (a, b) in enumerate(zip(zenoh_moves[robot] + [None], trace + [None],
-                                                   strict=False)) if a != b)
+        got = zenoh_moves[robot]
+        first = next((i for i, (a, b) in enumerate(zip(got, trace, strict=False)) if a != b),
+                     min(len(got), len(trace)))
+        assert got == trace, (
+            f"robot {robot}: {len(got)} moves over Zenoh, {len(trace)} in the simulation; first "
+            f"difference at move {first}: {got[first:first + 3]} vs {trace[first:first + 3]}"
         )
 
 
@@ -253,7 +257,9 @@ def test_sigterm_stops_sweepteam_run_and_every_process_it_started(tmp_path: Path
     argv = [*sweepteam_command(), "run", "--map", "fig6", "--robots", "4", "--mode", "free",
             "--step-period", "0.1", "--out", str(out), "--quiet", "--timeout", "60"]
     with (tmp_path / "run.log").open("wb") as log:
-        proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT)
+        proc = subprocess.Popen(
+            argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT
+        )
     try:
         deadline = time.monotonic() + 60
         pids: list[int] = []
@@ -327,7 +333,7 @@ async def test_watch_positions_example_prints_a_running_teams_positions(tmp_path
                 watcher.terminate()  # our own child, by pid
             _, err = await watcher.communicate()
         outcome = await team.wait_done(timeout_s=80)
-    assert not err.strip() or b"Traceback" not in err, err.decode()
+    assert b"Traceback" not in err, err.decode()
     assert lines, "watch_positions.py printed nothing"
     assert seen == set(range(1, FIG6_ROBOTS + 1)), lines[:20]
     for line in lines:
@@ -352,12 +358,18 @@ def readme_python_block(title: str) -> str:
     return match.group(1)
 
 
-def test_readme_shows_watch_positions_in_full() -> None:
+def test_readme_shows_watch_positions_in_full_and_it_needs_no_sweepteam() -> None:
+    import ast
+
     shown = readme_python_block("## Wire contract")
     assert shown == WATCH_POSITIONS.read_text()
-    assert "sweepteam" not in re.sub(r"[\"'].*?[\"']|#.*", "", shown).replace("import", ""), (
-        "the example must not import sweepteam"
-    )
+    imported = {
+        alias.name.split(".")[0]
+        for node in ast.walk(ast.parse(shown))
+        if isinstance(node, ast.Import | ast.ImportFrom)
+        for alias in (node.names if isinstance(node, ast.Import) else [ast.alias(node.module or "")])
+    }
+    assert imported == {"sys", "time", "msgpack", "zenoh"}
 
 
 def test_readme_wire_contract_names_every_message_field() -> None:
