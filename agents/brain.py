@@ -31,7 +31,7 @@ from agents.core.backtracking import (
     find_backtracking_points,
     find_frontier_points,
 )
-from agents.core.boustrophedon import next_boustrophedon_cell
+from agents.core.boustrophedon import next_boustrophedon_cell, next_greedy_cell, next_tidy_cell
 from agents.core.following import Step, route_steps, segment_distance, segment_heading, wrap_angle
 from agents.core.grid import Cell, CoverageModel, RobotId, neighbours4
 from agents.core.priority import resolve_claims, resolve_reservations
@@ -55,7 +55,10 @@ from bus.schemas import (
     Tick,
 )
 
-STRATEGIES = ("paper",)
+# paper: the algorithm as published (with DESIGN.md's decisions); greedy: the baseline every
+# reviewer asks for (nearest uncovered cell, no boustrophedon, no corners); improved: ours
+# (goals go to the closest bidder, and a robot leaves alone goals nearer a sweeping robot).
+STRATEGIES = ("paper", "greedy", "improved")
 _TRAIL = 4
 
 
@@ -147,6 +150,9 @@ class RobotBrain:
         self._hold_ticks = 0
         self._avoid_goals: dict[Cell, int] = {}  # goal -> tick until which it is skipped
         self._giveups: dict[Cell, int] = {}  # goal -> how often we gave it up, blocked
+        self._goal_cost = 0.0
+        self._left_to_sweepers = False
+        self._last_step: Cell = (-1, 0)  # greedy: keep going the way we went
         self._settled = False
         self._was_settled = False  # what Pose(t) said: settled since the previous tick
         self._settled_steps = 0
@@ -458,6 +464,7 @@ class RobotBrain:
             beta = segment_heading(self.cell, cell)
         self.turn_total += abs(wrap_angle(beta - self.heading))  # Eq. 6
         self.heading = beta
+        self._last_step = (cell[0] - self.cell[0], cell[1] - self.cell[1])
         self.cell = cell
         self.point = step.point
         self.path_length += step.length
@@ -495,7 +502,12 @@ class RobotBrain:
                     continue
                 break
             if self.mode == SWEEPING:
-                nxt = next_boustrophedon_cell(self.model, self.cell, occupied)
+                if self.config.strategy == "greedy":
+                    nxt = next_greedy_cell(self.model, self.cell, self._last_step, occupied)
+                elif self.config.strategy == "improved":
+                    nxt = next_tidy_cell(self.model, self.cell, occupied)
+                else:
+                    nxt = next_boustrophedon_cell(self.model, self.cell, occupied)
                 if nxt is not None:
                     step = Step(
                         cell=nxt, point=(float(nxt[0]), float(nxt[1])), length=1.0, waypoint=0
@@ -544,6 +556,7 @@ class RobotBrain:
             goal=self.goal,
             mode=self.mode,
             ahead=ahead if self.mode in (BACKTRACKING, YIELDING) else (),
+            goal_cost=round(self._goal_cost, 6) if self.goal is not None else 0.0,
         )
         self._send(self._my_reserve)
         self._phase_msg = self._my_reserve
@@ -568,15 +581,23 @@ class RobotBrain:
         sweeping = [p.cell for p in others.values() if p.mode == SWEEPING]
         claimed = [p.goal for p in others.values() if p.goal is not None]
         claimed += [g for g, until in self._avoid_goals.items() if until >= self._tick]
-        points = exclude_candidates(
-            find_backtracking_points(self.model, self.config.corner_rule),
-            sweeping=sweeping,
-            claimed=claimed,
-            occupied=occupied,
+        frontier = find_frontier_points(self.model)
+        corners = frontier if self.config.strategy == "greedy" else find_backtracking_points(
+            self.model, self.config.corner_rule
         )
-        fallback = exclude_candidates(
-            find_frontier_points(self.model), sweeping=sweeping, claimed=claimed, occupied=occupied
-        )
+        points = exclude_candidates(corners, sweeping=sweeping, claimed=claimed, occupied=occupied)
+        fallback = exclude_candidates(frontier, sweeping=sweeping, claimed=claimed, occupied=occupied)
+        self._left_to_sweepers = False
+        if self.config.strategy == "improved" and sweeping:
+            # leave a goal to a sweeping robot that is nearer to it than we are: it will most
+            # likely sweep it before we get there (the paper's "goal lost" chases)
+            def mine(g: Cell) -> bool:
+                d = math.dist(self.cell, g)
+                return all(math.dist(s, g) >= d for s in sweeping)
+
+            kept_points, kept_fallback = [g for g in points if mine(g)], [g for g in fallback if mine(g)]
+            self._left_to_sweepers = len(kept_fallback) < len(fallback)
+            points, fallback = kept_points, kept_fallback
         return points, fallback
 
     def _passable(self, occupied: set[Cell] | None) -> np.ndarray:
@@ -610,8 +631,11 @@ class RobotBrain:
         if plan is None:
             self._release_goal()
             self.route, self.route_index = [], 0
-            # Nothing left that we can reach (a goal skipped for a while is not "nothing").
-            self._settled = not any(u >= self._tick for u in self._avoid_goals.values())
+            # Nothing left that we can reach (a goal skipped for a while, or left to a sweeping
+            # robot, is not "nothing").
+            self._settled = not self._left_to_sweepers and not any(
+                u >= self._tick for u in self._avoid_goals.values()
+            )
             self._set_mode(IDLE)
             return
         self._settled = False
@@ -634,6 +658,7 @@ class RobotBrain:
             return
         self._start_route(plan.waypoints, BACKTRACKING)
         self.goal = plan.goal
+        self._goal_cost = plan.cost
         self._goal_announce_needed = True
         self._claim_path = tuple(plan.waypoints)
 
@@ -805,7 +830,10 @@ class RobotBrain:
             if p.reserve is not None and p.reserve.tick == self._tick
         }
         reserves[self.robot] = self._my_reserve
-        goal_winners = resolve_claims({r: res.goal for r, res in reserves.items()})
+        goal_winners = resolve_claims(
+            {r: res.goal for r, res in reserves.items()},
+            {r: res.goal_cost for r, res in reserves.items()} if self.config.strategy == "improved" else None,
+        )
         proposals = {
             r: (None if res.goal is not None and goal_winners.get(res.goal) != r else res.next)
             for r, res in reserves.items()

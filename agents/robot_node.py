@@ -15,7 +15,7 @@ import sys
 import time
 from dataclasses import dataclass
 
-from agents.brain import BrainConfig, RobotBrain
+from agents.brain import STRATEGIES, BrainConfig, RobotBrain
 from agents.core.grid import Cell
 from agents.core.theta_star import warm_up_planner
 from bus.codec import DropCounter
@@ -322,7 +322,7 @@ def build_parser() -> OneLineParser:
     p.add_argument("--mode", choices=("lockstep", "free"), default="lockstep")
     p.add_argument("--step-period", type=float, default=0.05, help="free mode: seconds per step")
     p.add_argument("--corner-rule", choices=("relaxed", "strict"), default="relaxed")
-    p.add_argument("--strategy", choices=("paper",), default="paper")
+    p.add_argument("--strategy", choices=STRATEGIES, default="paper")
     p.add_argument("--join-timeout", type=float, default=60.0, help="longest wait for the world (s)")
     p.add_argument("--chaos", default=None, metavar="SPEC",
                    help='seeded chaos on what this robot publishes, e.g. "drop=0.1,families=pose,seed=3"')

@@ -85,6 +85,7 @@ class Reserve:
     goal: Cell | None = None
     mode: str = SWEEPING
     ahead: tuple[Cell, ...] = ()
+    goal_cost: float = 0.0  # planned path length to `goal` (the "improved" strategy bids with it)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

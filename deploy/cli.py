@@ -12,6 +12,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from agents.brain import STRATEGIES
 from agents.core.backtracking import CORNER_RULES
 from deploy.scenario import PLACEMENTS, ScenarioError, build_scenario
 
@@ -41,7 +42,8 @@ def _add_scenario_flags(p: argparse.ArgumentParser) -> None:
         default="relaxed",
         help="backtracking points: relaxed = mu(s) >= 1 (default), strict = mu(s) > 1",
     )
-    p.add_argument("--strategy", choices=("paper",), default="paper")
+    p.add_argument("--strategy", choices=STRATEGIES, default="paper",
+                   help="paper (default), greedy (baseline: nearest uncovered cell), improved (ours)")
     p.add_argument("--out", type=Path, default=None, help="output directory (default out/<map>)")
     p.add_argument("--max-ticks", type=int, default=None, help="give up after this many steps")
 
@@ -70,6 +72,29 @@ def build_parser() -> argparse.ArgumentParser:
 
     for name, what in NODE_COMMANDS.items():
         sub.add_parser(name, help=what, add_help=False)
+
+    p = sub.add_parser("check", help="check a run directory's invariants offline (events.jsonl)")
+    p.add_argument("run_dir", type=Path, help="a directory written by sim, run or faults")
+    p.add_argument(
+        "--window-ticks", type=int, default=None,
+        help="longest a goal may be held by two live robots (default 3 ticks)",
+    )
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+
+    p = sub.add_parser("faults", help="fault-injection experiments on real processes (report.md)")
+    p.add_argument(
+        "--scenario", action="append", default=None, metavar="NAME",
+        help="a scenario, 'all', or a comma-separated list (repeatable; default all)",
+    )
+    p.add_argument("--map", default="fig6", help="built-in map name or a map file (default fig6)")
+    p.add_argument("--robots", type=int, default=4, help="team size (default 4)")
+    p.add_argument("--placement", choices=PLACEMENTS, default="corners", help="where robots start")
+    p.add_argument("--seeds", type=int, default=1, help="runs per scenario, seeds 0..K-1 (default 1)")
+    p.add_argument("--out", type=Path, default=Path("out/faults"), help="output directory")
+    p.add_argument("--timeout", type=float, default=120.0, help="longest one run may take (s)")
+    p.add_argument("--mode", choices=("lockstep", "free"), default="lockstep")
+    p.add_argument("--list", action="store_true", help="list the scenarios and their criteria")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
 
     p = sub.add_parser("bench", help="measure the planner (and later the simulator and bus)")
     p.add_argument("what", nargs="?", choices=("planner",), default="planner")
@@ -260,7 +285,42 @@ async def _run_team(team, *, quiet: bool) -> int:
     return EXIT_COMPLETE if outcome.exit_code == 0 and outcome.complete else EXIT_INCOMPLETE
 
 
-_COMMANDS = {"maps": _cmd_maps, "sim": _cmd_sim, "run": _cmd_run, "bench": _cmd_bench}
+def _cmd_check(args: argparse.Namespace) -> int:
+    from deploy.checker import DEFAULT_WINDOW_TICKS, CheckerError, check_run, format_report
+
+    window = DEFAULT_WINDOW_TICKS if args.window_ticks is None else args.window_ticks
+    if window < 0:
+        raise UsageError(f"sweepteam check: error: --window-ticks must be >= 0, got {window}")
+    try:
+        report = check_run(args.run_dir, window_ticks=window)
+    except CheckerError as err:
+        print(f"sweepteam check: error: {err}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    print(json.dumps(report.as_dict(), indent=2) if args.json else format_report(report))
+    return EXIT_COMPLETE if report.ok else EXIT_INCOMPLETE
+
+
+def _cmd_faults(args: argparse.Namespace) -> int:
+    from deploy.faults import FaultsError, format_scenarios, run_faults_command
+
+    if args.list:
+        print(format_scenarios())
+        return EXIT_COMPLETE
+    try:
+        return run_faults_command(
+            scenarios=args.scenario or ["all"], map_name=args.map, robots=args.robots,
+            placement=args.placement, seeds=args.seeds, out=args.out, timeout_s=args.timeout,
+            mode=args.mode, quiet=args.quiet,
+        )
+    except FaultsError as err:
+        print(f"sweepteam faults: error: {err}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+
+_COMMANDS = {
+    "maps": _cmd_maps, "sim": _cmd_sim, "run": _cmd_run, "bench": _cmd_bench,
+    "check": _cmd_check, "faults": _cmd_faults,
+}
 
 if __name__ == "__main__":
     sys.exit(main())

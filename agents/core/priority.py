@@ -10,10 +10,14 @@ from collections.abc import Mapping
 from agents.core.grid import Cell, RobotId
 
 
-def resolve_claims(claims: Mapping[RobotId, Cell | None]) -> dict[Cell, RobotId]:
-    """Each claimed goal goes to the lowest id that claims it."""
+def resolve_claims(
+    claims: Mapping[RobotId, Cell | None], costs: Mapping[RobotId, float] | None = None
+) -> dict[Cell, RobotId]:
+    """Each claimed goal goes to the lowest id that claims it (paper section 3.1), or, given
+    `costs`, to the claimant with the shortest path to it, the lowest id breaking ties."""
     winners: dict[Cell, RobotId] = {}
-    for robot in sorted(claims):
+    order = sorted(claims, key=lambda r: (round(costs.get(r, 0.0), 6), r)) if costs else sorted(claims)
+    for robot in order:
         goal = claims[robot]
         if goal is not None and goal not in winners:
             winners[goal] = robot
