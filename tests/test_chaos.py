@@ -220,8 +220,9 @@ def test_parse_chaos_spec_reads_every_key() -> None:
         pytest.param("drop=0.2", (ChaosConfig(drop=0.2), 0), id="seed_defaults_to_0"),
         pytest.param("delay=0.01", (ChaosConfig(delay_s=(0.01, 0.01)), 0), id="fixed_delay"),
         pytest.param("duplicate=1, seed=9", (ChaosConfig(duplicate=1.0), 9), id="alias_spaces"),
-        pytest.param("reorder=0.5,hold=0.1", (ChaosConfig(reorder=0.5, reorder_hold_s=0.1), 0),
-                     id="hold"),
+        pytest.param(
+            "reorder=0.5,hold=0.1", (ChaosConfig(reorder=0.5, reorder_hold_s=0.1), 0), id="hold"
+        ),
         pytest.param("drop=0.1,families=all", (ChaosConfig(drop=0.1), 0), id="all_families"),
     ],
 )

@@ -363,12 +363,12 @@ def test_readme_shows_watch_positions_in_full_and_it_needs_no_sweepteam() -> Non
 
     shown = readme_python_block("## Wire contract")
     assert shown == WATCH_POSITIONS.read_text()
-    imported = {
-        alias.name.split(".")[0]
-        for node in ast.walk(ast.parse(shown))
-        if isinstance(node, ast.Import | ast.ImportFrom)
-        for alias in (node.names if isinstance(node, ast.Import) else [ast.alias(node.module or "")])
-    }
+    imported: set[str] = set()
+    for node in ast.walk(ast.parse(shown)):
+        if isinstance(node, ast.Import):
+            imported.update(alias.name.split(".")[0] for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            imported.add((node.module or "").split(".")[0])
     assert imported == {"sys", "time", "msgpack", "zenoh"}
 
 

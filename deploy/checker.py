@@ -1,0 +1,726 @@
+"""The offline checker: does a run directory's `events.jsonl` + `result.json` keep the team's
+invariants? (`sweepteam check RUN_DIR`; `sweepteam faults` runs it on every run.)
+
+Invariants, each checked from the files alone (the map is loaded from `result.json`'s
+``map_source`` when it can be, for the obstacle and coverage checks):
+
+``collision``
+    No two bodies in one cell. Positions are replayed from the start cells (`result.json`
+    ``robots[].start``, or the simulator's ``start`` events) and the granted ``move`` events;
+    a robot's body is on the floor from its first event on, and a dead robot's body stays where
+    it died. Moves are applied tick by tick (one tick = consecutive move events with one
+    ``tick``), and occupancy is checked after each tick.
+``swap``
+    No two robots exchanging cells in one tick.
+``ungranted``
+    Every position change is a granted move: each move event (granted or not) starts where the
+    replay has the robot, a granted move goes to one of the 8 neighbours, and not into an
+    obstacle. (A move whose ``src`` is not where the robot is means it got there without a
+    grant, or events are missing.)
+``double_goal``
+    No goal held by two live robots for more than ``window_ticks`` ticks. A claim (``claim``
+    with a goal; the simulator's ``backtrack`` to a goal other than its start) holds until that
+    robot's release (``release``; the simulator's ``arrived``/``goal_lost``/``claim_lost``/
+    ``yield``/``replan_blocked``/``rejoin``/``done`` or a ``mode`` change away from
+    backtracking), its next claim, or its ``lost`` event. A robot that comes back ``alive``
+    on the same Zenoh session (a zombie: same ``zid`` in the events) holds its old claim again
+    until it releases it. If claim events carry ``seq`` (and ``inc``), a robot's stale claim
+    events (lower ``(inc, seq)`` than one already applied) are ignored.
+``coverage``
+    Every reachable cell is covered or explained: `result.json`'s ``coverage`` is 1.0, or each
+    cell the replay did not cover is unreachable for the survivors (cut off by dead robots'
+    bodies, or no robot survived). Cells no start can reach are not counted (``unreachable``).
+
+World refusals (``collisions`` in `result.json`) are reported, not judged: the world refusing
+a move is the last line of defence working; `sweepteam faults` demands zero separately.
+
+Ticks restart at 0 when the world restarts: the checker keeps one increasing tick ("epoch"
+offset) so that windows stay meaningful across a restart.
+
+Exit codes of the command: 0 all invariants hold, 1 some are violated, 2 the directory cannot
+be read (one line naming what is wrong).
+"""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "DEFAULT_WINDOW_TICKS",
+    "INVARIANTS",
+    "CheckReport",
+    "CheckerError",
+    "Violation",
+    "check_events",
+    "check_run",
+    "format_report",
+]
+
+Cell = tuple[int, int]
+DEFAULT_WINDOW_TICKS = 3
+INVARIANTS = ("collision", "swap", "ungranted", "double_goal", "coverage")
+_TITLES = {
+    "collision": "no two robots in one cell",
+    "swap": "no swap",
+    "ungranted": "every move granted",
+    "double_goal": "no goal held twice",
+    "coverage": "covered or explained",
+}
+_SIM_RELEASES = frozenset(
+    {"arrived", "goal_lost", "claim_lost", "yield", "replan_blocked", "rejoin", "done"}
+)
+_WORLD_RESTART_DROP = 2  # move ticks going back by more than this: a new world's clock
+_EXAMPLES = 4  # violations shown per invariant in the text report
+
+
+class CheckerError(Exception):
+    """The run directory cannot be checked; the message is one line."""
+
+
+@dataclass(frozen=True, slots=True)
+class Violation:
+    invariant: str  # one of INVARIANTS
+    tick: int | None
+    robots: tuple[int, ...]
+    detail: str
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "invariant": self.invariant,
+            "tick": self.tick,
+            "robots": list(self.robots),
+            "detail": self.detail,
+        }
+
+
+@dataclass(slots=True)
+class CheckReport:
+    run_dir: str
+    source: str  # "sim" | "run"
+    window_ticks: int
+    violations: list[Violation] = field(default_factory=list)
+    facts: dict[str, Any] = field(default_factory=dict)  # what was replayed, for the report
+    notes: list[str] = field(default_factory=list)  # what the checker could not judge, and why
+
+    @property
+    def ok(self) -> bool:
+        return not self.violations
+
+    def count(self, invariant: str) -> int:
+        return sum(1 for v in self.violations if v.invariant == invariant)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "run_dir": self.run_dir,
+            "source": self.source,
+            "ok": self.ok,
+            "window_ticks": self.window_ticks,
+            "counts": {name: self.count(name) for name in INVARIANTS},
+            "violations": [v.as_dict() for v in self.violations],
+            "facts": self.facts,
+            "notes": self.notes,
+        }
+
+
+# --- reading ---------------------------------------------------------------------------------
+
+
+def read_run_dir(run_dir: str | Path) -> tuple[list[dict], dict, list[str]]:
+    """(events, result, notes) of a run directory; CheckerError (one line) when unreadable."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise CheckerError(f"{run_dir}: not a directory")
+    notes: list[str] = []
+    result_path, events_path = run_dir / "result.json", run_dir / "events.jsonl"
+    for path in (result_path, events_path):
+        if not path.is_file():
+            raise CheckerError(f"{run_dir}: no {path.name} (is this a sweepteam run directory?)")
+    try:
+        result = json.loads(result_path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise CheckerError(f"{result_path}: not valid JSON ({err})") from None
+    if not isinstance(result, dict) or not isinstance(result.get("robots"), list):
+        raise CheckerError(f"{result_path}: no 'robots' list")
+    try:
+        text = events_path.read_text()
+    except (OSError, UnicodeDecodeError) as err:
+        raise CheckerError(f"{events_path}: cannot read ({err})") from None
+    lines = text.splitlines()
+    events: list[dict] = []
+    for number, line in enumerate(lines, start=1):
+        if not line.strip():
+            continue
+        try:
+            event = json.loads(line)
+        except json.JSONDecodeError:
+            if number == len(lines) and not text.endswith("\n"):
+                notes.append(f"events.jsonl: last line {number} is truncated; ignored")
+                continue
+            raise CheckerError(f"{events_path}:{number}: not a JSON object") from None
+        if not isinstance(event, dict) or not isinstance(event.get("event"), str):
+            raise CheckerError(f"{events_path}:{number}: not an event (no 'event' field)")
+        events.append(event)
+    return events, result, notes
+
+
+def _load_free(result: dict) -> np.ndarray | None:
+    source = result.get("map_source") or result.get("map")
+    if not isinstance(source, str) or not source:
+        return None
+    from sim_world.maps import MapError, load_map
+
+    try:
+        return load_map(source.removeprefix("builtin:")).free
+    except (MapError, OSError, ValueError):
+        return None
+
+
+# --- checking --------------------------------------------------------------------------------
+
+
+def _cell(value: Any) -> Cell | None:
+    if (
+        isinstance(value, list | tuple)
+        and len(value) == 2
+        and all(isinstance(v, int) for v in value)
+    ):
+        return int(value[0]), int(value[1])
+    return None
+
+
+@dataclass(slots=True)
+class _Claim:
+    goal: Cell
+    since: int
+
+
+@dataclass(slots=True)
+class _ClaimTracker:
+    """Claim intervals per goal, with liveness (module docstring, ``double_goal``)."""
+
+    intervals: dict[Cell, list[tuple[int, int, int]]] = field(
+        default_factory=lambda: defaultdict(list)
+    )
+    holding: dict[int, _Claim] = field(default_factory=dict)
+    suspended: dict[int, tuple[Cell, str | None]] = field(default_factory=dict)  # lost robots
+    live: dict[int, bool] = field(default_factory=dict)
+    zid: dict[int, str | None] = field(default_factory=dict)
+    order: dict[int, tuple[int, int]] = field(default_factory=dict)  # last (inc, seq) applied
+    claims: int = 0
+    stale: int = 0
+
+    def _end(self, robot: int, now: int) -> Cell | None:
+        claim = self.holding.pop(robot, None)
+        if claim is None:
+            return None
+        self.intervals[claim.goal].append((robot, claim.since, now))
+        return claim.goal
+
+    def is_fresh(self, robot: int, event: dict) -> bool:
+        seq = event.get("seq")
+        if not isinstance(seq, int):
+            return True
+        inc = event.get("inc", 0)
+        key = (inc if isinstance(inc, int) else 0, seq)
+        if robot in self.order and key <= self.order[robot]:
+            self.stale += 1
+            return False
+        self.order[robot] = key
+        return True
+
+    def claim(self, robot: int, goal: Cell, now: int) -> None:
+        self._end(robot, now)
+        self.suspended.pop(robot, None)
+        self.claims += 1
+        if self.live.get(robot, True):
+            self.holding[robot] = _Claim(goal, now)
+        else:  # claimed while presumed dead: it counts from when the robot is live again
+            self.suspended[robot] = (goal, self.zid.get(robot))
+
+    def release(self, robot: int, now: int) -> None:
+        self._end(robot, now)
+        self.suspended.pop(robot, None)
+
+    def lost(self, robot: int, now: int) -> None:
+        goal = self._end(robot, now)
+        if goal is not None:
+            self.suspended[robot] = (goal, self.zid.get(robot))
+        self.live[robot] = False
+
+    def alive(self, robot: int, zid: str | None, now: int) -> None:
+        self.live[robot] = True
+        previous = self.zid.get(robot)
+        self.zid[robot] = zid
+        held = self.suspended.pop(robot, None)
+        # Same session back (a zombie): it still holds what it held until it says otherwise.
+        # A new session is a new process: it starts with no claim.
+        if held is not None and zid is not None and held[1] == zid and previous == zid:
+            self.holding[robot] = _Claim(held[0], now)
+
+    def close(self, now: int) -> None:
+        for robot in list(self.holding):
+            self._end(robot, now)
+
+    def overlaps(self) -> list[tuple[Cell, int, int, int, int]]:
+        """(goal, robot_a, robot_b, from_tick, ticks) for every pair of overlapping holds."""
+        found = []
+        for goal, spans in self.intervals.items():
+            spans = sorted(spans, key=lambda s: (s[1], s[0]))
+            for i, (ra, sa, ea) in enumerate(spans):
+                for rb, sb, eb in spans[i + 1 :]:
+                    if rb == ra or sb > ea:
+                        continue
+                    start, end = max(sa, sb), min(ea, eb)
+                    if end >= start:
+                        found.append((goal, min(ra, rb), max(ra, rb), start, end - start))
+        return found
+
+
+def check_events(
+    events: Sequence[dict],
+    result: dict,
+    *,
+    free: np.ndarray | None = None,
+    window_ticks: int = DEFAULT_WINDOW_TICKS,
+    run_dir: str = "",
+    notes: Iterable[str] = (),
+) -> CheckReport:
+    """Check the invariants of one run given as data (`check_run` reads a directory)."""
+    if window_ticks < 0:
+        raise ValueError(f"window_ticks must be >= 0, not {window_ticks}")
+    is_sim = result.get("mode") == "sim" or any(e.get("event") == "start" for e in events)
+    report = CheckReport(
+        run_dir=run_dir, source="sim" if is_sim else "run", window_ticks=window_ticks
+    )
+    report.notes.extend(notes)
+    violations = report.violations
+
+    starts: dict[int, Cell] = {}
+    alive_at_end: dict[int, bool] = {}
+    ends: dict[int, Cell] = {}
+    for rec in result.get("robots", []):
+        if not isinstance(rec, dict) or not isinstance(rec.get("id"), int):
+            continue
+        cell = _cell(rec.get("start"))
+        if cell is not None:
+            starts[rec["id"]] = cell
+        end = _cell(rec.get("end"))
+        if end is not None:
+            ends[rec["id"]] = end
+        alive_at_end[rec["id"]] = bool(rec.get("alive", True))
+    for e in events:
+        if e.get("event") == "start" and isinstance(e.get("robot"), int):
+            cell = _cell(e.get("cell"))
+            if cell is not None:
+                starts.setdefault(e["robot"], cell)
+
+    explicit_claims = any(e.get("event") in ("claim", "release") for e in events)
+    positions: dict[int, Cell] = {}  # bodies on the floor
+    covered: set[Cell] = set()
+    claims = _ClaimTracker()
+    granted = refused = 0
+    offset, last_move_tick, mono = 0, None, 0
+    group_tick: int | None = None
+    group_moves: list[tuple[int, Cell, Cell]] = []
+    unknown_start: set[int] = set()
+    # On the floor from the start: robots whose first event is at tick 0 or is a move (or that
+    # have no event at all). A late joiner lands at its start with its first event other than
+    # `alive`.
+    first: dict[int, dict] = {}
+    for e in events:
+        if isinstance(e.get("robot"), int) and e["robot"] > 0:
+            first.setdefault(e["robot"], e)
+    initial = [
+        r
+        for r in sorted(set(starts) | set(first))
+        if r not in first or first[r].get("event") in ("move", "start") or not first[r].get("tick")
+    ]
+
+    def place(robot: int, tick: int | None, at: Cell | None = None) -> None:
+        if robot in positions or robot <= 0:
+            return
+        if at is not None:
+            starts.setdefault(robot, at)
+        start = starts.get(robot)
+        if start is None:
+            return
+        others = sorted(r for r, c in positions.items() if c == start and r not in resync)
+        if others:
+            violations.append(
+                Violation(
+                    "collision",
+                    tick,
+                    (*others, robot),
+                    f"robot {robot} appears at {start}, where robot {others[0]} is",
+                )
+            )
+        positions[robot] = start
+        covered.add(start)
+
+    resync: set[int] = set()
+
+    def resync_from(event: dict, tick: int | None) -> None:
+        """A restarted monitor wrote this file: it saw nothing before `tick`. Take the positions
+        from the event if it has them, else from each robot's next move."""
+        known = event.get("positions")
+        report.facts["monitor_restarts"] = report.facts.get("monitor_restarts", 0) + 1
+        if isinstance(known, list) and known:
+            positions.clear()
+            for item in known:
+                if isinstance(item, list | tuple) and len(item) == 3:
+                    positions[int(item[0])] = (int(item[1]), int(item[2]))
+                    covered.add(positions[int(item[0])])
+            report.notes.append(
+                f"events before tick {tick} are missing (a restarted monitor); positions taken "
+                "from its monitor_rebuilt event"
+            )
+            return
+        resync.update(positions)
+        resync.update(starts)
+        report.notes.append(
+            f"events before tick {tick} are missing (a restarted monitor) and monitor_rebuilt "
+            "has no positions: each robot's position is re-synchronised from its next move "
+            "(bodies that never move again are not checked)"
+        )
+
+    def end_group() -> None:
+        nonlocal group_moves
+        if not group_moves:
+            return
+        tick = group_tick
+        moved = {(robot, src, dst) for robot, src, dst in group_moves}
+        by_src = {(src, dst): robot for robot, src, dst in moved}
+        for robot, src, dst in sorted(moved):
+            other = by_src.get((dst, src))
+            if other is not None and other > robot:
+                violations.append(
+                    Violation(
+                        "swap",
+                        tick,
+                        (robot, other),
+                        f"robots {robot} and {other} swapped {src} <-> {dst}",
+                    )
+                )
+        cells: dict[Cell, list[int]] = defaultdict(list)
+        for robot, cell in positions.items():
+            if robot not in resync:  # where it is is unknown until its next move
+                cells[cell].append(robot)
+        movers = {robot for robot, _, _ in moved}
+        for cell, robots in cells.items():
+            if len(robots) > 1 and movers & set(robots):
+                violations.append(
+                    Violation(
+                        "collision",
+                        tick,
+                        tuple(sorted(robots)),
+                        f"robots {', '.join(map(str, sorted(robots)))} in cell {cell}",
+                    )
+                )
+        group_moves = []
+
+    for robot in initial:
+        place(robot, 0)
+    for e in events:
+        kind = e.get("event")
+        robot = e.get("robot")
+        tick = e.get("tick") if isinstance(e.get("tick"), int) else None
+        if kind == "move":
+            if tick is not None:
+                if last_move_tick is not None and tick < last_move_tick - _WORLD_RESTART_DROP:
+                    offset += last_move_tick + 1  # a new world: its clock starts again
+                    report.facts["world_restarts"] = report.facts.get("world_restarts", 0) + 1
+                last_move_tick = tick
+                mono = max(mono, tick + offset)
+            if tick != group_tick:
+                end_group()
+                group_tick = tick
+        elif tick is not None:
+            mono = max(mono, tick + offset)
+        if kind == "monitor_rebuilt":
+            end_group()
+            resync_from(e, tick)
+            continue
+        if not isinstance(robot, int) or robot <= 0:
+            continue
+        if kind != "alive":  # (a joiner's token may show before the world has placed it)
+            place(robot, tick, _cell(e.get("src")) if kind == "move" else None)
+
+        if kind == "move":
+            src, dst = _cell(e.get("src")), _cell(e.get("dst"))
+            if src is None or dst is None:
+                report.notes.append(f"tick {tick}: move of robot {robot} without src/dst; ignored")
+                continue
+            here = positions.get(robot)
+            if robot in resync:  # events before a monitor restart are missing: start again here
+                resync.discard(robot)
+                if here is None or here != src:
+                    positions.pop(robot, None)
+                    place(robot, tick, src)
+                    positions[robot] = here = src
+            if here is None:  # no start known: trust the first move
+                unknown_start.add(robot)
+                positions[robot] = here = src
+                covered.add(src)
+            if here != src:
+                violations.append(
+                    Violation(
+                        "ungranted",
+                        tick,
+                        (robot,),
+                        f"robot {robot} moves from {src} but the replay has it at {here} "
+                        "(it got there without a grant, or events are missing)",
+                    )
+                )
+                positions[robot] = here = src
+            if not e.get("granted"):
+                refused += 1
+                continue
+            granted += 1
+            if max(abs(dst[0] - src[0]), abs(dst[1] - src[1])) != 1:
+                violations.append(
+                    Violation(
+                        "ungranted",
+                        tick,
+                        (robot,),
+                        f"robot {robot} jumps {src} -> {dst} (not a neighbour)",
+                    )
+                )
+            elif free is not None and not (
+                0 <= dst[0] < free.shape[0] and 0 <= dst[1] < free.shape[1] and free[dst]
+            ):
+                violations.append(
+                    Violation(
+                        "ungranted",
+                        tick,
+                        (robot,),
+                        f"robot {robot} enters {dst}, an obstacle or off the map",
+                    )
+                )
+            positions[robot] = dst
+            covered.add(dst)
+            group_moves.append((robot, src, dst))
+        elif kind == "claim" or (kind == "backtrack" and not explicit_claims):
+            goal = _cell(e.get("goal"))
+            if not claims.is_fresh(robot, e):
+                continue
+            waypoints = e.get("waypoints") or []
+            first = _cell(waypoints[0]) if waypoints else None
+            if goal is None:
+                claims.release(robot, mono)
+            elif kind == "backtrack" and first == goal:
+                claims.release(robot, mono)  # a new region starts where it stands: no claim
+            else:
+                claims.claim(robot, goal, mono)
+        elif kind == "release":
+            if claims.is_fresh(robot, e):
+                claims.release(robot, mono)
+        elif not explicit_claims and (
+            kind in _SIM_RELEASES or (kind == "mode" and e.get("to") != "backtracking")
+        ):
+            claims.release(robot, mono)
+        elif kind == "lost":
+            claims.lost(robot, mono)
+        elif kind == "alive":
+            zid = e.get("zid") if isinstance(e.get("zid"), str) else None
+            claims.alive(robot, zid, mono)
+    end_group()
+    claims.close(mono)
+
+    # -- goals held twice
+    brief = 0
+    for goal, ra, rb, since, ticks in sorted(claims.overlaps(), key=lambda o: (o[3], o[0])):
+        if ticks > window_ticks:
+            violations.append(
+                Violation(
+                    "double_goal",
+                    since,
+                    (ra, rb),
+                    f"goal {goal} held by robots {ra} and {rb} for {ticks} ticks "
+                    f"(window {window_ticks})",
+                )
+            )
+        else:
+            brief += 1
+
+    # -- coverage
+    coverage = result.get("coverage")
+    coverage_facts: dict[str, Any] = {"result_coverage": coverage}
+    survivors = sorted(r for r, alive in alive_at_end.items() if alive)
+    dead = sorted(r for r, alive in alive_at_end.items() if not alive)
+    if free is not None and starts:
+        try:
+            from sim_world.maps import reachable_mask
+
+            reachable = reachable_mask(free, [starts[r] for r in sorted(starts)])
+        except ValueError as err:
+            report.notes.append(f"coverage: cannot flood the map from the starts ({err})")
+            reachable = None
+    else:
+        reachable = None
+    if reachable is not None:
+        assert free is not None
+        replayed = np.zeros_like(reachable)
+        for r, c in covered:
+            if 0 <= r < replayed.shape[0] and 0 <= c < replayed.shape[1]:
+                replayed[r, c] = True
+        missing = reachable & ~replayed
+        bodies = np.zeros_like(reachable)
+        for r in dead:
+            cell = positions.get(r, ends.get(r))
+            if cell is not None:
+                bodies[cell] = True
+        survivor_cells = [positions.get(r, ends.get(r)) for r in survivors]
+        survivor_cells = [c for c in survivor_cells if c is not None and free[c] and not bodies[c]]
+        for_survivors = (
+            reachable_mask(free & ~bodies, survivor_cells)
+            if survivor_cells
+            else np.zeros_like(free)
+        )
+        unexplained = missing & for_survivors
+        coverage_facts.update(
+            reachable_cells=int(reachable.sum()),
+            replayed_covered=int((replayed & reachable).sum()),
+            uncovered=int(missing.sum()),
+            explained_by_bodies_or_no_survivor=int((missing & ~for_survivors).sum()),
+            unexplained=int(unexplained.sum()),
+        )
+        if isinstance(coverage, int | float) and coverage >= 1.0:
+            if missing.any():
+                report.notes.append(
+                    "coverage: result.json says 1.0 but the replayed moves leave "
+                    f"{int(missing.sum())} reachable cells unvisited (events missing?)"
+                )
+        elif unexplained.any():
+            cells = [tuple(int(v) for v in rc) for rc in np.argwhere(unexplained)[:5]]
+            violations.append(
+                Violation(
+                    "coverage",
+                    None,
+                    tuple(survivors),
+                    f"{int(unexplained.sum())} cells the survivors can reach were never covered, "
+                    f"e.g. {', '.join(map(str, cells))}",
+                )
+            )
+    elif not (isinstance(coverage, int | float) and coverage >= 1.0):
+        report.notes.append("coverage: the map could not be loaded; judged from result.json alone")
+        if not dead:
+            violations.append(
+                Violation(
+                    "coverage",
+                    None,
+                    tuple(survivors),
+                    f"coverage {coverage} < 1.0 and no robot died to explain it",
+                )
+            )
+    coverage_facts.update(
+        unreachable_cells=result.get("unreachable_cells"), dead=dead, survivors=survivors
+    )
+
+    # -- loose ends
+    for robot in sorted(unknown_start):
+        report.notes.append(
+            f"robot {robot}: no start cell in result.json; replayed from its first move"
+        )
+    for robot, end in sorted(ends.items()):
+        here = positions.get(robot)
+        if here is not None and here != end:
+            report.notes.append(
+                f"robot {robot}: result.json end {end} differs from the replayed {here}"
+            )
+    if explicit_claims and not any("zid" in e for e in events if e.get("event") == "alive"):
+        if any(e.get("event") == "lost" for e in events):
+            report.notes.append(
+                "double_goal: alive events carry no zid, so a zombie's old claim is not "
+                "carried over its return (only its new claims are checked)"
+            )
+    report.facts.update(
+        events=len(events),
+        robots=len(set(starts) | set(alive_at_end)),
+        granted_moves=granted,
+        refused_moves=refused,
+        world_refusals=result.get("collisions"),
+        claims=claims.claims,
+        stale_claim_events=claims.stale,
+        brief_double_holds=brief,
+        last_tick=mono,
+        coverage=coverage_facts,
+        verdict=result.get("verdict"),
+    )
+    return report
+
+
+def check_run(run_dir: str | Path, *, window_ticks: int = DEFAULT_WINDOW_TICKS) -> CheckReport:
+    """Read a run directory and check it; CheckerError (one line) when it cannot be read."""
+    events, result, notes = read_run_dir(run_dir)
+    return check_events(
+        events,
+        result,
+        free=_load_free(result),
+        window_ticks=window_ticks,
+        run_dir=str(run_dir),
+        notes=notes,
+    )
+
+
+# --- the report ------------------------------------------------------------------------------
+
+
+def format_report(report: CheckReport) -> str:
+    """One screen: a line per invariant, a few examples of each violation, the notes."""
+    f = report.facts
+    cov = f.get("coverage", {})
+    head = (
+        f"sweepteam check {report.run_dir} ({report.source}: {f.get('robots')} robots, "
+        f"{f.get('events')} events, {f.get('last_tick')} ticks"
+        + (f", verdict {f['verdict']!r}" if f.get("verdict") else "")
+        + ")"
+    )
+    detail = {
+        "collision": f"{f.get('granted_moves')} granted moves replayed",
+        "swap": "",
+        "ungranted": (
+            f"{f.get('refused_moves')} refused moves (world refusals: {f.get('world_refusals')})"
+        ),
+        "double_goal": (
+            f"{f.get('claims')} claims; {f.get('brief_double_holds')} brief double holds "
+            f"(<= {report.window_ticks} ticks)"
+        ),
+        "coverage": (
+            f"coverage {cov.get('result_coverage')}"
+            + (
+                f", {cov['uncovered']} uncovered: "
+                f"{cov['explained_by_bodies_or_no_survivor']} cut off or no survivor, "
+                f"{cov['unexplained']} unexplained"
+                if cov.get("uncovered")
+                else ""
+            )
+            + (f"; dead robots {cov['dead']}" if cov.get("dead") else "")
+        ),
+    }
+    lines = [head]
+    for name in INVARIANTS:
+        n = report.count(name)
+        status = "ok  " if n == 0 else "FAIL"
+        lines.append(f"  {status} {_TITLES[name]:<26} {n:>3} violations  {detail[name]}".rstrip())
+        for v in [v for v in report.violations if v.invariant == name][:_EXAMPLES]:
+            where = f"tick {v.tick}: " if v.tick is not None else ""
+            lines.append(f"         {where}{v.detail}")
+        if n > _EXAMPLES:
+            lines.append(f"         ... and {n - _EXAMPLES} more")
+    for note in report.notes[:6]:
+        lines.append(f"  note: {note}")
+    if len(report.notes) > 6:
+        lines.append(f"  note: ... and {len(report.notes) - 6} more")
+    lines.append(
+        "verdict: all invariants hold"
+        if report.ok
+        else "verdict: VIOLATED " + ", ".join(n for n in INVARIANTS if report.count(n))
+    )
+    return "\n".join(lines)

@@ -1,0 +1,810 @@
+"""Experiments: the paper's section 4 reproduced (`sweepteam experiment paper`) and a strategy
+sweep over maps, team sizes and seeds (`sweepteam experiment sweep`).
+
+Every run is one `sim_world.simulator.simulate` call (deterministic, no bus), described by a
+picklable `RunSpec` and executed by the top-level `run_spec` in a process pool (`spawn`-safe);
+results come back in the order of the specs, whatever order the workers finish in.
+
+Placements and seeds:
+- paper, Fig. 5: `side_by_side_starts` on `fig5`; Fig. 6: `corner_starts` on `fig6`;
+  Fig. 7: `random_starts(free, 4, numpy.random.default_rng(seed))` on `fig6` for seeds
+  base..base+9 (base = --seed, default 0), plus the corner placement of Fig. 6.
+- sweep: seed 0 is the corner placement (`corner_starts`), seed s >= 1 the random placement
+  drawn with `default_rng(s)`; every strategy runs on the same placements.
+The seed is also passed to `SimOptions(seed=...)` and recorded in every result.json, runs.csv row,
+paper.json and sweep.json.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import multiprocessing
+import shutil
+import statistics
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from deploy.scenario import ScenarioError, build_scenario
+from sim_world.maps import MapError, load_map
+from sim_world.plots import LinePanel, LineSeries, render_grouped_bars, render_line_panels
+from sim_world.progress import Progress
+from sim_world.render import robot_colors
+
+# Paper section 4 (Viet, Choi, Chung): coverage path lengths in robot diameters.
+PAPER_FIG5 = (383.91, 416.63)
+PAPER_FIG6 = (192.59, 177.16, 194.12, 193.099)
+FIG7_RUNS = 10
+DEFAULT_WORKERS = 2
+
+SWEEP_COLUMNS = (
+    "map", "robots", "seed", "placement", "strategy", "coverage", "overlap", "makespan",
+    "ideal_makespan", "makespan_ratio", "total_path_length", "balance", "collisions",
+    "wall_time_s", "fallbacks",
+)  # fmt: skip
+# Issue 5's target for `improved` with 4 robots.
+TARGET_OVERLAP = 1.10
+TARGET_MAKESPAN_RATIO = 1.15
+_STRATEGY_RGB = {
+    "paper": (0.12, 0.47, 0.71),
+    "greedy": (0.55, 0.55, 0.55),
+    "improved": (0.84, 0.37, 0.05),
+}
+
+
+class ExperimentError(ValueError):
+    """Bad experiment input; str(err) is one line naming the problem."""
+
+
+# --- one run, in a worker process ---------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class RunSpec:
+    """One simulation: where the robots start, with what strategy, and what to write."""
+
+    map: str
+    robots: int
+    placement: str  # corners | side-by-side | random
+    seed: int
+    strategy: str = "paper"
+    corner_rule: str = "relaxed"
+    out_dir: str | None = None  # write result.json, events.jsonl, coverage.png here
+    title: str = ""  # coverage.png title; "{lengths}" is replaced by the path lengths
+
+
+def run_spec(spec: RunSpec) -> dict[str, Any]:
+    """Run `spec` (top level, so a `spawn` worker can import it); result.json as a dict."""
+    from sim_world.simulator import SimOptions, simulate, write_outputs
+
+    scenario = build_scenario(
+        spec.map, robots=spec.robots, placement=spec.placement, seed=spec.seed
+    )
+    options = SimOptions(
+        seed=spec.seed,
+        corner_rule=spec.corner_rule,
+        strategy=spec.strategy,
+        placement=scenario.placement,
+    )
+    outcome = simulate(scenario.grid_map, list(scenario.starts), options)
+    result = outcome.result
+    if spec.out_dir is not None:
+        lengths = ", ".join(
+            f"R{r['id']} = {r['path_length']:.2f}" for r in result["robots"]
+        )
+        write_outputs(
+            outcome,
+            Path(spec.out_dir),
+            free=scenario.grid_map.free,
+            title=spec.title.replace("{lengths}", lengths),
+        )
+    return result
+
+
+def run_specs(
+    specs: Sequence[RunSpec],
+    *,
+    workers: int = DEFAULT_WORKERS,
+    label: str = "runs",
+    progress: bool | None = None,
+    describe: Callable[[RunSpec], str] | None = None,
+) -> list[dict[str, Any]]:
+    """Results of `specs` in their order; `workers` > 1 runs them in a spawn process pool."""
+    results: list[dict[str, Any] | None] = [None] * len(specs)
+    if not specs:
+        return []
+    with Progress(len(specs), label=label, enabled=progress) as bar:
+        if workers <= 1:
+            for i, spec in enumerate(specs):
+                results[i] = run_spec(spec)
+                bar.update(i + 1, run=describe(spec) if describe else i + 1)
+        else:
+            context = multiprocessing.get_context("spawn")
+            with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+                futures = {pool.submit(run_spec, spec): i for i, spec in enumerate(specs)}
+                for done, future in enumerate(as_completed(futures), start=1):
+                    i = futures[future]
+                    results[i] = future.result()
+                    bar.update(done, run=describe(specs[i]) if describe else done)
+    return [r for r in results if r is not None]
+
+
+# --- figures of one result ----------------------------------------------------------------------
+
+
+def path_lengths(result: dict[str, Any]) -> list[float]:
+    return [float(r["path_length"]) for r in result["robots"]]
+
+
+def balance_of(lengths: Sequence[float]) -> float:
+    """max / min path length (1.0 = perfectly balanced); inf when a robot did not move."""
+    lo, hi = min(lengths), max(lengths)
+    if hi == 0:
+        return 1.0
+    return hi / lo if lo > 0 else math.inf
+
+
+def fallbacks_of(result: dict[str, Any]) -> int:
+    return sum(int(r.get("fallbacks", 0)) for r in result["robots"])
+
+
+# --- the paper ----------------------------------------------------------------------------------
+
+
+@dataclass(slots=True)
+class PaperReport:
+    seed: int
+    fig5: dict[str, Any]
+    fig6: dict[str, Any]
+    fig7: list[dict[str, Any]]  # FIG7_RUNS random placements, then the corner placement
+    fig7_seeds: list[int]
+    strict: dict[str, Any]
+    wall_time_s: float = 0.0
+    files: list[str] = field(default_factory=list)
+
+
+def paper_specs(out_dir: Path, seed: int = 0, runs: int = FIG7_RUNS) -> list[RunSpec]:
+    """Fig. 5, Fig. 6, the Fig. 7 random placements, and Fig. 6 with the literal rule."""
+    specs = [
+        RunSpec(
+            "fig5", 2, "side-by-side", seed, out_dir=str(out_dir / "fig5"),
+            title="Fig. 5 (map fig5): two robots side by side; path lengths {lengths}",
+        ),
+        RunSpec(
+            "fig6", 4, "corners", seed, out_dir=str(out_dir / "fig6"),
+            title="Fig. 6 (map fig6): four robots in the corners; path lengths {lengths}",
+        ),
+    ]
+    specs += [
+        RunSpec("fig6", 4, "random", seed + i, out_dir=str(out_dir / "fig7" / f"seed{seed + i}"),
+                title=f"Fig. 7 run {i + 1} (map fig6, random placement, seed {seed + i}); "
+                "path lengths {lengths}")
+        for i in range(runs)
+    ]
+    specs.append(
+        RunSpec("fig6", 4, "corners", seed, corner_rule="strict",
+                out_dir=str(out_dir / "fig6-strict"),
+                title="Fig. 6 with the literal corner rule mu(s) > 1; path lengths {lengths}")
+    )
+    return specs
+
+
+def run_paper(
+    out_dir: Path,
+    *,
+    seed: int = 0,
+    runs: int = FIG7_RUNS,
+    workers: int = DEFAULT_WORKERS,
+    progress: bool | None = None,
+) -> PaperReport:
+    """Run the paper's section 4 and write the PNGs, result.json files, paper.md and paper.json."""
+    if runs < 1:
+        raise ExperimentError(f"--runs must be at least 1, got {runs}")
+    t0 = time.perf_counter()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    specs = paper_specs(out_dir, seed, runs)
+    results = run_specs(specs, workers=workers, label="paper", progress=progress,
+                        describe=lambda s: f"{s.map}/{s.placement}/{s.seed}")
+    fig5, fig6, strict = results[0], results[1], results[-1]
+    randoms = results[2:-1]
+    report = PaperReport(
+        seed=seed,
+        fig5=fig5,
+        fig6=fig6,
+        fig7=[*randoms, fig6],
+        fig7_seeds=[s.seed for s in specs[2:-1]],
+        strict=strict,
+    )
+    shutil.copyfile(out_dir / "fig5" / "coverage.png", out_dir / "fig5.png")
+    shutil.copyfile(out_dir / "fig6" / "coverage.png", out_dir / "fig6.png")
+    render_fig7(out_dir / "fig7.png", report)
+    report.wall_time_s = round(time.perf_counter() - t0, 2)
+    report.files = ["paper.md", "paper.json", "fig5.png", "fig6.png", "fig7.png",
+                    "fig5/result.json", "fig6/result.json", "fig6-strict/result.json",
+                    *(f"fig7/seed{s}/result.json" for s in report.fig7_seeds)]
+    (out_dir / "paper.md").write_text(format_paper_md(report))
+    (out_dir / "paper.json").write_text(json.dumps(paper_json(report), indent=2) + "\n")
+    return report
+
+
+def render_fig7(path: Path, report: PaperReport) -> None:
+    groups = [str(i + 1) for i in range(len(report.fig7) - 1)] + ["corners"]
+    values = [path_lengths(r) for r in report.fig7]
+    ideal = report.fig6["lower_bound"] / 4
+    render_grouped_bars(
+        path,
+        groups,
+        values,
+        bar_labels=[f"R{k}" for k in range(1, 5)],
+        colors=robot_colors(4),
+        title="Fig. 7 (map fig6): coverage path length of four robots per simulation\n"
+        f"runs 1-{len(groups) - 1}: random placements (seeds "
+        f"{report.fig7_seeds[0]}-{report.fig7_seeds[-1]}); numbers: total of the four",
+        xlabel="simulation",
+        ylabel="coverage path length (cells)",
+        reference=ideal,
+        reference_label="lower bound / 4",
+        highlight=[len(groups) - 1],
+        group_notes=[f"{r['total_path_length']:.0f}" for r in report.fig7],
+    )
+
+
+def _rank(value: float, values: Sequence[float]) -> int:
+    """1 + how many of `values` are strictly smaller (ties share the better rank)."""
+    return 1 + sum(1 for v in values if v < value - 1e-9)
+
+
+def paper_claims(report: PaperReport) -> dict[str, Any]:
+    """The three claims of section 4, checked on our runs."""
+    runs = [report.fig5, *report.fig7]
+    coverages = [r["coverage"] for r in runs]
+    totals = [r["total_path_length"] for r in report.fig7]
+    corner_total = report.fig6["total_path_length"]
+    random_totals = totals[:-1]
+    balances = [balance_of(path_lengths(r)) for r in report.fig7]
+    paper_worst = max(balance_of(PAPER_FIG5), balance_of(PAPER_FIG6))
+    # The claim is qualitative ("approximate"); the yardstick is the paper's own worst balance
+    # rounded up to two decimals (1.096 -> 1.10), and both counts are reported.
+    yardstick = math.ceil(paper_worst * 100 - 1e-9) / 100
+    best_random = int(np.argmin(random_totals))
+    return {
+        "complete": {
+            "runs": len(runs),
+            "complete_runs": sum(1 for c in coverages if c >= 1.0),
+            "min_coverage": min(coverages),
+            "holds": all(c >= 1.0 for c in coverages),
+        },
+        "balanced": {
+            "paper_worst_balance": round(paper_worst, 4),
+            "fig5": round(balance_of(path_lengths(report.fig5)), 4),
+            "fig6": round(balance_of(path_lengths(report.fig6)), 4),
+            "fig7_min": round(min(balances), 4),
+            "fig7_median": round(statistics.median(balances), 4),
+            "fig7_max": round(max(balances), 4),
+            "fig7_within_paper_worst": sum(1 for b in balances if b <= paper_worst + 1e-9),
+            "yardstick": yardstick,
+            "fig7_within_yardstick": sum(1 for b in balances if b <= yardstick + 1e-9),
+            "fig7_runs": len(balances),
+        },
+        "corners_minimum": {
+            "corner_total": corner_total,
+            "rank": _rank(corner_total, totals),
+            "of": len(totals),
+            "best_random_total": random_totals[best_random],
+            "best_random_seed": report.fig7_seeds[best_random],
+            "mean_random_total": round(float(np.mean(random_totals)), 4),
+            "holds": _rank(corner_total, totals) == 1,
+        },
+    }
+
+
+def paper_json(report: PaperReport) -> dict[str, Any]:
+    def brief(r: dict[str, Any]) -> dict[str, Any]:
+        lengths = path_lengths(r)
+        return {
+            "seed": r["seed"], "placement": r["placement"], "corner_rule": r["corner_rule"],
+            "starts": [rec["start"] for rec in r["robots"]], "path_lengths": lengths,
+            "total_path_length": r["total_path_length"], "lower_bound": r["lower_bound"],
+            "overlap": r["overlap"], "balance": round(balance_of(lengths), 4),
+            "coverage": r["coverage"], "makespan": r["makespan"], "fallbacks": fallbacks_of(r),
+            "collisions": r["collisions"],
+        }  # fmt: skip
+
+    return {
+        "seed": report.seed,
+        "fig7_seeds": report.fig7_seeds,
+        "paper": {
+            "fig5": list(PAPER_FIG5), "fig6": list(PAPER_FIG6),
+            "fig5_total": round(sum(PAPER_FIG5), 2), "fig6_total": round(sum(PAPER_FIG6), 2),
+            "fig5_balance": round(balance_of(PAPER_FIG5), 4),
+            "fig6_balance": round(balance_of(PAPER_FIG6), 4),
+        },  # fmt: skip
+        "fig5": brief(report.fig5),
+        "fig6": brief(report.fig6),
+        "fig7": [brief(r) for r in report.fig7],
+        "fig6_strict": brief(report.strict),
+        "claims": paper_claims(report),
+        "wall_time_s": report.wall_time_s,
+    }
+
+
+def _yes(holds: bool) -> str:
+    return "**yes**" if holds else "**no**"
+
+
+def _f(x: float, digits: int = 2) -> str:
+    return "inf" if math.isinf(x) else f"{x:.{digits}f}"
+
+
+def _side_by_side_table(paper: Sequence[float], ours: dict[str, Any]) -> list[str]:
+    lengths = path_lengths(ours)
+    lines = [
+        "| | paper | ours |",
+        "|---|---:|---:|",
+    ]
+    for k, (p, o) in enumerate(zip(paper, lengths, strict=True), start=1):
+        lines.append(f"| robot {k} path length | {p:.2f} | {o:.2f} |")
+    lines += [
+        f"| total path length | {sum(paper):.2f} | {sum(lengths):.2f} |",
+        f"| balance (max / min) | {balance_of(paper):.3f} | {balance_of(lengths):.3f} |",
+        f"| lower bound (reachable cells - robots) | not published | {ours['lower_bound']} |",
+        f"| overlap (total / lower bound) | not computable | {ours['overlap']:.3f} |",
+        f"| coverage | complete (as stated) | {100 * ours['coverage']:.1f}% |",
+        f"| makespan (steps) | not published | {ours['makespan']} |",
+        f"| completeness fallbacks (DESIGN.md 3.2) | - | {fallbacks_of(ours)} |",
+        f"| collisions (world refusals) | - | {ours['collisions']} |",
+    ]
+    return lines
+
+
+def format_paper_md(report: PaperReport) -> str:
+    claims = paper_claims(report)
+    c_complete, c_bal, c_min = claims["complete"], claims["balanced"], claims["corners_minimum"]
+    seeds = report.fig7_seeds
+    n_random = len(seeds)
+    lines = [
+        "# The paper's section 4 on our maps (Figs. 5, 6, 7)",
+        "",
+        "Generated by `sweepteam experiment paper` "
+        f"(seed {report.seed}; strategy `paper`, corner rule `relaxed` = mu(s) >= 1 unless "
+        f"stated; {report.wall_time_s:.1f} s). Fig. 7's random placements are "
+        f"`random_starts(free, 4, numpy.random.default_rng(seed))` for seeds "
+        f"{seeds[0]}..{seeds[-1]}. Every run's result.json records its seed and placement.",
+        "",
+        "**What is comparable.** The paper's 30x30 workspaces are not published; `fig5` and "
+        "`fig6` are 30x30 maps drawn in their spirit (`sweepteam maps --render DIR`). Comparable: "
+        "completeness, the balance of the robots' path lengths (max / min, a ratio that does not "
+        "depend on the floor area), and the ranking of placements by total length. **Not "
+        "comparable:** absolute path lengths and their sums, which scale with the free floor of a "
+        "map we do not have; for the same reason the paper's overlap (total / lower bound) cannot "
+        "be computed. Our lower bound is reachable cells minus the number of robots (each robot "
+        "covers its start cell without moving).",
+        "",
+        "## Fig. 5: two robots side by side on `fig5`",
+        "",
+        "![Fig. 5](fig5.png)",
+        "",
+        *_side_by_side_table(PAPER_FIG5, report.fig5),
+        "",
+        "## Fig. 6: four robots in the corners of `fig6`",
+        "",
+        "![Fig. 6](fig6.png)",
+        "",
+        *_side_by_side_table(PAPER_FIG6, report.fig6),
+        "",
+        f"## Fig. 7: {n_random} random placements and the corner placement on `fig6`",
+        "",
+        "![Fig. 7](fig7.png)",
+        "",
+        "| run | placement | starts (row, col) | R1 | R2 | R3 | R4 | total | balance | overlap "
+        "| coverage | rank of total |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    totals = [r["total_path_length"] for r in report.fig7]
+    for i, r in enumerate(report.fig7):
+        corner = i == len(report.fig7) - 1
+        name = "corners" if corner else f"random, seed {seeds[i]}"
+        starts = " ".join(f"({s[0]},{s[1]})" for s in (rec["start"] for rec in r["robots"]))
+        lengths = path_lengths(r)
+        cells = [
+            "corners" if corner else str(i + 1), name, starts,
+            *(f"{x:.2f}" for x in lengths), f"{r['total_path_length']:.2f}",
+            _f(balance_of(lengths), 3), f"{r['overlap']:.3f}", f"{100 * r['coverage']:.1f}%",
+            f"{_rank(r['total_path_length'], totals)} / {len(totals)}",
+        ]  # fmt: skip
+        if corner:
+            cells = [f"**{c}**" for c in cells]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "## Do the paper's claims hold on our maps?",
+        "",
+        "| claim (paper, section 4) | paper's figures | ours | holds |",
+        "|---|---|---|---|",
+        f"| complete coverage (Figs. 5, 6, 7) | stated for every run | "
+        f"{c_complete['complete_runs']} of {c_complete['runs']} runs (Fig. 5 and the "
+        f"{len(report.fig7)} runs on `fig6`) at 100%; lowest coverage "
+        f"{100 * c_complete['min_coverage']:.1f}% | {_yes(c_complete['holds'])} |",
+        f"| balanced path lengths (\"approximate in each simulation\") | balance "
+        f"{balance_of(PAPER_FIG5):.3f} (Fig. 5), {balance_of(PAPER_FIG6):.3f} (Fig. 6) | "
+        f"{c_bal['fig5']:.3f} (Fig. 5), {c_bal['fig6']:.3f} (Fig. 6); Fig. 7: "
+        f"{c_bal['fig7_min']:.3f} to {_f(c_bal['fig7_max'], 3)}, median "
+        f"{c_bal['fig7_median']:.3f}; {c_bal['fig7_within_yardstick']} of "
+        f"{c_bal['fig7_runs']} runs within {c_bal['yardstick']:.2f} | "
+        f"{_balance_verdict(c_bal)} |",
+        f"| corner placement gives the minimum total length over the random placements | "
+        f"stated (Fig. 6 vs Fig. 7) | corner total {c_min['corner_total']:.2f} ranks "
+        f"{c_min['rank']} of {c_min['of']} (lowest random: {c_min['best_random_total']:.2f}, "
+        f"seed {c_min['best_random_seed']}; mean random {c_min['mean_random_total']:.2f}) | "
+        f"{_yes(c_min['holds'])} |",
+        "",
+        _balance_sentence(c_bal),
+        "",
+        _corner_sentence(c_min, report),
+        "",
+        "## The literal corner rule: mu(s) > 1 (DESIGN.md 3.2)",
+        "",
+        "The paper prints the backtracking condition as mu(s) > 1; an ordinary corner scores "
+        "exactly 1, so the literal rule misses regions and only the completeness check (any "
+        "covered cell with an uncovered 4-neighbour is a candidate) finishes the job. Fig. 6 "
+        "(corners) under both rules:",
+        "",
+        "| corner rule | coverage | completeness fallbacks | total path length | overlap | "
+        "balance | makespan |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for name, r in (("relaxed, mu(s) >= 1 (default)", report.fig6),
+                    ("strict, mu(s) > 1 (the paper's text)", report.strict)):
+        lines.append(
+            f"| {name} | {100 * r['coverage']:.1f}% | {fallbacks_of(r)} | "
+            f"{r['total_path_length']:.2f} | {r['overlap']:.3f} | "
+            f"{_f(balance_of(path_lengths(r)), 3)} | {r['makespan']} |"
+        )
+    lines += [
+        "",
+        f"With the literal rule the completeness fallback fired {fallbacks_of(report.strict)} "
+        f"times (relaxed: {fallbacks_of(report.fig6)}) and coverage is "
+        f"{100 * report.strict['coverage']:.1f}%. Each firing is a robot at an ending point for "
+        "which mu(s) > 1 found no backtracking point while covered cells still had uncovered "
+        "neighbours: without the fallback that robot would have stopped there. Which rule gives "
+        "the shorter total on this map is a property of the map, not a verdict on the rules.",
+        "",
+        "## Files",
+        "",
+        *(f"- `{f}`" for f in report.files),
+        "- each run directory also holds `events.jsonl` and `coverage.png`",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def _balance_verdict(c: dict[str, Any]) -> str:
+    yardstick = c["yardstick"] + 1e-9
+    if c["fig7_within_yardstick"] == c["fig7_runs"] and max(c["fig5"], c["fig6"]) <= yardstick:
+        return "**yes**"
+    if max(c["fig5"], c["fig6"]) <= yardstick:
+        return "**partly**"
+    return "**no**"
+
+
+def _balance_sentence(c: dict[str, Any]) -> str:
+    return (
+        "Balance: the paper calls its lengths \"approximate\"; its own figures put the longest "
+        f"path {100 * (c['paper_worst_balance'] - 1):.1f}% above the shortest (balance "
+        f"{c['paper_worst_balance']:.3f}), so the yardstick is a balance of at most "
+        f"{c['yardstick']:.2f}. Ours: {100 * (c['fig5'] - 1):.1f}% side by side (Fig. 5), "
+        f"{100 * (c['fig6'] - 1):.1f}% from the corners (Fig. 6); from the random placements "
+        f"{c['fig7_within_yardstick']} of {c['fig7_runs']} runs are within {c['yardstick']:.2f} "
+        f"({c['fig7_within_paper_worst']} within the paper's exact {c['paper_worst_balance']:.3f}),"
+        f" the worst at {_f(100 * (c['fig7_max'] - 1), 1)}%."
+    )
+
+
+def _corner_sentence(c: dict[str, Any], report: PaperReport) -> str:
+    gap = 100 * (c["corner_total"] / c["best_random_total"] - 1)
+    if c["holds"]:
+        return (
+            f"Corners: the corner placement's total ({c['corner_total']:.2f}) is the lowest of "
+            f"the {c['of']} runs, {-gap:.1f}% below the best random placement; the claim holds."
+        )
+    return (
+        f"Corners: the corner placement's total ({c['corner_total']:.2f}) ranks {c['rank']} of "
+        f"{c['of']}, {gap:.1f}% above the best random placement (seed {c['best_random_seed']}, "
+        f"{c['best_random_total']:.2f}), yet {_relative(c['corner_total'], c['mean_random_total'])} "
+        "the mean of the random placements: on our map the corners are a good placement but not "
+        "the best one, so the claim does not hold as stated."
+    )
+
+
+def _relative(value: float, reference: float) -> str:
+    pct = 100 * (value / reference - 1)
+    return f"{abs(pct):.1f}% {'below' if pct < 0 else 'above'}"
+
+
+# --- the strategy sweep -------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class SweepConfig:
+    maps: tuple[str, ...]
+    robots: tuple[int, ...]
+    seeds: int  # seeds 0..seeds-1; 0 = corners, s >= 1 = random placement with seed s
+    strategies: tuple[str, ...]
+    corner_rule: str = "relaxed"
+    workers: int = DEFAULT_WORKERS
+
+
+def known_strategies() -> tuple[str, ...]:
+    """The brain's strategies now (the lead adds to `agents.brain.STRATEGIES`)."""
+    from agents import brain
+
+    return tuple(brain.STRATEGIES)
+
+
+def check_sweep(config: SweepConfig) -> None:
+    """Raise ExperimentError (one line) on a bad map, team size, seed count or strategy."""
+    known = known_strategies()
+    for s in config.strategies:
+        if s not in known:
+            raise ExperimentError(f"unknown strategy {s!r}; expected one of {', '.join(known)}")
+    if not config.strategies or not config.maps or not config.robots:
+        raise ExperimentError("--maps, --robots and --strategies must each name at least one")
+    if config.seeds < 1:
+        raise ExperimentError(f"--seeds must be at least 1, got {config.seeds}")
+    for n in config.robots:
+        if n < 1:
+            raise ExperimentError(f"--robots: team sizes must be at least 1, got {n}")
+    for name in config.maps:
+        try:
+            grid_map = load_map(name)
+        except MapError as err:
+            raise ExperimentError(str(err)) from None
+        if max(config.robots) > grid_map.free_cells:
+            raise ExperimentError(
+                f"map {name} has {grid_map.free_cells} free cells, fewer than "
+                f"{max(config.robots)} robots"
+            )
+
+
+def sweep_specs(config: SweepConfig) -> list[RunSpec]:
+    return [
+        RunSpec(m, n, "corners" if seed == 0 else "random", seed, strategy, config.corner_rule)
+        for m in config.maps
+        for n in config.robots
+        for seed in range(config.seeds)
+        for strategy in config.strategies
+    ]
+
+
+def sweep_row(spec: RunSpec, result: dict[str, Any]) -> dict[str, Any]:
+    ideal = result["lower_bound"] / spec.robots
+    return {
+        "map": spec.map,
+        "robots": spec.robots,
+        "seed": spec.seed,
+        "placement": spec.placement,
+        "strategy": spec.strategy,
+        "coverage": result["coverage"],
+        "overlap": result["overlap"],
+        "makespan": result["makespan"],
+        "ideal_makespan": round(ideal, 3),
+        "makespan_ratio": round(result["makespan"] / ideal, 4),
+        "total_path_length": result["total_path_length"],
+        "balance": round(balance_of(path_lengths(result)), 4),
+        "collisions": result["collisions"],
+        "wall_time_s": result["wall_time_s"],
+        "fallbacks": fallbacks_of(result),
+    }
+
+
+def run_sweep(
+    config: SweepConfig, out_dir: Path, *, progress: bool | None = None
+) -> list[dict[str, Any]]:
+    """Every (map, team size, seed, strategy); writes runs.csv, sweep.json, plots, summary.md."""
+    check_sweep(config)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    specs = sweep_specs(config)
+    t0 = time.perf_counter()
+    results = run_specs(
+        specs, workers=config.workers, label="sweep", progress=progress,
+        describe=lambda s: f"{s.map}x{s.robots}/s{s.seed}/{s.strategy}",
+    )
+    rows = [sweep_row(s, r) for s, r in zip(specs, results, strict=True)]
+    wall_s = time.perf_counter() - t0
+    write_runs_csv(out_dir / "runs.csv", rows)
+    doc = {**asdict(config), "seed_rule": "seed 0 = corner placement; seed s >= 1 = "
+           "random_starts with numpy.random.default_rng(s)", "runs": len(rows),
+           "wall_time_s": round(wall_s, 2)}
+    (out_dir / "sweep.json").write_text(json.dumps(doc, indent=2) + "\n")
+    plots = {m: f"sweep_{m}.png" for m in config.maps}
+    for m, name in plots.items():
+        render_sweep_plot(out_dir / name, m, [r for r in rows if r["map"] == m], config)
+    (out_dir / "summary.md").write_text(format_summary_md(rows, config, plots, wall_s))
+    return rows
+
+
+def write_runs_csv(path: Path, rows: Sequence[dict[str, Any]]) -> None:
+    with path.open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=SWEEP_COLUMNS, lineterminator="\n")
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: row[k] for k in SWEEP_COLUMNS})
+
+
+def strategy_color(name: str, k: int) -> tuple[float, float, float]:
+    fallback = robot_colors(10)[(k + 3) % 10]
+    return _STRATEGY_RGB.get(name, fallback)
+
+
+def _by(rows: Sequence[dict[str, Any]], **where: Any) -> list[dict[str, Any]]:
+    return [r for r in rows if all(r[k] == v for k, v in where.items())]
+
+
+def render_sweep_plot(
+    path: Path, map_name: str, rows: Sequence[dict[str, Any]], config: SweepConfig
+) -> None:
+    grid_map = load_map(map_name)
+    rows_, cols_ = grid_map.free.shape
+    panels = []
+    for key, title, ylabel in (
+        ("overlap", "overlap", "total path length / lower bound"),
+        ("makespan_ratio", "makespan / ideal makespan", "makespan / (lower bound / n)"),
+    ):
+        series = []
+        for k, strategy in enumerate(config.strategies):
+            xs, mean, lo, hi = [], [], [], []
+            for n in config.robots:
+                values = [r[key] for r in _by(rows, robots=n, strategy=strategy)]
+                if not values:
+                    continue
+                xs.append(n)
+                mean.append(float(np.mean(values)))
+                lo.append(min(values))
+                hi.append(max(values))
+            series.append(LineSeries(label=strategy, x=xs, y=mean, lo=lo, hi=hi,
+                                     color=strategy_color(strategy, k)))
+        panels.append(LinePanel(title=title, xlabel="team size n (robots)", ylabel=ylabel,
+                                series=series, reference=1.0, reference_label="lower bound (= 1)",
+                                log2_x=True))
+    render_line_panels(
+        path,
+        panels,
+        title=f"{map_name} ({rows_}x{cols_}, {grid_map.free_cells} free cells): mean over "
+        f"{config.seeds} seed{'s' if config.seeds > 1 else ''}",
+        note="seed 0 = corner placement, seeds >= 1 = random placements; lines: mean over seeds",
+    )
+
+
+def _mean_std(values: Sequence[float], digits: int = 3) -> str:
+    if any(math.isinf(v) for v in values):
+        return "inf"
+    mean = float(np.mean(values))
+    std = float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
+    return f"{mean:.{digits}f} ± {std:.{digits}f}"
+
+
+def _cell_stats(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    return {
+        "coverage_min": min(r["coverage"] for r in rows),
+        "complete": sum(1 for r in rows if r["coverage"] >= 1.0),
+        "overlap": [r["overlap"] for r in rows],
+        "makespan_ratio": [r["makespan_ratio"] for r in rows],
+        "balance": [r["balance"] for r in rows],
+        "collisions": sum(r["collisions"] for r in rows),
+        "fallbacks": sum(r["fallbacks"] for r in rows),
+        "wall_time_s": sum(r["wall_time_s"] for r in rows) / len(rows),
+        "n": len(rows),
+    }
+
+
+def format_summary_md(
+    rows: Sequence[dict[str, Any]],
+    config: SweepConfig,
+    plots: dict[str, str],
+    wall_s: float,
+) -> str:
+    lines = [
+        "# Strategy sweep",
+        "",
+        f"Maps {', '.join(config.maps)}; team sizes {', '.join(map(str, config.robots))}; "
+        f"seeds 0..{config.seeds - 1} (seed 0 = corner placement, seed s >= 1 = random "
+        f"placement drawn with `numpy.random.default_rng(s)`; every strategy runs on the same "
+        f"placements); strategies {', '.join(config.strategies)}; corner rule "
+        f"{config.corner_rule}. {len(rows)} runs in {wall_s:.1f} s on {config.workers} "
+        "worker process(es). One row per run in `runs.csv`.",
+        "",
+        "Figures are mean ± standard deviation over seeds. overlap = total path length / lower "
+        "bound (reachable cells - n); makespan / ideal = makespan / (lower bound / n); balance = "
+        "max / min path length; coverage is the lowest over seeds. Bold: the best mean of a "
+        "(map, team size).",
+        "",
+    ]
+    if 4 in config.robots:
+        lines += ["## Team of 4 robots", ""]
+        lines += _four_robot_table(rows, config)
+        lines.append("")
+    for m in config.maps:
+        lines += [f"## {m}", "", f"![{m}]({plots[m]})", ""]
+        lines += [
+            "| robots | strategy | coverage (min) | overlap | makespan / ideal | balance "
+            "| collisions | fallbacks | wall s / run |",
+            "|---:|---|---:|---:|---:|---:|---:|---:|---:|",
+        ]
+        for n in config.robots:
+            stats = {s: _cell_stats(_by(rows, map=m, robots=n, strategy=s))
+                     for s in config.strategies}
+            best_o = min(float(np.mean(st["overlap"])) for st in stats.values())
+            best_m = min(float(np.mean(st["makespan_ratio"])) for st in stats.values())
+            for s, st in stats.items():
+                o, mk = _mean_std(st["overlap"]), _mean_std(st["makespan_ratio"])
+                if len(stats) > 1 and math.isclose(float(np.mean(st["overlap"])), best_o):
+                    o = f"**{o}**"
+                if len(stats) > 1 and math.isclose(float(np.mean(st["makespan_ratio"])), best_m):
+                    mk = f"**{mk}**"
+                lines.append(
+                    f"| {n} | {s} | {100 * st['coverage_min']:.1f}% | {o} | {mk} | "
+                    f"{_mean_std(st['balance'], 2)} | {st['collisions']} | {st['fallbacks']} | "
+                    f"{st['wall_time_s']:.2f} |"
+                )
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _four_robot_table(rows: Sequence[dict[str, Any]], config: SweepConfig) -> list[str]:
+    has_paper = "paper" in config.strategies and len(config.strategies) > 1
+    head = "| map | strategy | coverage (min) | overlap | makespan / ideal | balance |"
+    rule = "|---|---|---:|---:|---:|---:|"
+    if has_paper:
+        head += " overlap vs paper | makespan vs paper |"
+        rule += "---:|---:|"
+    head += f" target (overlap <= {TARGET_OVERLAP:.2f}, makespan <= {TARGET_MAKESPAN_RATIO:.2f} x ideal) |"
+    rule += "---|"
+    lines = [head, rule]
+    for m in config.maps:
+        stats = {s: _cell_stats(_by(rows, map=m, robots=4, strategy=s)) for s in config.strategies}
+        paper = stats.get("paper")
+        for s, st in stats.items():
+            o, mk = float(np.mean(st["overlap"])), float(np.mean(st["makespan_ratio"]))
+            cells = [f"**{m}**", s, f"{100 * st['coverage_min']:.1f}%",
+                     _mean_std(st["overlap"]), _mean_std(st["makespan_ratio"]),
+                     _mean_std(st["balance"], 2)]
+            if paper is not None:
+                po, pm = float(np.mean(paper["overlap"])), float(np.mean(paper["makespan_ratio"]))
+                cells += [f"{100 * (o / po - 1):+.1f}%", f"{100 * (mk / pm - 1):+.1f}%"]
+            met = o <= TARGET_OVERLAP and mk <= TARGET_MAKESPAN_RATIO
+            complete = st["complete"] == st["n"]
+            cells.append(("met" if met else "not met") + ("" if complete else ", INCOMPLETE"))
+            lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def parse_list(text: str, what: str, cast: Callable[[str], Any] = str) -> tuple[Any, ...]:
+    """`"a,b,c"` -> ("a", "b", "c"); ExperimentError naming `what` on a bad item."""
+    items = [p.strip() for p in text.split(",") if p.strip()]
+    if not items:
+        raise ExperimentError(f"{what}: empty list")
+    try:
+        return tuple(cast(p) for p in items)
+    except ValueError:
+        raise ExperimentError(f"{what}: {text!r} is not a comma-separated list") from None
+
+
+__all__ = [
+    "ExperimentError",
+    "PaperReport",
+    "RunSpec",
+    "ScenarioError",
+    "SweepConfig",
+    "check_sweep",
+    "run_paper",
+    "run_spec",
+    "run_specs",
+    "run_sweep",
+]

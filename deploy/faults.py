@@ -1,0 +1,1514 @@
+"""Fault-injection experiments on real teams: `sweepteam faults` (issue 4).
+
+```
+sweepteam faults --scenario kill-one --map office --robots 4 --seeds 3 --out out/faults
+sweepteam faults --scenario all --out out/faults-all
+```
+
+Every run is a whole team of OS processes (`deploy.launcher.Team`), files under
+``<out>/<scenario>/seed<k>/``, and the faults are as real as they get: signals to the processes'
+pids (SIGKILL, SIGSTOP/SIGCONT), restarts of the world, monitor and router processes, a TCP
+proxy between one robot and the router (`deploy.fault_proxy`), seeded message chaos inside the
+robots' transports (``sweepteam robot --chaos``, `bus.chaos`), and garbage published onto the
+team's keys from the experiment's own Zenoh session.
+
+Timing. For each seed the baseline runs first; its *clock time* (from the first tick the
+experiment sees to the monitor's verdict) sets the window in which the faults of that seed's
+other runs fall: each fault time is drawn from the run's seed (`numpy.random.default_rng`
+seeded with the seed and the scenario's name) in ``FAULT_WINDOW`` (20-60 %) of it, counted
+from the run's own first tick. So the same seed gives the same fault plan.
+
+Measuring. The experiment's own Zenoh session (a client of the router, not through the proxy)
+records a timeline (``timeline.jsonl``): the world's ticks and who takes part in them,
+liveliness tokens, poses (with incarnations), claims and granted moves, each with the time it
+was seen. The faults it injected go to ``faults.jsonl``. From these:
+
+- *detect*: fault time -> the first sign that the team noticed: the robot's liveliness token
+  gone (what the monitor logs as ``lost``) or the world leaving it out of a tick;
+- *recover*: fault time (or the end of the fault: SIGCONT, heal, restart) -> the scenario's
+  sign of recovery: the dead robot's goal claimed by another robot (else: the first tick
+  without it in which a survivor moves), a paused robot back with a new incarnation, a
+  restarted robot's or a late joiner's first granted move, the first granted move after a
+  restarted world or router, the restarted monitor's token.
+
+After each run the offline checker (`deploy.checker`) reads its files. Each scenario states its
+pass criterion (`Scenario.criterion`, also in the report); a row passes when every check of it
+holds. `report.md` and `report.json` go into ``--out``; the exit code is 0 when every row
+passed, 1 otherwise, 2 on bad input.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import os
+import statistics
+import subprocess
+import sys
+import time
+import zlib
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bus.codec import MAX_PAYLOAD_BYTES, DropCounter, encode
+from bus.keys import KeySpace
+from bus.router import free_tcp_port
+from bus.schemas import WORLD_ID, GoalClaim, Message, Pose, Status, Tick, WorldLog
+from deploy.checker import CheckerError, CheckReport, check_run
+from deploy.fault_proxy import FaultProxy
+from deploy.launcher import ProcessInfo, Team, TeamConfig
+from deploy.scenario import ScenarioError, build_scenario
+
+__all__ = [
+    "FAULT_WINDOW",
+    "SCENARIOS",
+    "FaultsError",
+    "Row",
+    "format_report_md",
+    "format_scenarios",
+    "garbage_payloads",
+    "run_faults",
+    "run_faults_command",
+]
+
+log = logging.getLogger("sweepteam.faults")
+
+FAULT_WINDOW = (0.2, 0.6)  # fraction of the baseline's clock time in which faults fall
+GARBAGE_WINDOW = (0.2, 0.8)  # garbage-fuzz publishes over this part of it
+PAUSE_SHORT_S = 1.0  # < the world's tick timeout (2 s) and the robot's fence bound (1.5 s)
+PAUSE_LONG_S = 6.0  # > the world's presumed-dead bound (2 missed ticks x 2 s tick timeout)
+PARTITION_S = 6.0  # blackhole this long, then heal
+RESTART_DOWN_S = 1.0  # a killed robot stays dead this long before it is started again
+HANG_BOUND_S = 30.0  # kill-all: the verdict must come this soon after the last kill
+DUPLICATE_EXIT_S = 20.0  # duplicate-id: the second process must have exited by then
+GARBAGE_PERIOD_S = 0.05
+LATENCY_SPEC = "delay=0.02"  # a fixed 20 ms on every publication: ordered, as TCP latency is
+DROP_SPEC = "drop=0.1,families=pose"
+DUP_REORDER_SPEC = "dup=0.1,reorder=0.1,hold=0.02,families=pose+reserve"
+DEFAULT_CLOCK_S = 3.0  # when no baseline could be measured
+
+
+class FaultsError(Exception):
+    """Bad input for `sweepteam faults`; one line."""
+
+
+# --- what the experiment sees: the timeline ---------------------------------------------------
+
+
+class Observer:
+    """The experiment's own Zenoh session: records what it sees, with the time it saw it."""
+
+    def __init__(self, keys: KeySpace, t0: float) -> None:
+        self.keys = keys
+        self.t0 = t0
+        self.records: list[dict[str, Any]] = []
+        self.transport: Any = None
+        self.drops = DropCounter(
+            "faults observer", logger=logging.getLogger("sweepteam.faults.obs")
+        )
+        self.tick_seen: dict[int, float] = {}  # tick -> first time seen
+        self.tick_robots: list[tuple[float, int, tuple[int, ...]]] = []
+        self.last_tick = -1
+        self.first_tick_s: float | None = None
+        self.positions: dict[int, tuple[int, int]] = {}
+        self.incarnation: dict[int, int] = {}
+        self._regs: list[Any] = []
+
+    def now(self) -> float:
+        return time.monotonic() - self.t0
+
+    def _record(self, what: str, **fields: Any) -> None:
+        self.records.append(
+            {"t_s": round(self.now(), 4), "tick": self.last_tick, "what": what, **fields}
+        )
+
+    def _see_tick(self, tick: int) -> None:
+        if tick not in self.tick_seen:
+            self.tick_seen[tick] = self.now()
+            if self.first_tick_s is None:
+                self.first_tick_s = self.now()
+        self.last_tick = max(self.last_tick, tick)
+
+    def _on_message(self, _key: str, msg: Message) -> None:
+        if isinstance(msg, Tick):
+            fresh = msg.tick not in self.tick_seen
+            self._see_tick(msg.tick)
+            if fresh:
+                self.tick_robots.append((self.now(), msg.tick, tuple(msg.robots)))
+                self._record("tick", robots=list(msg.robots), world_inc=msg.inc)
+        elif isinstance(msg, WorldLog):
+            self._see_tick(msg.tick)
+            for robot, row, col in msg.positions:
+                self.positions[robot] = (row, col)
+            for robot, sr, sc, dr, dc in msg.moves:
+                self._record("move", robot=robot, src=[sr, sc], dst=[dr, dc], at_tick=msg.tick)
+        elif isinstance(msg, Pose):
+            old = self.incarnation.get(msg.robot)
+            if old is None or msg.inc > old:
+                self.incarnation[msg.robot] = msg.inc
+                self._record(
+                    "incarnation",
+                    robot=msg.robot,
+                    inc=msg.inc,
+                    cell=list(msg.cell),
+                    first=old is None,
+                )
+        elif isinstance(msg, GoalClaim):
+            self._record(
+                "claim",
+                robot=msg.robot,
+                goal=list(msg.goal) if msg.goal else None,
+                at_tick=msg.tick,
+                inc=msg.inc,
+                seq=msg.seq,
+            )
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        parsed = self.keys.parse_alive_key(key)
+        if parsed is not None:
+            self._record("alive" if alive else "lost", robot=parsed[0], zid=parsed[1])
+
+    async def open(self, endpoint: str) -> None:
+        from bus.transport import subscribe_messages
+        from bus.zenoh_transport import open_zenoh
+
+        for _ in range(50):
+            try:
+                self.transport = await open_zenoh(mode="client", connect=[endpoint], name="faults")
+                break
+            except Exception:  # the router may still be coming up
+                await asyncio.sleep(0.1)
+        if self.transport is None:
+            raise RuntimeError(f"the experiment cannot connect to the router at {endpoint}")
+        keys = self.keys
+        for keyexpr in (keys.world_tick(), keys.world_log()):
+            self._regs.append(
+                subscribe_messages(self.transport, keyexpr, self._on_message, drops=self.drops)
+            )
+        for kind in ("pose", "claim"):
+            self._regs.append(
+                subscribe_messages(
+                    self.transport,
+                    keys.all_of_kind(kind),
+                    self._on_message,
+                    drops=self.drops,
+                    keys=keys,
+                )
+            )
+        self._regs.append(self.transport.watch_liveliness(keys.all_alive(), self._on_alive))
+
+    async def close(self) -> None:
+        for reg in self._regs:
+            with contextlib.suppress(Exception):
+                reg.close()
+        if self.transport is not None:
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(self.transport.close(), 3.0)
+
+    # -- questions about the timeline
+
+    def after(self, what: str, t_s: float, **match: Any) -> dict | None:
+        """The first record of kind `what` at or after `t_s` whose fields match."""
+        for rec in self.records:
+            if (
+                rec["what"] == what
+                and rec["t_s"] >= t_s
+                and all(rec.get(k) == v for k, v in match.items())
+            ):
+                return rec
+        return None
+
+    def first_tick_without(self, robot: int, t_s: float) -> float | None:
+        for seen, _tick, robots in self.tick_robots:
+            if seen >= t_s and robot not in robots:
+                return seen
+        return None
+
+    def goal_at(self, robot: int, t_s: float) -> tuple[int, int] | None:
+        """The goal `robot` held (its last claim seen before `t_s`)."""
+        goal = None
+        for rec in self.records:
+            if rec["t_s"] > t_s:
+                break
+            if rec["what"] == "claim" and rec["robot"] == robot:
+                goal = tuple(rec["goal"]) if rec["goal"] else None
+        return goal  # type: ignore[return-value]
+
+    def write(self, path: Path) -> None:
+        with path.open("w") as fh:
+            for rec in self.records:
+                fh.write(json.dumps(rec, separators=(",", ":")) + "\n")
+
+
+# --- one run ----------------------------------------------------------------------------------
+
+
+@dataclass(slots=True)
+class Fault:
+    t_s: float
+    fault: str
+    target: str
+    detail: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(slots=True)
+class FaultRun:
+    """Everything one (scenario, seed) run has: the team, the observer, the plan, the record."""
+
+    scenario: FaultScenario
+    seed: int
+    rng: np.random.Generator
+    team: Team
+    observer: Observer
+    robots: list[int]
+    window_s: tuple[float, float]  # absolute fault window (from the run's t0)
+    out_dir: Path
+    proxy: FaultProxy | None = None
+    faults: list[Fault] = field(default_factory=list)
+    facts: dict[str, Any] = field(default_factory=dict)
+    busy_monitor: bool = False  # a monitor restart is under way: its exit is not the verdict
+    stop: asyncio.Event = field(default_factory=asyncio.Event)
+
+    def fault_time(self) -> float:
+        lo, hi = self.window_s
+        return float(lo + self.rng.random() * (hi - lo))
+
+    def pick_robot(self) -> int:
+        return int(self.robots[int(self.rng.integers(len(self.robots)))])
+
+    def note(self, fault: str, target: str, **detail: Any) -> Fault:
+        f = Fault(round(self.observer.now(), 4), fault, target, detail)
+        f.detail.setdefault("tick", self.observer.last_tick)
+        self.faults.append(f)
+        log.info("%s: %s %s at %.2f s", self.scenario.name, fault, target, f.t_s)
+        return f
+
+    async def sleep_until(self, t_s: float) -> None:
+        delay = t_s - self.observer.now()
+        if delay > 0:
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self.stop.wait(), delay)
+
+
+Injector = Callable[[FaultRun], Awaitable[None]]
+Judge = Callable[["Row", FaultRun], list[tuple[str, bool]]]
+Prepare = Callable[[TeamConfig, "RunPlan"], None]
+
+
+@dataclass(frozen=True, slots=True)
+class FaultScenario:
+    """A fault scenario: what is injected, how a run is judged."""
+
+    name: str
+    what: str  # the fault, in words
+    criterion: str  # the pass criterion, in words (the judge checks exactly this)
+    inject: Injector
+    judge: Judge
+    prepare: Prepare | None = None
+    one_fewer_robot: bool = False  # late-join: the team starts without its last robot
+
+
+@dataclass(slots=True)
+class RunPlan:
+    """What `prepare` may change before the team starts."""
+
+    seed: int
+    robots: list[int]
+    proxy: FaultProxy | None = None
+    chaos_stats: dict[int, Path] = field(default_factory=dict)
+    out_dir: Path = Path()
+    partitioned: int | None = None  # the robot behind the fault proxy
+
+
+# --- injectors --------------------------------------------------------------------------------
+
+
+async def _no_fault(run: FaultRun) -> None:
+    return None
+
+
+async def _kill(run: FaultRun, victims: list[int]) -> None:
+    times = sorted(run.fault_time() for _ in victims)
+    for t, robot in zip(times, victims, strict=True):
+        await run.sleep_until(t)
+        if run.stop.is_set():
+            return
+        goal = run.observer.goal_at(robot, run.observer.now())
+        pid = run.team.kill(robot)
+        run.note("kill", f"robot {robot}", robot=robot, pid=pid, goal=list(goal) if goal else None)
+
+
+async def _inject_kill_one(run: FaultRun) -> None:
+    await _kill(run, [run.pick_robot()])
+
+
+async def _inject_kill_all_but_one(run: FaultRun) -> None:
+    survivor = run.pick_robot()
+    run.facts["survivor"] = survivor
+    await _kill(run, [r for r in run.robots if r != survivor])
+
+
+async def _inject_kill_all(run: FaultRun) -> None:
+    await run.sleep_until(run.fault_time())
+    for robot in run.robots:
+        goal = run.observer.goal_at(robot, run.observer.now())
+        pid = run.team.kill(robot)
+        run.note("kill", f"robot {robot}", robot=robot, pid=pid, goal=list(goal) if goal else None)
+
+
+async def _pause(run: FaultRun, pause_s: float) -> None:
+    robot = run.pick_robot()
+    await run.sleep_until(run.fault_time())
+    if run.stop.is_set():
+        return
+    goal = run.observer.goal_at(robot, run.observer.now())
+    pid = run.team.stop(robot)
+    run.note(
+        "stop",
+        f"robot {robot}",
+        robot=robot,
+        pid=pid,
+        seconds=pause_s,
+        goal=list(goal) if goal else None,
+        inc=run.observer.incarnation.get(robot),
+    )
+    await asyncio.sleep(pause_s)  # not cut short: a frozen robot must be resumed
+    run.team.resume(robot)
+    run.note("cont", f"robot {robot}", robot=robot, pid=pid)
+
+
+async def _inject_pause_short(run: FaultRun) -> None:
+    await _pause(run, PAUSE_SHORT_S)
+
+
+async def _inject_pause_long(run: FaultRun) -> None:
+    await _pause(run, PAUSE_LONG_S)
+
+
+async def _inject_restart_robot(run: FaultRun) -> None:
+    robot = run.pick_robot()
+    await run.sleep_until(run.fault_time())
+    if run.stop.is_set():
+        return
+    goal = run.observer.goal_at(robot, run.observer.now())
+    pid = run.team.kill(robot)
+    run.note("kill", f"robot {robot}", robot=robot, pid=pid, goal=list(goal) if goal else None)
+    await asyncio.sleep(RESTART_DOWN_S)
+    info = await run.team.restart(robot)
+    run.note("restart", f"robot {robot}", robot=robot, pid=info.pid)
+
+
+async def _inject_late_join(run: FaultRun) -> None:
+    robot = max(run.robots) + 1
+    await run.sleep_until(run.fault_time())
+    if run.stop.is_set():
+        return
+    wanted = run.facts["late_start"]
+    start = _free_cell_near(
+        run.team.config.scenario.grid_map.free, tuple(wanted), set(run.observer.positions.values())
+    )
+    info = run.team.add_robot(robot, start)
+    run.facts["late_robot"] = robot
+    run.note("join", f"robot {robot}", robot=robot, pid=info.pid, start=list(start))
+
+
+async def _inject_duplicate_id(run: FaultRun) -> None:
+    robot = run.pick_robot()
+    await run.sleep_until(run.fault_time())
+    if run.stop.is_set():
+        return
+    original = run.team.process("robot", robot)
+    log_path = original.log_path.with_name(f"robot{robot}-duplicate.log")
+    info = ProcessInfo("robot", robot, list(original.argv), log_path)
+    run.team.spawn(info)
+    # the original stays the one `team.process("robot", robot)` names
+    run.team.processes.remove(info)
+    run.team.processes.insert(run.team.processes.index(original), info)
+    run.facts["duplicate"] = info
+    run.note("duplicate", f"robot {robot}", robot=robot, pid=info.pid, original_pid=original.pid)
+    assert info.popen is not None
+    with contextlib.suppress(subprocess.TimeoutExpired):
+        await asyncio.to_thread(info.popen.wait, DUPLICATE_EXIT_S)
+    if info.returncode() is not None:
+        run.note("duplicate_exit", f"robot {robot}", robot=robot, code=info.returncode())
+
+
+async def _inject_restart_role(run: FaultRun, role: str) -> None:
+    await run.sleep_until(run.fault_time())
+    if run.stop.is_set():
+        return
+    old = run.team.process(role)
+    run.busy_monitor = role == "monitor"
+    try:
+        run.note("restart", role, pid=old.pid)
+        info = await run.team.restart(role=role)
+    finally:
+        run.busy_monitor = False
+    run.note("started", role, pid=info.pid)
+
+
+async def _inject_restart_world(run: FaultRun) -> None:
+    await _inject_restart_role(run, "world")
+
+
+async def _inject_restart_monitor(run: FaultRun) -> None:
+    await _inject_restart_role(run, "monitor")
+
+
+async def _inject_restart_router(run: FaultRun) -> None:
+    await _inject_restart_role(run, "router")
+
+
+async def _inject_partition(run: FaultRun) -> None:
+    assert run.proxy is not None
+    robot = run.facts["partitioned"]
+    await run.sleep_until(run.fault_time())
+    if run.stop.is_set():
+        return
+    goal = run.observer.goal_at(robot, run.observer.now())
+    run.proxy.blackhole()
+    run.note(
+        "blackhole",
+        f"robot {robot}",
+        robot=robot,
+        seconds=PARTITION_S,
+        goal=list(goal) if goal else None,
+        inc=run.observer.incarnation.get(robot),
+    )
+    await asyncio.sleep(PARTITION_S)
+    run.proxy.heal()
+    run.note("heal", f"robot {robot}", robot=robot, proxy=dict(run.proxy.stats))
+
+
+async def _inject_garbage(run: FaultRun) -> None:
+    from bus.zenoh_transport import open_zenoh
+
+    lo, hi = run.window_s
+    span = hi - lo
+    start = lo + (GARBAGE_WINDOW[0] - FAULT_WINDOW[0]) * span / (FAULT_WINDOW[1] - FAULT_WINDOW[0])
+    end = lo + (GARBAGE_WINDOW[1] - FAULT_WINDOW[0]) * span / (FAULT_WINDOW[1] - FAULT_WINDOW[0])
+    await run.sleep_until(start)
+    if run.stop.is_set():
+        return
+    client = await open_zenoh(mode="client", connect=[run.team.listen], name="garbage")
+    keys = run.team.keys
+    sent: dict[str, int] = {}
+    try:
+        run.note("garbage_start", "team", period_s=GARBAGE_PERIOD_S)
+        round_ = 0
+        while not run.stop.is_set() and run.observer.now() < end:
+            robot = run.robots[round_ % len(run.robots)]
+            impostor = run.robots[(round_ + 1) % len(run.robots)]
+            round_ += 1
+            targets = [
+                keys.pose(robot),
+                keys.claim(robot),
+                keys.reserve(robot),
+                keys.status(robot),
+                keys.world_tick(),
+                keys.monitor_result(),
+            ]
+            for name, payload in garbage_payloads(run.rng, robot, impostor).items():
+                for key in targets:
+                    if name == "oversize" and key != keys.pose(robot):
+                        continue  # one big payload a round is plenty
+                    if name == "wrong_sender" and keys.parse_robot_key(key) is None:
+                        continue  # a sender mismatch needs a robot's key
+                    await client.publish(key, payload)
+                    sent[name] = sent.get(name, 0) + 1
+            for key in (keys.world_move(), keys.world_sense()):  # garbage queries too
+                await client.query(
+                    key, bytes(run.rng.integers(0, 256, 32, dtype=np.uint8)), timeout_s=0.05
+                )
+                sent["query"] = sent.get("query", 0) + 1
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(run.stop.wait(), GARBAGE_PERIOD_S)
+    finally:
+        with contextlib.suppress(Exception):
+            await asyncio.wait_for(client.close(), 3.0)
+        run.facts["garbage"] = sent
+        run.note("garbage_end", "team", sent=sum(sent.values()))
+
+
+def garbage_payloads(rng: np.random.Generator, robot: int, impostor: int) -> dict[str, bytes]:
+    """One payload of each kind the team must drop (and count) and survive, for robot `robot`'s
+    keys: random bytes, truncated, oversized, unknown tag, bad version, missing field, wrong
+    type, and a valid pose from another robot (`impostor`) on `robot`'s key."""
+    pose = encode(Pose(robot=robot, seq=10**9, inc=0, tick=5, cell=(1, 1)))
+    return {
+        "random": bytes(rng.integers(0, 256, int(rng.integers(1, 200)), dtype=np.uint8)),
+        "truncated": pose[: int(rng.integers(1, len(pose)))],
+        "oversize": b"\x00" * (MAX_PAYLOAD_BYTES + 1),
+        "unknown_tag": pose.replace(b"\xa4pose", b"\xa4xyzw", 1),
+        "bad_version": pose.replace(b"\xa1v\x01", b"\xa1v\x00", 1),
+        "missing_field": pose.replace(b"\xa4cell", b"\xa4cexl", 1),
+        "wrong_type": pose.replace(b"\xa4tick\x05", b"\xa4tick\xc3", 1),
+        "wrong_sender": encode(
+            Status(
+                robot=impostor,
+                seq=10**9,
+                tick=0,
+                mode="done",
+                cell=(1, 1),
+                path_length=0.0,
+                regions=0,
+                backtracks=0,
+                finished=True,
+            )
+        ),
+    }
+
+
+def _free_cell_near(
+    free: np.ndarray, wanted: tuple[int, int], occupied: set[tuple[int, int]]
+) -> tuple[int, int]:
+    """`wanted`, or the nearest free cell nobody stands on."""
+    cells = np.argwhere(free)
+    order = np.argsort(np.abs(cells - np.array(wanted)).sum(axis=1), kind="stable")
+    for i in order:
+        cell = (int(cells[i][0]), int(cells[i][1]))
+        if cell not in occupied:
+            return cell
+    raise ScenarioError("no free cell left for a late joiner")
+
+
+# --- preparations -----------------------------------------------------------------------------
+
+
+def _chaos_for_all(spec: str) -> Prepare:
+    def prepare(config: TeamConfig, plan: RunPlan) -> None:
+        for robot in plan.robots:
+            stats = plan.out_dir / "logs" / f"chaos-robot{robot}.json"
+            plan.chaos_stats[robot] = stats
+            full = f"{spec},seed={plan.seed * 1000 + robot},stats={stats}"
+            config.robot_args[robot] = [*config.robot_args.get(robot, []), "--chaos", full]
+
+    return prepare
+
+
+def _through_proxy(config: TeamConfig, plan: RunPlan) -> None:
+    assert plan.proxy is not None
+    robot = plan.robots[int(np.random.default_rng((plan.seed, 99)).integers(len(plan.robots)))]
+    config.robot_connect[robot] = plan.proxy.endpoint
+    plan.partitioned = robot
+
+
+# --- judges -----------------------------------------------------------------------------------
+
+
+@dataclass(slots=True)
+class Row:
+    """One line of the report."""
+
+    scenario: str
+    seed: int
+    exit_code: int | None = None
+    verdict: str | None = None
+    coverage: float | None = None
+    makespan: int | None = None
+    makespan_ratio: float | None = None
+    refusals: int | None = None  # world refusals (result.json "collisions")
+    collisions: int | None = None  # checker: bodies in one cell + swaps
+    ungranted: int | None = None
+    double_goals: int | None = None
+    checker_ok: bool | None = None
+    checker_violations: list[str] = field(default_factory=list)
+    detect_s: float | None = None
+    detect_by: str = ""
+    recover_s: float | None = None
+    recover_by: str = ""
+    injector: str = "-"  # what the injector did: dropped / delayed / garbage counts
+    injector_dropped: int | None = None
+    clock_s: float | None = None
+    wall_s: float | None = None
+    fault_times_s: list[float] = field(default_factory=list)
+    faults: list[dict[str, Any]] = field(default_factory=list)
+    passed: bool = False
+    checks: list[dict[str, Any]] = field(default_factory=list)
+    failed: list[str] = field(default_factory=list)
+    error: str = ""
+    out_dir: str = ""
+    detail: dict[str, Any] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+def _team_completes(row: Row, _run: FaultRun) -> list[tuple[str, bool]]:
+    return [
+        ("exit code 0", row.exit_code == 0),
+        ("coverage 1.0", row.coverage is not None and row.coverage >= 1.0),
+        ("no world refusal", row.refusals == 0),
+        ("checker: no collision or swap", row.collisions == 0),
+        ("checker: every move granted", row.ungranted == 0),
+        ("checker: no goal held twice", row.double_goals == 0),
+        ("checker: all invariants", bool(row.checker_ok)),
+    ]
+
+
+def _alive_at_end(run: FaultRun, robot: int) -> bool | None:
+    result = run.facts.get("result") or {}
+    for rec in result.get("robots", []):
+        if rec.get("id") == robot:
+            return bool(rec.get("alive"))
+    return None
+
+
+def _judge_kill(row: Row, run: FaultRun) -> list[tuple[str, bool]]:
+    killed = [f.detail["robot"] for f in run.faults if f.fault == "kill"]
+    return [
+        *_team_completes(row, run),
+        (
+            "the killed robots are reported dead",
+            bool(killed) and all(_alive_at_end(run, r) is False for r in killed),
+        ),
+    ]
+
+
+def _judge_kill_all(row: Row, run: FaultRun) -> list[tuple[str, bool]]:
+    kills = [f.t_s for f in run.faults if f.fault == "kill"]
+    verdict_at = run.facts.get("verdict_at_s")
+    return [
+        ("exit code 1", row.exit_code == 1),
+        ("verdict 'no live robot'", row.verdict == "no live robot"),
+        (
+            f"no hang: verdict within {HANG_BOUND_S:.0f} s of the last kill",
+            bool(kills) and verdict_at is not None and verdict_at - max(kills) <= HANG_BOUND_S,
+        ),
+        ("no world refusal", row.refusals == 0),
+        ("checker: all invariants", bool(row.checker_ok)),
+    ]
+
+
+def _judge_pause_short(row: Row, run: FaultRun) -> list[tuple[str, bool]]:
+    stop = next((f for f in run.faults if f.fault == "stop"), None)
+    robot = stop.detail["robot"] if stop else None
+    lost = stop is not None and run.observer.after("lost", stop.t_s, robot=robot) is not None
+    excluded = stop is not None and run.observer.first_tick_without(robot, stop.t_s) is not None
+    return [
+        *_team_completes(row, run),
+        (
+            "nothing reassigned: the paused robot was never presumed dead",
+            stop is not None and not lost and not excluded,
+        ),
+    ]
+
+
+def _judge_pause_long(row: Row, run: FaultRun) -> list[tuple[str, bool]]:
+    robot = next((f.detail["robot"] for f in run.faults if f.fault == "stop"), None)
+    return [
+        *_team_completes(row, run),
+        ("the zombie rejoined with a new incarnation", row.recover_by == "new incarnation"),
+        ("the zombie is alive at the end", robot is not None and _alive_at_end(run, robot) is True),
+    ]
+
+
+def _judge_restart_robot(row: Row, run: FaultRun) -> list[tuple[str, bool]]:
+    robot = next((f.detail["robot"] for f in run.faults if f.fault == "restart"), None)
+    return [
+        *_team_completes(row, run),
+        ("the restarted robot moved again", row.recover_by == "first move"),
+        (
+            "the restarted robot is alive at the end",
+            robot is not None and _alive_at_end(run, robot) is True,
+        ),
+    ]
+
+
+def _judge_late_join(row: Row, run: FaultRun) -> list[tuple[str, bool]]:
+    robot = run.facts.get("late_robot")
+    return [
+        *_team_completes(row, run),
+        ("the late joiner moved (joined the work)", row.recover_by == "first move"),
+        (
+            "the late joiner is alive at the end",
+            robot is not None and _alive_at_end(run, robot) is True,
+        ),
+    ]
+
+
+def _judge_duplicate(row: Row, run: FaultRun) -> list[tuple[str, bool]]:
+    info: ProcessInfo | None = run.facts.get("duplicate")
+    code = info.returncode() if info is not None else None
+    text = (
+        info.log_path.read_text(errors="replace")
+        if info is not None and info.log_path.exists()
+        else ""
+    )
+    errors = [line for line in text.splitlines() if "error" in line.lower()]
+    robot = next((f.detail["robot"] for f in run.faults if f.fault == "duplicate"), None)
+    return [
+        *_team_completes(row, run),
+        (f"the duplicate exits with code 2 within {DUPLICATE_EXIT_S:.0f} s", code == 2),
+        (
+            "with a one-line error naming the id",
+            any(str(robot) in line for line in errors) and "Traceback" not in text,
+        ),
+        (
+            "the original robot is alive at the end",
+            robot is not None and _alive_at_end(run, robot) is True,
+        ),
+    ]
+
+
+def _judge_recovered(label: str) -> Judge:
+    def judge(row: Row, run: FaultRun) -> list[tuple[str, bool]]:
+        return [*_team_completes(row, run), (label, row.recover_s is not None)]
+
+    return judge
+
+
+def _judge_partition(row: Row, run: FaultRun) -> list[tuple[str, bool]]:
+    robot = run.facts.get("partitioned")
+    return [
+        *_team_completes(row, run),
+        ("the partitioned robot moved again after the heal", row.recover_s is not None),
+        (
+            "the partitioned robot is alive at the end",
+            robot is not None and _alive_at_end(run, robot) is True,
+        ),
+    ]
+
+
+def _judge_garbage(row: Row, run: FaultRun) -> list[tuple[str, bool]]:
+    dropped = (run.facts.get("result") or {}).get("dropped") or {}
+    return [
+        *_team_completes(row, run),
+        ("garbage was published", sum((run.facts.get("garbage") or {}).values()) > 0),
+        ("the monitor counted dropped garbage", sum(dropped.values()) > 0 if dropped else False),
+    ]
+
+
+_COMPLETES = (
+    "exit 0, coverage 1.0 (over the cells the survivors can reach), no world refusal, and the "
+    "checker finds no collision, swap, ungranted move or goal held twice"
+)
+
+SCENARIOS: dict[str, FaultScenario] = {
+    s.name: s
+    for s in (
+        FaultScenario("baseline", "no fault", _COMPLETES, _no_fault, _team_completes),
+        FaultScenario(
+            "kill-one",
+            "SIGKILL one robot (chosen by the seed)",
+            f"{_COMPLETES}; the killed robot reported dead",
+            _inject_kill_one,
+            _judge_kill,
+        ),
+        FaultScenario(
+            "kill-all-but-one",
+            "SIGKILL every robot but one, one after the other",
+            f"{_COMPLETES}; the killed robots reported dead",
+            _inject_kill_all_but_one,
+            _judge_kill,
+        ),
+        FaultScenario(
+            "kill-all",
+            "SIGKILL every robot at once",
+            f"verdict 'no live robot', exit 1, within {HANG_BOUND_S:.0f} s of the kill (no "
+            "hang); no world refusal; the checker's invariants hold",
+            _inject_kill_all,
+            _judge_kill_all,
+        ),
+        FaultScenario(
+            "pause-short",
+            f"SIGSTOP one robot for {PAUSE_SHORT_S:g} s, then SIGCONT",
+            f"{_COMPLETES}; nothing reassigned (no lost token, the world never leaves it "
+            "out of a tick)",
+            _inject_pause_short,
+            _judge_pause_short,
+        ),
+        FaultScenario(
+            "pause-long",
+            f"SIGSTOP one robot for {PAUSE_LONG_S:g} s (past the presumed-dead "
+            "bound), then SIGCONT: a zombie",
+            f"{_COMPLETES}; the zombie comes back with a new incarnation and is alive at the end",
+            _inject_pause_long,
+            _judge_pause_long,
+        ),
+        FaultScenario(
+            "restart-robot",
+            f"SIGKILL one robot, start it again {RESTART_DOWN_S:g} s later "
+            "(same id, no start cell)",
+            f"{_COMPLETES}; the restarted robot moves again and is alive at the end",
+            _inject_restart_robot,
+            _judge_restart_robot,
+        ),
+        FaultScenario(
+            "late-join",
+            "start the team one robot short; start the last robot mid-run",
+            f"{_COMPLETES}; the late joiner moves and is alive at the end",
+            _inject_late_join,
+            _judge_late_join,
+            one_fewer_robot=True,
+        ),
+        FaultScenario(
+            "duplicate-id",
+            "start a second process with a running robot's id",
+            f"{_COMPLETES}; the duplicate exits with code 2 and a one-line error naming the "
+            "id; the original stays alive",
+            _inject_duplicate_id,
+            _judge_duplicate,
+        ),
+        FaultScenario(
+            "restart-world",
+            "SIGKILL the world and start it again at once",
+            f"{_COMPLETES}; robots move again after the restart",
+            _inject_restart_world,
+            _judge_recovered("robots moved after the world restarted"),
+        ),
+        FaultScenario(
+            "restart-monitor",
+            "SIGKILL the monitor and start it again at once",
+            f"{_COMPLETES} (from the new monitor's files); its token is back",
+            _inject_restart_monitor,
+            _judge_recovered("the new monitor came up"),
+        ),
+        FaultScenario(
+            "restart-router",
+            "SIGKILL the router and start it again at once (same port)",
+            f"{_COMPLETES}; robots move again after the restart",
+            _inject_restart_router,
+            _judge_recovered("robots moved after the router restarted"),
+        ),
+        FaultScenario(
+            "partition-robot",
+            f"one robot reaches the router through a TCP fault proxy: "
+            f"blackhole {PARTITION_S:g} s, then heal",
+            f"{_COMPLETES}; the cut-off robot moves again after the heal and is alive at the end",
+            _inject_partition,
+            _judge_partition,
+            prepare=_through_proxy,
+        ),
+        FaultScenario(
+            "latency",
+            f"every robot's publications delayed ({LATENCY_SPEC}, bus.chaos)",
+            _COMPLETES,
+            _no_fault,
+            _team_completes,
+            prepare=_chaos_for_all(LATENCY_SPEC),
+        ),
+        FaultScenario(
+            "drop-10",
+            f"10 % of every robot's poses dropped ({DROP_SPEC})",
+            _COMPLETES,
+            _no_fault,
+            _team_completes,
+            prepare=_chaos_for_all(DROP_SPEC),
+        ),
+        FaultScenario(
+            "dup-reorder",
+            f"poses and reservations duplicated and reordered ({DUP_REORDER_SPEC})",
+            _COMPLETES,
+            _no_fault,
+            _team_completes,
+            prepare=_chaos_for_all(DUP_REORDER_SPEC),
+        ),
+        FaultScenario(
+            "garbage-fuzz",
+            "random, truncated, oversized, unknown-tag, bad-version, "
+            "missing-field, wrong-type and wrong-sender payloads on the team's keys, every "
+            f"{GARBAGE_PERIOD_S * 1000:.0f} ms, from the experiment's own Zenoh session",
+            f"{_COMPLETES}; the monitor counted the garbage it dropped",
+            _inject_garbage,
+            _judge_garbage,
+        ),
+    )
+}
+
+
+def format_scenarios() -> str:
+    lines = []
+    for s in SCENARIOS.values():
+        lines.append(f"{s.name:<17} {s.what}")
+        lines.append(f"{'':<17} pass: {s.criterion}")
+    return "\n".join(lines)
+
+
+# --- measuring a run ---------------------------------------------------------------------------
+
+
+def _measure(row: Row, run: FaultRun) -> None:
+    """detect_s / recover_s from the timeline and the faults (module docstring)."""
+    obs = run.observer
+    name = run.scenario.name
+    faults = run.faults
+    if not faults:
+        return
+    first = faults[0]
+    if name in (
+        "kill-one",
+        "kill-all-but-one",
+        "kill-all",
+        "pause-long",
+        "pause-short",
+        "partition-robot",
+        "restart-robot",
+    ):
+        detects, recovers = [], []
+        for f in (f for f in faults if f.fault in ("kill", "stop", "blackhole")):
+            robot = f.detail["robot"]
+            lost = obs.after("lost", f.t_s, robot=robot)
+            excluded = obs.first_tick_without(robot, f.t_s)
+            candidates = [(rec["t_s"], "token lost") for rec in (lost,) if rec is not None]
+            if excluded is not None:
+                candidates.append((excluded, "left out of a tick"))
+            if candidates and name != "pause-short":
+                t, by = min(candidates)
+                detects.append((t - f.t_s, by))
+            if name in ("kill-one", "kill-all-but-one"):
+                goal = f.detail.get("goal")
+                taken = None
+                if goal:
+                    taken = next(
+                        (
+                            rec
+                            for rec in obs.records
+                            if rec["what"] == "claim"
+                            and rec["t_s"] >= f.t_s
+                            and rec["robot"] != robot
+                            and rec["goal"] == goal
+                        ),
+                        None,
+                    )
+                if taken is not None:
+                    recovers.append((taken["t_s"] - f.t_s, "goal reassigned"))
+                elif excluded is not None:
+                    moved = next(
+                        (
+                            rec
+                            for rec in obs.records
+                            if rec["what"] == "move"
+                            and rec["t_s"] >= excluded
+                            and rec["robot"] != robot
+                        ),
+                        None,
+                    )
+                    if moved is not None:
+                        recovers.append((moved["t_s"] - f.t_s, "ticks resumed without it"))
+        if detects:
+            row.detect_s, row.detect_by = max(detects)
+            row.detail["detect_all_s"] = [round(d, 3) for d, _ in detects]
+        if recovers:
+            row.recover_s, row.recover_by = max(recovers)
+            row.detail["recover_all_s"] = [round(r, 3) for r, _ in recovers]
+    if name in ("pause-short", "pause-long", "partition-robot"):
+        start = next(f for f in faults if f.fault in ("stop", "blackhole"))
+        end = next((f for f in faults if f.fault in ("cont", "heal")), None)
+        robot = start.detail["robot"]
+        if end is not None:
+            old_inc = start.detail.get("inc")
+            back = obs.after("incarnation", end.t_s - 0.5, robot=robot)
+            moved = obs.after("move", end.t_s, robot=robot)
+            if back is not None and old_inc is not None and back["inc"] > old_inc:
+                row.recover_s, row.recover_by = back["t_s"] - end.t_s, "new incarnation"
+            elif moved is not None:
+                row.recover_s, row.recover_by = moved["t_s"] - end.t_s, "moved again"
+            if moved is not None:
+                row.detail["moved_again_s"] = round(moved["t_s"] - end.t_s, 3)
+    elif name in ("restart-robot", "late-join"):
+        f = next((f for f in faults if f.fault in ("restart", "join")), None)
+        if f is not None:
+            moved = obs.after("move", f.t_s, robot=f.detail["robot"])
+            if moved is not None:
+                row.recover_s, row.recover_by = moved["t_s"] - f.t_s, "first move"
+    elif name in ("restart-world", "restart-router"):
+        f = next((f for f in faults if f.fault == "started"), None)
+        if f is not None:
+            moved = obs.after("move", f.t_s)
+            if moved is not None:
+                row.recover_s, row.recover_by = moved["t_s"] - first.t_s, "first move after restart"
+    elif name == "restart-monitor":
+        f = next((f for f in faults if f.fault == "started"), None)
+        if f is not None:
+            back = obs.after("alive", f.t_s, robot=WORLD_ID)
+            if back is not None:
+                row.recover_s, row.recover_by = back["t_s"] - first.t_s, "monitor token back"
+            before = [
+                t
+                for t, _, _ in obs.tick_robots
+                if first.t_s <= t <= (back or {}).get("t_s", first.t_s)
+            ]
+            row.detail["ticks_while_monitor_down"] = len(before)
+    elif name == "duplicate-id":
+        f = next((f for f in faults if f.fault == "duplicate_exit"), None)
+        if f is not None:
+            row.detect_s, row.detect_by = f.t_s - first.t_s, "duplicate exited"
+
+
+def _read_chaos_stats(paths: dict[int, Path]) -> dict[str, int] | None:
+    totals: dict[str, int] = {}
+    found = False
+    for path in paths.values():
+        try:
+            doc = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError):
+            continue
+        found = True
+        for key, value in (doc.get("stats", {}).get("total") or {}).items():
+            totals[key] = totals.get(key, 0) + int(value)
+    return totals if found else None
+
+
+def _fill_row(
+    row: Row,
+    run: FaultRun,
+    report: CheckReport | None,
+    result: dict,
+    baseline: dict[str, Any] | None,
+    plan: RunPlan,
+) -> None:
+    row.verdict = result.get("verdict")
+    row.coverage = result.get("coverage")
+    row.makespan = result.get("makespan")
+    row.refusals = result.get("collisions")
+    if run.scenario.name == "baseline" and row.makespan:
+        row.makespan_ratio = 1.0
+    elif baseline and baseline.get("makespan") and row.makespan is not None:
+        row.makespan_ratio = round(row.makespan / baseline["makespan"], 3)
+    if report is not None:
+        row.checker_ok = report.ok
+        row.collisions = report.count("collision") + report.count("swap")
+        row.ungranted = report.count("ungranted")
+        row.double_goals = report.count("double_goal")
+        row.checker_violations = [f"{v.invariant}: {v.detail}" for v in report.violations[:5]]
+        row.detail["checker_notes"] = report.notes[:5]
+    stats = _read_chaos_stats(plan.chaos_stats)
+    name = run.scenario.name
+    if stats is not None:
+        row.injector_dropped = stats.get("dropped", 0)
+        parts = [f"dropped {stats.get('dropped', 0)}"]
+        for key in ("duplicated", "reordered", "delayed"):
+            if stats.get(key):
+                parts.append(f"{key} {stats[key]}")
+        row.injector = ", ".join(parts)
+        row.detail["chaos"] = stats
+    elif plan.chaos_stats:
+        row.injector = "n/a (no chaos stats written)"
+    elif name == "garbage-fuzz":
+        sent = run.facts.get("garbage") or {}
+        row.injector = f"garbage {sum(sent.values())}"
+        row.detail["garbage"] = sent
+        row.detail["monitor_dropped"] = result.get("dropped")
+    elif name == "partition-robot" and run.proxy is not None:
+        row.injector = f"proxy held {run.proxy.stats.get('accepted', 0)} conn"
+        row.detail["proxy"] = dict(run.proxy.stats)
+    row.faults = [
+        {"t_s": f.t_s, "fault": f.fault, "target": f.target, **f.detail} for f in run.faults
+    ]
+    row.fault_times_s = [f.t_s for f in run.faults]
+
+
+# --- running -----------------------------------------------------------------------------------
+
+
+@dataclass(slots=True)
+class Settings:
+    map_name: str
+    robots: int
+    placement: str
+    seeds: int
+    out: Path
+    timeout_s: float
+    mode: str = "lockstep"
+    quiet: bool = False
+
+
+def _fault_rng(seed: int, name: str) -> np.random.Generator:
+    return np.random.default_rng((seed, zlib.crc32(name.encode())))
+
+
+async def run_one(
+    scenario: FaultScenario,
+    seed: int,
+    settings: Settings,
+    baseline: dict[str, Any] | None,
+    *,
+    progress: Any = None,
+) -> tuple[Row, dict[str, Any]]:
+    """One run of `scenario` with `seed`; the row and what a baseline needs (clock, makespan)."""
+    out_dir = settings.out / scenario.name / f"seed{seed}"
+    if out_dir.exists():
+        for path in sorted(out_dir.rglob("*"), reverse=True):
+            if path.is_file() or path.is_symlink():
+                path.unlink()
+            elif path.is_dir():
+                path.rmdir()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    row = Row(scenario=scenario.name, seed=seed, out_dir=str(out_dir))
+    n = settings.robots - (1 if scenario.one_fewer_robot else 0)
+    if n < 1:
+        row.error = "needs at least 2 robots"
+        return row, {}
+    team_scenario = build_scenario(
+        settings.map_name, robots=n, placement=settings.placement, seed=seed
+    )
+    robots = list(range(1, n + 1))
+    router_port = free_tcp_port()
+    listen = f"tcp/127.0.0.1:{router_port}"
+    plan = RunPlan(seed=seed, robots=robots, out_dir=out_dir)
+    proxy: FaultProxy | None = None
+    if scenario.prepare is _through_proxy:
+        proxy = await FaultProxy(0, "127.0.0.1", router_port).start()
+        plan.proxy = proxy
+    config = TeamConfig(
+        scenario=team_scenario,
+        out_dir=out_dir,
+        mode=settings.mode,
+        listen=listen,
+        timeout_s=settings.timeout_s,
+        log_level="INFO",
+    )
+    if scenario.prepare is not None:
+        scenario.prepare(config, plan)
+    t0 = time.monotonic()
+    team = Team(config)
+    observer = Observer(team.keys, t0)
+    clock = (baseline or {}).get("clock_s") or DEFAULT_CLOCK_S
+    rng = _fault_rng(seed, scenario.name)
+    run = FaultRun(
+        scenario=scenario,
+        seed=seed,
+        rng=rng,
+        team=team,
+        observer=observer,
+        robots=robots,
+        window_s=(0.0, 0.0),
+        out_dir=out_dir,
+        proxy=proxy,
+    )
+    if scenario.one_fewer_robot:
+        full = build_scenario(
+            settings.map_name, robots=settings.robots, placement=settings.placement, seed=seed
+        )
+        run.facts["late_start"] = full.starts[-1]
+    if proxy is not None:
+        run.facts["partitioned"] = plan.partitioned
+    inject: asyncio.Task[None] | None = None
+    result: dict[str, Any] = {}
+    try:
+        await team.start()
+        await observer.open(team.listen)
+        # the fault window counts from the first tick of this run
+        deadline = time.monotonic() + 60.0
+        while observer.first_tick_s is None and time.monotonic() < deadline:
+            if team.monitor.returncode() is not None:
+                break
+            await asyncio.sleep(0.02)
+        start_s = observer.first_tick_s if observer.first_tick_s is not None else observer.now()
+        run.window_s = (start_s + FAULT_WINDOW[0] * clock, start_s + FAULT_WINDOW[1] * clock)
+        inject = asyncio.create_task(scenario.inject(run))
+        limit = time.monotonic() + settings.timeout_s + 20.0
+        free_cells = team_scenario.grid_map.free_cells
+        while time.monotonic() < limit:
+            if team.monitor.returncode() is not None and not run.busy_monitor:
+                break
+            if inject.done() and inject.exception() is not None:
+                break
+            if progress is not None:
+                progress.update(
+                    int(team.coverage * free_cells),
+                    t=f"{observer.now():.0f}s",
+                    tick=observer.last_tick,
+                )
+            await asyncio.sleep(0.05)
+        run.facts["verdict_at_s"] = observer.now()
+        monitor = team.monitor
+        if monitor.returncode() is None:
+            row.error = f"no verdict within {settings.timeout_s + 20:.0f} s (hang)"
+        row.exit_code = monitor.returncode()
+        run.stop.set()
+        if inject is not None:
+            try:
+                await asyncio.wait_for(inject, PAUSE_LONG_S + 10)
+            except TimeoutError:
+                inject.cancel()
+            except Exception as exc:  # an injector bug: the row says so
+                row.error = row.error or f"injector failed: {type(exc).__name__}: {exc}"
+                log.exception("injector of %s failed", scenario.name)
+    except (ScenarioError, OSError, RuntimeError) as exc:
+        row.error = row.error or f"{type(exc).__name__}: {exc}"
+    finally:
+        run.stop.set()
+        if inject is not None and not inject.done():
+            inject.cancel()
+            with contextlib.suppress(BaseException):
+                await inject
+        await observer.close()
+        await team.close()
+        if proxy is not None:
+            await proxy.stop()
+    row.wall_s = round(time.monotonic() - t0, 3)
+    if observer.first_tick_s is not None:
+        row.clock_s = (
+            round(run.facts["verdict_at_s"] - observer.first_tick_s, 3)
+            if "verdict_at_s" in run.facts
+            else None
+        )
+    observer.write(out_dir / "timeline.jsonl")
+    with (out_dir / "faults.jsonl").open("w") as fh:
+        for f in run.faults:
+            fh.write(
+                json.dumps({"t_s": f.t_s, "fault": f.fault, "target": f.target, **f.detail}) + "\n"
+            )
+    result_path = out_dir / "result.json"
+    if result_path.exists():
+        with contextlib.suppress(OSError, json.JSONDecodeError):
+            result = json.loads(result_path.read_text())
+    run.facts["result"] = result
+    report: CheckReport | None = None
+    try:
+        report = check_run(out_dir)
+    except CheckerError as err:
+        row.checker_violations = [f"unreadable: {err}"]
+    _fill_row(row, run, report, result, baseline, plan)
+    _measure(row, run)
+    checks = scenario.judge(row, run)
+    if row.error:
+        checks.append((f"no error ({row.error})", False))
+    row.checks = [{"check": text, "ok": ok} for text, ok in checks]
+    row.failed = [text for text, ok in checks if not ok]
+    row.passed = not row.failed
+    if report is not None:
+        (out_dir / "check.json").write_text(json.dumps(report.as_dict(), indent=1) + "\n")
+    return row, {"clock_s": row.clock_s, "makespan": row.makespan}
+
+
+def _selected(names: list[str]) -> list[FaultScenario]:
+    wanted: list[str] = []
+    for item in names:
+        for name in (part.strip() for part in item.split(",")):
+            if not name:
+                continue
+            if name == "all":
+                wanted.extend(SCENARIOS)
+            elif name in SCENARIOS:
+                wanted.append(name)
+            else:
+                raise FaultsError(
+                    f"unknown scenario {name!r}; expected all or one of {', '.join(SCENARIOS)}"
+                )
+    if not wanted:
+        raise FaultsError("no scenario given")
+    seen: list[str] = []
+    for name in wanted:
+        if name not in seen:
+            seen.append(name)
+    return [SCENARIOS[name] for name in seen]
+
+
+async def run_faults(scenarios: list[str], settings: Settings) -> list[Row]:
+    """Every selected scenario for seeds 0..K-1 (each seed's baseline first); the rows."""
+    from sim_world.progress import Progress
+
+    selected = _selected(scenarios)
+    if "baseline" not in [s.name for s in selected]:
+        selected = [SCENARIOS["baseline"], *selected]  # the fault windows need it
+    else:
+        selected = [SCENARIOS["baseline"], *[s for s in selected if s.name != "baseline"]]
+    rows: list[Row] = []
+    total = len(selected) * settings.seeds
+    free_cells = build_scenario(
+        settings.map_name, robots=settings.robots, placement=settings.placement
+    ).grid_map.free_cells
+    done = 0
+    for seed in range(settings.seeds):
+        baseline: dict[str, Any] | None = None
+        for scenario in selected:
+            done += 1
+            label = f"[{done}/{total}] {scenario.name} seed{seed}"
+            with Progress(
+                free_cells, label=label, enabled=False if settings.quiet else None
+            ) as bar:
+                row, measured = await run_one(scenario, seed, settings, baseline, progress=bar)
+            if scenario.name == "baseline":
+                baseline = measured if measured.get("clock_s") else None
+            rows.append(row)
+            if not settings.quiet:
+                print(
+                    f"{label}: {'pass' if row.passed else 'FAIL'}  {_row_summary(row)}",
+                    file=sys.stderr,
+                    flush=True,
+                )
+    return rows
+
+
+def _row_summary(row: Row) -> str:
+    bits = [f"coverage {_fmt(row.coverage)}", f"exit {row.exit_code}"]
+    if row.detect_s is not None:
+        bits.append(f"detect {row.detect_s:.2f}s")
+    if row.recover_s is not None:
+        bits.append(f"recover {row.recover_s:.2f}s")
+    if row.failed:
+        bits.append("failed: " + "; ".join(row.failed))
+    return ", ".join(bits)
+
+
+# --- the report --------------------------------------------------------------------------------
+
+
+def _fmt(value: Any, digits: int = 3) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, float):
+        return f"{value:.{digits}g}" if abs(value) < 1000 else f"{value:.0f}"
+    return str(value)
+
+
+def _seconds(value: float | None) -> str:
+    return "-" if value is None else f"{value:.2f}"
+
+
+def summarise(rows: list[Row]) -> dict[str, Any]:
+    """Detection and recovery times (p50 and max) per scenario, over seeds."""
+    out: dict[str, Any] = {}
+    for name in dict.fromkeys(r.scenario for r in rows):
+        mine = [r for r in rows if r.scenario == name]
+        entry: dict[str, Any] = {"runs": len(mine), "passed": sum(r.passed for r in mine)}
+        for what in ("detect_s", "recover_s"):
+            values = [getattr(r, what) for r in mine if getattr(r, what) is not None]
+            if values:
+                entry[what] = {
+                    "p50": round(statistics.median(values), 3),
+                    "max": round(max(values), 3),
+                }
+        out[name] = entry
+    return out
+
+
+def format_report_md(rows: list[Row], settings: Settings, command: str) -> str:
+    lines = [
+        "# sweepteam faults",
+        "",
+        f"`{command}`",
+        "",
+        f"Map {settings.map_name}, {settings.robots} robots ({settings.placement}), {settings.mode} "
+        f"mode, seeds 0..{settings.seeds - 1}. Faults fall at {FAULT_WINDOW[0]:.0%}-"
+        f"{FAULT_WINDOW[1]:.0%} of the seed's baseline clock time (first tick to verdict), drawn "
+        "from the seed. *detect*: fault -> token lost or left out of a tick; *recover*: the "
+        "scenario's sign of recovery (column *by*). *collisions* and *double goals* come from the "
+        "offline checker (`sweepteam check`), *refusals* from the world.",
+        "",
+        "| scenario | seed | pass | exit | verdict | coverage | makespan x | collisions | refusals "
+        "| double goals | detect s | recover s | by | injector |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r.scenario} | {r.seed} | {'pass' if r.passed else '**FAIL**'} | {_fmt(r.exit_code)} "
+            f"| {r.verdict or '-'} | {_fmt(r.coverage, 4)} | {_fmt(r.makespan_ratio)} "
+            f"| {_fmt(r.collisions)} | {_fmt(r.refusals)} | {_fmt(r.double_goals)} "
+            f"| {_seconds(r.detect_s)} | {_seconds(r.recover_s)} | {r.recover_by or r.detect_by or '-'} "
+            f"| {r.injector} |"
+        )
+    summary = summarise(rows)
+    lines += [
+        "",
+        "## Detection and recovery (p50 / max over seeds, seconds)",
+        "",
+        "| scenario | runs | passed | detect p50 | detect max | recover p50 | recover max |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, entry in summary.items():
+        d, rc = entry.get("detect_s", {}), entry.get("recover_s", {})
+        lines.append(
+            f"| {name} | {entry['runs']} | {entry['passed']} | {_seconds(d.get('p50'))} "
+            f"| {_seconds(d.get('max'))} | {_seconds(rc.get('p50'))} | {_seconds(rc.get('max'))} |"
+        )
+    failed = [r for r in rows if not r.passed]
+    if failed:
+        lines += ["", "## Failures", ""]
+        for r in failed:
+            lines.append(f"- **{r.scenario} seed{r.seed}**: " + "; ".join(r.failed))
+            for v in r.checker_violations[:3]:
+                lines.append(f"  - checker: {v}")
+            lines.append(f"  - files: `{r.out_dir}`")
+    lines += ["", "## Scenarios and their pass criteria", ""]
+    names = dict.fromkeys(r.scenario for r in rows)
+    for name in names:
+        s = SCENARIOS[name]
+        lines.append(f"- **{s.name}**: {s.what}. Pass: {s.criterion}.")
+    return "\n".join(lines) + "\n"
+
+
+def run_faults_command(
+    *,
+    scenarios: list[str],
+    map_name: str,
+    robots: int,
+    placement: str,
+    seeds: int,
+    out: Path,
+    timeout_s: float,
+    mode: str = "lockstep",
+    quiet: bool = False,
+) -> int:
+    """`sweepteam faults`: run, write report.md and report.json, print the table; exit code."""
+    if seeds < 1:
+        raise FaultsError(f"--seeds must be at least 1, got {seeds}")
+    if robots < 1:
+        raise FaultsError(f"--robots must be at least 1, got {robots}")
+    if not timeout_s > 0:
+        raise FaultsError(f"--timeout must be positive, got {timeout_s}")
+    selected = _selected(scenarios)
+    try:
+        build_scenario(map_name, robots=robots, placement=placement)
+    except ScenarioError as err:
+        raise FaultsError(str(err)) from None
+    if robots < 2 and any(s.name in ("kill-all-but-one", "late-join") for s in selected):
+        raise FaultsError("kill-all-but-one and late-join need --robots 2 or more")
+    settings = Settings(
+        map_name=map_name,
+        robots=robots,
+        placement=placement,
+        seeds=seeds,
+        out=out,
+        timeout_s=timeout_s,
+        mode=mode,
+        quiet=quiet,
+    )
+    out.mkdir(parents=True, exist_ok=True)
+    command = "sweepteam faults " + " ".join(
+        [
+            f"--scenario {','.join(s.name for s in selected)}",
+            f"--map {map_name}",
+            f"--robots {robots}",
+            f"--seeds {seeds}",
+            f"--out {out}",
+            f"--timeout {timeout_s:g}",
+        ]
+        + ([f"--mode {mode}"] if mode != "lockstep" else [])
+    )
+    rows = asyncio.run(run_faults([s.name for s in selected], settings))
+    text = format_report_md(rows, settings, command)
+    (out / "report.md").write_text(text)
+    doc = {
+        "command": command,
+        "map": map_name,
+        "robots": robots,
+        "placement": placement,
+        "mode": mode,
+        "seeds": seeds,
+        "fault_window": list(FAULT_WINDOW),
+        "scenarios": {
+            s.name: {"what": s.what, "criterion": s.criterion}
+            for s in SCENARIOS.values()
+            if s.name in {r.scenario for r in rows}
+        },
+        "rows": [r.as_dict() for r in rows],
+        "summary": summarise(rows),
+        "pid": os.getpid(),
+    }
+    (out / "report.json").write_text(json.dumps(doc, indent=1, default=str) + "\n")
+    if not quiet:
+        print(text)
+    print(f"report: {out / 'report.md'}  ({sum(r.passed for r in rows)}/{len(rows)} passed)")
+    return 0 if all(r.passed for r in rows) else 1
