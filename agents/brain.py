@@ -141,6 +141,7 @@ class RobotBrain:
         self._phase_sent_at = 0.0
         self._waiting: set[RobotId] = set()  # robots whose message of the current phase is due
         self._pending_tick: Tick | None = None
+        self._early_pose: Pose | None = None
         self._next_step_at = -1e9  # free mode
         self._step_started = 0.0
         self._intent: Step | None = None
@@ -306,7 +307,9 @@ class RobotBrain:
             self._waiting.discard(msg.robot)
             self._try_decide(now)
 
-    def _on_sensed(self, cell: Cell, obstacles: tuple[Cell, ...], occupied: tuple[Cell, ...] = ()) -> None:
+    def _on_sensed(
+        self, cell: Cell, obstacles: tuple[Cell, ...], occupied: tuple[Cell, ...] = ()
+    ) -> None:
         for n in obstacles:
             if self.model.mark_obstacle(n):
                 self._new_obstacles.append(n)
@@ -346,30 +349,42 @@ class RobotBrain:
         self._waiting = {
             r for r in self._expected if r not in self.peers or self.peers[r].pose_tick < self._tick
         }
-        self._send(
-            Pose(
-                robot=self.robot,
-                seq=self._next_seq(),
-                inc=self.inc,
-                tick=self._tick,
-                cell=self.cell,
-                heading=self.heading,
-                mode=self.mode,
-                goal=self.goal,
-                obstacles=tuple(self._new_obstacles),
-                trail=tuple(self.trail[-_TRAIL:]),
-                point=self.point
-                if self.point != (float(self.cell[0]), float(self.cell[1]))
-                else None,
-                path_length=round(self.path_length, 6),
-                settled=self._settled,
-            )
+        early = self._early_pose
+        self._early_pose = None
+        pose = (
+            early
+            if early is not None and early.tick == self._tick
+            else self._publish_pose(self._tick)
         )
+        self._phase_msg, self._phase_sent_at = pose, now
+        self._try_decide(now)
+
+    def _publish_pose(self, tick: int) -> Pose:
+        """Pose(tick): where we are and what we sensed, our mode, claim and settledness.
+
+        In lockstep it goes out as soon as our move of the previous tick is answered (nothing
+        changes until the next tick), so that the poses travel while the world closes the tick.
+        """
+        pose = Pose(
+            robot=self.robot,
+            seq=self._next_seq(),
+            inc=self.inc,
+            tick=tick,
+            cell=self.cell,
+            heading=self.heading,
+            mode=self.mode,
+            goal=self.goal,
+            obstacles=tuple(self._new_obstacles),
+            trail=tuple(self.trail[-_TRAIL:]),
+            point=self.point if self.point != (float(self.cell[0]), float(self.cell[1])) else None,
+            path_length=round(self.path_length, 6),
+            settled=self._settled,
+        )
+        self._send(pose)
         self._was_settled = self._settled
         self._settled_steps = self._settled_steps + 1 if self._settled else 0
         self._new_obstacles = []
-        self._phase_msg, self._phase_sent_at = self._outbox[-1], now
-        self._try_decide(now)
+        return pose
 
     def _try_decide(self, now: float) -> None:
         if self._phase != "poses" or self._waiting:
@@ -405,7 +420,9 @@ class RobotBrain:
             recent = now - self.config.peer_timeout_s
             self._expected = {r for r, p in self.peers.items() if p.pose_at >= recent}
             self._world_inc = max(self._world_inc, 0)
-            self._on_tick(Tick(seq=0, tick=self._tick + 1, robots=(self.robot, *self._expected)), now)
+            self._on_tick(
+                Tick(seq=0, tick=self._tick + 1, robots=(self.robot, *self._expected)), now
+            )
             # every peer's latest pose stands in for its pose of this tick
             self._waiting.clear()
             self._try_decide(now)
@@ -442,6 +459,8 @@ class RobotBrain:
             )
         self._on_sensed(msg.cell, msg.obstacles, msg.occupied)
         self._phase = "wait_tick"
+        if self.config.lockstep:
+            self._early_pose = self._publish_pose(self._tick + 1)
         if self._pending_tick is not None:
             pending, self._pending_tick = self._pending_tick, None
             self._on_tick(pending, now)
@@ -582,11 +601,15 @@ class RobotBrain:
         claimed = [p.goal for p in others.values() if p.goal is not None]
         claimed += [g for g, until in self._avoid_goals.items() if until >= self._tick]
         frontier = find_frontier_points(self.model)
-        corners = frontier if self.config.strategy == "greedy" else find_backtracking_points(
-            self.model, self.config.corner_rule
+        corners = (
+            frontier
+            if self.config.strategy == "greedy"
+            else find_backtracking_points(self.model, self.config.corner_rule)
         )
         points = exclude_candidates(corners, sweeping=sweeping, claimed=claimed, occupied=occupied)
-        fallback = exclude_candidates(frontier, sweeping=sweeping, claimed=claimed, occupied=occupied)
+        fallback = exclude_candidates(
+            frontier, sweeping=sweeping, claimed=claimed, occupied=occupied
+        )
         self._left_to_sweepers = False
         if self.config.strategy == "improved" and sweeping:
             # leave a goal to a sweeping robot that is nearer to it than we are: it will most
@@ -595,7 +618,10 @@ class RobotBrain:
                 d = math.dist(self.cell, g)
                 return all(math.dist(s, g) >= d for s in sweeping)
 
-            kept_points, kept_fallback = [g for g in points if mine(g)], [g for g in fallback if mine(g)]
+            kept_points, kept_fallback = (
+                [g for g in points if mine(g)],
+                [g for g in fallback if mine(g)],
+            )
             self._left_to_sweepers = len(kept_fallback) < len(fallback)
             points, fallback = kept_points, kept_fallback
         return points, fallback
@@ -832,7 +858,9 @@ class RobotBrain:
         reserves[self.robot] = self._my_reserve
         goal_winners = resolve_claims(
             {r: res.goal for r, res in reserves.items()},
-            {r: res.goal_cost for r, res in reserves.items()} if self.config.strategy == "improved" else None,
+            {r: res.goal_cost for r, res in reserves.items()}
+            if self.config.strategy == "improved"
+            else None,
         )
         proposals = {
             r: (None if res.goal is not None and goal_winners.get(res.goal) != r else res.next)

@@ -207,7 +207,7 @@ QUICK_SIM = SimPlan(
     sizes=(24, 32, 48),
     fixed_robots=2,
     team_size=32,
-    teams=(1, 2, 4),
+    teams=(1, 2),
     capped={},
     skipped=("every map larger than 48x48 (--quick)",),
 )
@@ -490,10 +490,13 @@ def run_bench(
         from deploy.bench_planner import run_planner_bench
 
         if quick:
+            # One small map with the full timing rule (best of repeats until 50 ms): with the
+            # quick rule a single scheduling hiccup on a loaded machine can swamp a 0.02 ms query.
             doc["planner"] = run_planner_bench(
-                sizes=(100, 300), quick=True, seed=seed, measure_cold_compile=False
+                sizes=(100,), quick=False, seed=seed, measure_cold_compile=False
             )
-            doc["planner"]["skipped"] = ["1000x1000 (--quick)", "cold compile (--quick)"]
+            doc["planner"]["skipped"] = ["300x300 and 1000x1000 (--quick)",
+                                         "cold compile (--quick)"]
         else:
             doc["planner"] = run_planner_bench(seed=seed)
             doc["planner"]["skipped"] = []

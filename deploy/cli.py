@@ -96,12 +96,40 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--list", action="store_true", help="list the scenarios and their criteria")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 
-    p = sub.add_parser("bench", help="measure the planner (and later the simulator and bus)")
-    p.add_argument("what", nargs="?", choices=("planner",), default="planner")
+    p = sub.add_parser("bench", help="measure the planner, the simulator's scale and the bus")
+    p.add_argument("what", nargs="?", choices=("planner", "sim", "bus", "all"), default="all",
+                   help="which section (default all)")
     p.add_argument("--quick", action="store_true", help="small sizes only (well under a minute)")
-    p.add_argument("--out", type=Path, default=None, help="also write the figures as JSON here")
+    p.add_argument("--out", type=Path, default=None,
+                   help="write DIR/bench.json (a path ending in .json is written as is)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=2, help="simulation cases run at a time")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    _add_experiment_parser(sub)
     return parser
+
+
+def _add_experiment_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("experiment", help="reproduce the paper's section 4; compare strategies")
+    exp = p.add_subparsers(dest="experiment", required=True, parser_class=_Parser)
+    q = exp.add_parser("paper", help="Figs. 5, 6, 7 of the paper on fig5/fig6, and paper.md")
+    q.add_argument("--out", type=Path, default=Path("out") / "paper", help="output directory")
+    q.add_argument("--seed", type=int, default=0,
+                   help="seed of the runs; Fig. 7 uses seeds SEED..SEED+9 (default 0)")
+    q.add_argument("--runs", type=int, default=10, help="random placements in Fig. 7 (10)")
+    q.add_argument("--workers", type=int, default=2, help="simulations run at a time")
+    q.add_argument("--quiet", action="store_true", help="no progress and no summary line")
+    q = exp.add_parser("sweep", help="every (map, team size, seed, strategy): runs.csv, plots")
+    q.add_argument("--maps", default="office,warehouse,cave", help="comma-separated map names")
+    q.add_argument("--robots", default="1,2,4,8", help="comma-separated team sizes")
+    q.add_argument("--seeds", type=int, default=10,
+                   help="seeds 0..N-1: 0 = corner placement, s >= 1 = random with seed s")
+    q.add_argument("--strategies", default=None,
+                   help=f"comma-separated (default: every strategy: {','.join(STRATEGIES)})")
+    q.add_argument("--corner-rule", choices=CORNER_RULES, default="relaxed")
+    q.add_argument("--out", type=Path, default=Path("out") / "sweep", help="output directory")
+    q.add_argument("--workers", type=int, default=2, help="simulations run at a time")
+    q.add_argument("--quiet", action="store_true", help="no progress and no summary line")
 
 
 NODE_COMMANDS = {
@@ -219,14 +247,52 @@ def _summary(result: dict, out: Path) -> str:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from deploy.bench_planner import format_planner_table, run_planner_bench
+    from deploy.bench import format_bench_table, run_bench, write_bench_json
 
-    result = run_planner_bench(quick=args.quick, seed=args.seed)
-    print(format_planner_table(result))
+    if args.workers < 1:
+        raise UsageError(f"sweepteam bench: error: --workers must be at least 1, got {args.workers}")
+    work_dir = None if args.out is None or args.out.suffix == ".json" else args.out
+    doc = run_bench(args.what, quick=args.quick, seed=args.seed, workers=args.workers,
+                    progress=False if args.quiet else None, work_dir=work_dir)
+    print(format_bench_table(doc))
     if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(result, indent=2) + "\n")
+        write_bench_json(doc, args.out)
     return EXIT_COMPLETE
+
+
+def _cmd_experiment(args: argparse.Namespace) -> int:
+    from deploy import experiments as ex
+
+    if args.workers < 1:
+        raise UsageError(
+            f"sweepteam experiment: error: --workers must be at least 1, got {args.workers}"
+        )
+    progress = False if args.quiet else None
+    try:
+        if args.experiment == "paper":
+            report = ex.run_paper(args.out, seed=args.seed, runs=args.runs,
+                                  workers=args.workers, progress=progress)
+            runs = [report.fig5, *report.fig7, report.strict]
+            if not args.quiet:
+                print(f"paper: {len(runs)} runs in {report.wall_time_s:.1f} s -> "
+                      f"{args.out / 'paper.md'}")
+            return EXIT_COMPLETE if all(r["coverage"] >= 1.0 for r in runs) else EXIT_INCOMPLETE
+        strategies = (ex.known_strategies() if args.strategies is None
+                      else ex.parse_list(args.strategies, "--strategies"))
+        config = ex.SweepConfig(
+            maps=ex.parse_list(args.maps, "--maps"),
+            robots=ex.parse_list(args.robots, "--robots", int),
+            seeds=args.seeds, strategies=strategies, corner_rule=args.corner_rule,
+            workers=args.workers,
+        )
+        rows = ex.run_sweep(config, args.out, progress=progress)
+    except ex.ExperimentError as err:
+        print(f"sweepteam experiment {args.experiment}: error: {err}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    if not args.quiet:
+        incomplete = sum(1 for r in rows if r["coverage"] < 1.0)
+        print(f"sweep: {len(rows)} runs ({incomplete} incomplete) -> {args.out / 'summary.md'}")
+    return EXIT_COMPLETE if all(r["coverage"] >= 1.0 for r in rows) else EXIT_INCOMPLETE
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
@@ -319,7 +385,7 @@ def _cmd_faults(args: argparse.Namespace) -> int:
 
 _COMMANDS = {
     "maps": _cmd_maps, "sim": _cmd_sim, "run": _cmd_run, "bench": _cmd_bench,
-    "check": _cmd_check, "faults": _cmd_faults,
+    "check": _cmd_check, "faults": _cmd_faults, "experiment": _cmd_experiment,
 }
 
 if __name__ == "__main__":

@@ -772,7 +772,7 @@ def _four_robot_table(rows: Sequence[dict[str, Any]], config: SweepConfig) -> li
         paper = stats.get("paper")
         for s, st in stats.items():
             o, mk = float(np.mean(st["overlap"])), float(np.mean(st["makespan_ratio"]))
-            cells = [f"**{m}**", s, f"{100 * st['coverage_min']:.1f}%",
+            cells = [m, s, f"{100 * st['coverage_min']:.1f}%",
                      _mean_std(st["overlap"]), _mean_std(st["makespan_ratio"]),
                      _mean_std(st["balance"], 2)]
             if paper is not None:
@@ -790,10 +790,14 @@ def parse_list(text: str, what: str, cast: Callable[[str], Any] = str) -> tuple[
     items = [p.strip() for p in text.split(",") if p.strip()]
     if not items:
         raise ExperimentError(f"{what}: empty list")
-    try:
-        return tuple(cast(p) for p in items)
-    except ValueError:
-        raise ExperimentError(f"{what}: {text!r} is not a comma-separated list") from None
+    out = []
+    for p in items:
+        try:
+            out.append(cast(p))
+        except ValueError:
+            kind = "an integer" if cast is int else "valid"
+            raise ExperimentError(f"{what}: item {p!r} of {text!r} is not {kind}") from None
+    return tuple(out)
 
 
 __all__ = [

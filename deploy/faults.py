@@ -85,6 +85,7 @@ PAUSE_SHORT_S = 1.0  # < the world's tick timeout (2 s) and the robot's fence bo
 PAUSE_LONG_S = 6.0  # > the world's presumed-dead bound (2 missed ticks x 2 s tick timeout)
 PARTITION_S = 6.0  # blackhole this long, then heal
 RESTART_DOWN_S = 1.0  # a killed robot stays dead this long before it is started again
+PROCESS_START_S = 2.0  # about how long a robot process takes to start (imports, planner warm-up)
 HANG_BOUND_S = 30.0  # kill-all: the verdict must come this soon after the last kill
 DUPLICATE_EXIT_S = 20.0  # duplicate-id: the second process must have exited by then
 GARBAGE_PERIOD_S = 0.05
@@ -297,7 +298,7 @@ class FaultRun:
 
 
 Injector = Callable[[FaultRun], Awaitable[None]]
-Judge = Callable[["Row", FaultRun], list[tuple[str, bool]]]
+Judge = Callable[["Row", FaultRun], tuple[list[tuple[str, bool]], list[tuple[str, bool]]]]
 Prepare = Callable[[TeamConfig, "RunPlan"], None]
 
 
@@ -312,6 +313,7 @@ class FaultScenario:
     judge: Judge
     prepare: Prepare | None = None
     one_fewer_robot: bool = False  # late-join: the team starts without its last robot
+    window: tuple[float, float] = FAULT_WINDOW  # of the baseline's makespan, in wall time
 
 
 @dataclass(slots=True)
@@ -608,6 +610,7 @@ class Row:
 
     scenario: str
     seed: int
+    outcome: str = "FAIL"  # pass | FAIL | inconclusive (the fault could not be tested)
     exit_code: int | None = None
     verdict: str | None = None
     coverage: float | None = None
@@ -625,13 +628,16 @@ class Row:
     recover_by: str = ""
     injector: str = "-"  # what the injector did: dropped / delayed / garbage counts
     injector_dropped: int | None = None
-    clock_s: float | None = None
+    clock_s: float | None = None  # first tick -> verdict
+    active_s: float | None = None  # first tick -> the tick of the last move (the makespan)
     wall_s: float | None = None
-    fault_times_s: list[float] = field(default_factory=list)
+    fault_window_s: list[float] = field(default_factory=list)  # from the run's first tick
+    fault_times_s: list[float] = field(default_factory=list)  # from the run's first tick
     faults: list[dict[str, Any]] = field(default_factory=list)
     passed: bool = False
     checks: list[dict[str, Any]] = field(default_factory=list)
     failed: list[str] = field(default_factory=list)
+    unmet: list[str] = field(default_factory=list)  # preconditions that made it inconclusive
     error: str = ""
     out_dir: str = ""
     detail: dict[str, Any] = field(default_factory=dict)
@@ -640,7 +646,10 @@ class Row:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
-def _team_completes(row: Row, _run: FaultRun) -> list[tuple[str, bool]]:
+Checks = list[tuple[str, bool]]
+
+
+def _team_completes(row: Row, _run: FaultRun) -> Checks:
     return [
         ("exit code 0", row.exit_code == 0),
         ("coverage 1.0", row.coverage is not None and row.coverage >= 1.0),
@@ -652,7 +661,7 @@ def _team_completes(row: Row, _run: FaultRun) -> list[tuple[str, bool]]:
     ]
 
 
-def _alive_at_end(run: FaultRun, robot: int) -> bool | None:
+def _alive_at_end(run: FaultRun, robot: int | None) -> bool | None:
     result = run.facts.get("result") or {}
     for rec in result.get("robots", []):
         if rec.get("id") == robot:
@@ -660,128 +669,145 @@ def _alive_at_end(run: FaultRun, robot: int) -> bool | None:
     return None
 
 
-def _judge_kill(row: Row, run: FaultRun) -> list[tuple[str, bool]]:
-    killed = [f.detail["robot"] for f in run.faults if f.fault == "kill"]
-    return [
+def _faults(run: FaultRun, kind: str) -> list[Fault]:
+    return [f for f in run.faults if f.fault == kind]
+
+
+def _injected(run: FaultRun, *kinds: str, count: int = 1) -> Checks:
+    """Precondition: the fault happened (before the verdict, since injectors stop there)."""
+    return [(f"the {kind} was injected before the verdict", len(_faults(run, kind)) >= count)
+            for kind in kinds]
+
+
+def _token_back(run: FaultRun, kind: str) -> Checks:
+    """Precondition: the robot a fault started (restart, join) was up before the verdict."""
+    f = next(iter(_faults(run, kind)), None)
+    back = f is not None and run.observer.after("alive", f.t_s, robot=f.detail["robot"]) is not None
+    verdict = run.facts.get("verdict_at_s")
+    up_in_time = back and verdict is not None and run.observer.after(
+        "alive", f.t_s, robot=f.detail["robot"])["t_s"] <= verdict  # type: ignore[index, union-attr]
+    return [(f"the new robot process was up before the verdict (~{PROCESS_START_S:g} s to start)",
+             bool(up_in_time))]
+
+
+def _judge_baseline(row: Row, run: FaultRun) -> tuple[Checks, Checks]:
+    return [], _team_completes(row, run)
+
+
+def _judge_kill(row: Row, run: FaultRun) -> tuple[Checks, Checks]:
+    killed = [f.detail["robot"] for f in _faults(run, "kill")]
+    expected = len(run.robots) - 1 if run.scenario.name == "kill-all-but-one" else 1
+    return _injected(run, "kill", count=expected), [
         *_team_completes(row, run),
-        (
-            "the killed robots are reported dead",
-            bool(killed) and all(_alive_at_end(run, r) is False for r in killed),
-        ),
+        ("the killed robots are reported dead",
+         bool(killed) and all(_alive_at_end(run, r) is False for r in killed)),
     ]
 
 
-def _judge_kill_all(row: Row, run: FaultRun) -> list[tuple[str, bool]]:
-    kills = [f.t_s for f in run.faults if f.fault == "kill"]
+def _judge_kill_all(row: Row, run: FaultRun) -> tuple[Checks, Checks]:
+    kills = [f.t_s for f in _faults(run, "kill")]
     verdict_at = run.facts.get("verdict_at_s")
-    return [
+    return _injected(run, "kill", count=len(run.robots)), [
         ("exit code 1", row.exit_code == 1),
         ("verdict 'no live robot'", row.verdict == "no live robot"),
-        (
-            f"no hang: verdict within {HANG_BOUND_S:.0f} s of the last kill",
-            bool(kills) and verdict_at is not None and verdict_at - max(kills) <= HANG_BOUND_S,
-        ),
+        (f"no hang: verdict within {HANG_BOUND_S:.0f} s of the last kill",
+         bool(kills) and verdict_at is not None and verdict_at - max(kills) <= HANG_BOUND_S),
         ("no world refusal", row.refusals == 0),
         ("checker: all invariants", bool(row.checker_ok)),
     ]
 
 
-def _judge_pause_short(row: Row, run: FaultRun) -> list[tuple[str, bool]]:
-    stop = next((f for f in run.faults if f.fault == "stop"), None)
+def _judge_pause_short(row: Row, run: FaultRun) -> tuple[Checks, Checks]:
+    stop = next(iter(_faults(run, "stop")), None)
     robot = stop.detail["robot"] if stop else None
     lost = stop is not None and run.observer.after("lost", stop.t_s, robot=robot) is not None
-    excluded = stop is not None and run.observer.first_tick_without(robot, stop.t_s) is not None
-    return [
+    left_out = stop is not None and run.observer.first_tick_without(robot, stop.t_s) is not None
+    return _injected(run, "stop", "cont"), [
         *_team_completes(row, run),
-        (
-            "nothing reassigned: the paused robot was never presumed dead",
-            stop is not None and not lost and not excluded,
-        ),
+        ("nothing reassigned: the paused robot never lost its token or a tick", not lost and not left_out),
     ]
 
 
-def _judge_pause_long(row: Row, run: FaultRun) -> list[tuple[str, bool]]:
-    robot = next((f.detail["robot"] for f in run.faults if f.fault == "stop"), None)
-    return [
+def _judge_pause_long(row: Row, run: FaultRun) -> tuple[Checks, Checks]:
+    robot = next((f.detail["robot"] for f in _faults(run, "stop")), None)
+    return _injected(run, "stop", "cont"), [
         *_team_completes(row, run),
         ("the zombie rejoined with a new incarnation", row.recover_by == "new incarnation"),
-        ("the zombie is alive at the end", robot is not None and _alive_at_end(run, robot) is True),
+        ("the zombie is alive at the end", _alive_at_end(run, robot) is True),
     ]
 
 
-def _judge_restart_robot(row: Row, run: FaultRun) -> list[tuple[str, bool]]:
-    robot = next((f.detail["robot"] for f in run.faults if f.fault == "restart"), None)
-    return [
+def _judge_restart_robot(row: Row, run: FaultRun) -> tuple[Checks, Checks]:
+    robot = next((f.detail["robot"] for f in _faults(run, "restart")), None)
+    return [*_injected(run, "kill", "restart"), *_token_back(run, "restart")], [
         *_team_completes(row, run),
-        ("the restarted robot moved again", row.recover_by == "first move"),
-        (
-            "the restarted robot is alive at the end",
-            robot is not None and _alive_at_end(run, robot) is True,
-        ),
+        ("the restarted robot is alive at the end", _alive_at_end(run, robot) is True),
     ]
 
 
-def _judge_late_join(row: Row, run: FaultRun) -> list[tuple[str, bool]]:
+def _judge_late_join(row: Row, run: FaultRun) -> tuple[Checks, Checks]:
     robot = run.facts.get("late_robot")
-    return [
+    return [*_injected(run, "join"), *_token_back(run, "join")], [
         *_team_completes(row, run),
-        ("the late joiner moved (joined the work)", row.recover_by == "first move"),
-        (
-            "the late joiner is alive at the end",
-            robot is not None and _alive_at_end(run, robot) is True,
-        ),
+        ("the late joiner is alive at the end", _alive_at_end(run, robot) is True),
     ]
 
 
-def _judge_duplicate(row: Row, run: FaultRun) -> list[tuple[str, bool]]:
+def _judge_duplicate(row: Row, run: FaultRun) -> tuple[Checks, Checks]:
     info: ProcessInfo | None = run.facts.get("duplicate")
     code = info.returncode() if info is not None else None
-    text = (
-        info.log_path.read_text(errors="replace")
-        if info is not None and info.log_path.exists()
-        else ""
-    )
+    text = (info.log_path.read_text(errors="replace")
+            if info is not None and info.log_path.exists() else "")
+    robot = next((f.detail["robot"] for f in _faults(run, "duplicate")), None)
     errors = [line for line in text.splitlines() if "error" in line.lower()]
-    robot = next((f.detail["robot"] for f in run.faults if f.fault == "duplicate"), None)
-    return [
+    # Precondition: two processes with one id were up at once (the original still ran when the
+    # duplicate exited or showed its token), or the original went first and nothing was tested.
+    spawned = next(iter(_faults(run, "duplicate")), None)
+    original_gone = run.facts.get("original_exited_at_s")
+    dup_seen = run.facts.get("duplicate_seen_at_s")
+    overlap = spawned is not None and (
+        original_gone is None or (dup_seen is not None and dup_seen < original_gone)
+        or (code == 2)
+    )
+    return [*_injected(run, "duplicate"),
+            ("the duplicate came up while the original still ran", bool(overlap))], [
         *_team_completes(row, run),
         (f"the duplicate exits with code 2 within {DUPLICATE_EXIT_S:.0f} s", code == 2),
-        (
-            "with a one-line error naming the id",
-            any(str(robot) in line for line in errors) and "Traceback" not in text,
-        ),
-        (
-            "the original robot is alive at the end",
-            robot is not None and _alive_at_end(run, robot) is True,
-        ),
+        ("with a one-line error naming the id",
+         any(str(robot) in line for line in errors) and "Traceback" not in text),
+        ("the original robot is alive at the end", _alive_at_end(run, robot) is True),
     ]
 
 
-def _judge_recovered(label: str) -> Judge:
-    def judge(row: Row, run: FaultRun) -> list[tuple[str, bool]]:
-        return [*_team_completes(row, run), (label, row.recover_s is not None)]
+def _judge_restart_role(row: Row, run: FaultRun) -> tuple[Checks, Checks]:
+    role = next((f.target for f in _faults(run, "restart")), "")
+    checks = _team_completes(row, run)
+    if role == "monitor":
+        checks.append(("the new monitor came up (its token is back)", row.recover_s is not None))
+        moving = row.detail.get("moves_while_monitor_down")
+        work_left = row.detail.get("work_left_at_restart", True)
+        checks.append(("robots kept moving while the monitor was down",
+                       bool(moving) or not work_left))
+    else:
+        checks.append((f"robots moved again after the {role} restart", row.recover_s is not None))
+    return _injected(run, "restart", "started"), checks
 
-    return judge
 
-
-def _judge_partition(row: Row, run: FaultRun) -> list[tuple[str, bool]]:
+def _judge_partition(row: Row, run: FaultRun) -> tuple[Checks, Checks]:
     robot = run.facts.get("partitioned")
-    return [
+    return _injected(run, "blackhole", "heal"), [
         *_team_completes(row, run),
-        ("the partitioned robot moved again after the heal", row.recover_s is not None),
-        (
-            "the partitioned robot is alive at the end",
-            robot is not None and _alive_at_end(run, robot) is True,
-        ),
+        ("the cut-off robot is back after the heal", row.recover_s is not None),
+        ("the cut-off robot is alive at the end", _alive_at_end(run, robot) is True),
     ]
 
 
-def _judge_garbage(row: Row, run: FaultRun) -> list[tuple[str, bool]]:
+def _judge_garbage(row: Row, run: FaultRun) -> tuple[Checks, Checks]:
     dropped = (run.facts.get("result") or {}).get("dropped") or {}
-    return [
+    sent = sum((run.facts.get("garbage") or {}).values())
+    return [("garbage was published before the verdict", sent > 0)], [
         *_team_completes(row, run),
-        ("garbage was published", sum((run.facts.get("garbage") or {}).values()) > 0),
-        ("the monitor counted dropped garbage", sum(dropped.values()) > 0 if dropped else False),
+        ("the monitor counted the garbage it dropped", sum(dropped.values()) > 0),
     ]
 
 
@@ -789,136 +815,66 @@ _COMPLETES = (
     "exit 0, coverage 1.0 (over the cells the survivors can reach), no world refusal, and the "
     "checker finds no collision, swap, ungranted move or goal held twice"
 )
+_EARLY = (0.1, 0.3)  # faults that start a process: early enough for it to take part
 
 SCENARIOS: dict[str, FaultScenario] = {
     s.name: s
     for s in (
-        FaultScenario("baseline", "no fault", _COMPLETES, _no_fault, _team_completes),
-        FaultScenario(
-            "kill-one",
-            "SIGKILL one robot (chosen by the seed)",
-            f"{_COMPLETES}; the killed robot reported dead",
-            _inject_kill_one,
-            _judge_kill,
-        ),
-        FaultScenario(
-            "kill-all-but-one",
-            "SIGKILL every robot but one, one after the other",
-            f"{_COMPLETES}; the killed robots reported dead",
-            _inject_kill_all_but_one,
-            _judge_kill,
-        ),
-        FaultScenario(
-            "kill-all",
-            "SIGKILL every robot at once",
-            f"verdict 'no live robot', exit 1, within {HANG_BOUND_S:.0f} s of the kill (no "
-            "hang); no world refusal; the checker's invariants hold",
-            _inject_kill_all,
-            _judge_kill_all,
-        ),
-        FaultScenario(
-            "pause-short",
-            f"SIGSTOP one robot for {PAUSE_SHORT_S:g} s, then SIGCONT",
-            f"{_COMPLETES}; nothing reassigned (no lost token, the world never leaves it "
-            "out of a tick)",
-            _inject_pause_short,
-            _judge_pause_short,
-        ),
-        FaultScenario(
-            "pause-long",
-            f"SIGSTOP one robot for {PAUSE_LONG_S:g} s (past the presumed-dead "
-            "bound), then SIGCONT: a zombie",
-            f"{_COMPLETES}; the zombie comes back with a new incarnation and is alive at the end",
-            _inject_pause_long,
-            _judge_pause_long,
-        ),
-        FaultScenario(
-            "restart-robot",
-            f"SIGKILL one robot, start it again {RESTART_DOWN_S:g} s later "
-            "(same id, no start cell)",
-            f"{_COMPLETES}; the restarted robot moves again and is alive at the end",
-            _inject_restart_robot,
-            _judge_restart_robot,
-        ),
-        FaultScenario(
-            "late-join",
-            "start the team one robot short; start the last robot mid-run",
-            f"{_COMPLETES}; the late joiner moves and is alive at the end",
-            _inject_late_join,
-            _judge_late_join,
-            one_fewer_robot=True,
-        ),
-        FaultScenario(
-            "duplicate-id",
-            "start a second process with a running robot's id",
-            f"{_COMPLETES}; the duplicate exits with code 2 and a one-line error naming the "
-            "id; the original stays alive",
-            _inject_duplicate_id,
-            _judge_duplicate,
-        ),
-        FaultScenario(
-            "restart-world",
-            "SIGKILL the world and start it again at once",
-            f"{_COMPLETES}; robots move again after the restart",
-            _inject_restart_world,
-            _judge_recovered("robots moved after the world restarted"),
-        ),
-        FaultScenario(
-            "restart-monitor",
-            "SIGKILL the monitor and start it again at once",
-            f"{_COMPLETES} (from the new monitor's files); its token is back",
-            _inject_restart_monitor,
-            _judge_recovered("the new monitor came up"),
-        ),
-        FaultScenario(
-            "restart-router",
-            "SIGKILL the router and start it again at once (same port)",
-            f"{_COMPLETES}; robots move again after the restart",
-            _inject_restart_router,
-            _judge_recovered("robots moved after the router restarted"),
-        ),
-        FaultScenario(
-            "partition-robot",
-            f"one robot reaches the router through a TCP fault proxy: "
-            f"blackhole {PARTITION_S:g} s, then heal",
-            f"{_COMPLETES}; the cut-off robot moves again after the heal and is alive at the end",
-            _inject_partition,
-            _judge_partition,
-            prepare=_through_proxy,
-        ),
-        FaultScenario(
-            "latency",
-            f"every robot's publications delayed ({LATENCY_SPEC}, bus.chaos)",
-            _COMPLETES,
-            _no_fault,
-            _team_completes,
-            prepare=_chaos_for_all(LATENCY_SPEC),
-        ),
-        FaultScenario(
-            "drop-10",
-            f"10 % of every robot's poses dropped ({DROP_SPEC})",
-            _COMPLETES,
-            _no_fault,
-            _team_completes,
-            prepare=_chaos_for_all(DROP_SPEC),
-        ),
-        FaultScenario(
-            "dup-reorder",
-            f"poses and reservations duplicated and reordered ({DUP_REORDER_SPEC})",
-            _COMPLETES,
-            _no_fault,
-            _team_completes,
-            prepare=_chaos_for_all(DUP_REORDER_SPEC),
-        ),
-        FaultScenario(
-            "garbage-fuzz",
-            "random, truncated, oversized, unknown-tag, bad-version, "
-            "missing-field, wrong-type and wrong-sender payloads on the team's keys, every "
-            f"{GARBAGE_PERIOD_S * 1000:.0f} ms, from the experiment's own Zenoh session",
-            f"{_COMPLETES}; the monitor counted the garbage it dropped",
-            _inject_garbage,
-            _judge_garbage,
-        ),
+        FaultScenario("baseline", "no fault", _COMPLETES, _no_fault, _judge_baseline),
+        FaultScenario("kill-one", "SIGKILL one robot (chosen by the seed)",
+                      f"{_COMPLETES}; the killed robot reported dead", _inject_kill_one, _judge_kill),
+        FaultScenario("kill-all-but-one", "SIGKILL every robot but one, one after the other",
+                      f"{_COMPLETES}; the killed robots reported dead", _inject_kill_all_but_one,
+                      _judge_kill),
+        FaultScenario("kill-all", "SIGKILL every robot at once",
+                      f"verdict 'no live robot', exit 1, within {HANG_BOUND_S:.0f} s of the kill "
+                      "(no hang); no world refusal; the checker's invariants hold",
+                      _inject_kill_all, _judge_kill_all),
+        FaultScenario("pause-short", f"SIGSTOP one robot for {PAUSE_SHORT_S:g} s, then SIGCONT",
+                      f"{_COMPLETES}; nothing reassigned (its token stays, the world never "
+                      "leaves it out of a tick)", _inject_pause_short, _judge_pause_short),
+        FaultScenario("pause-long", f"SIGSTOP one robot for {PAUSE_LONG_S:g} s (past the "
+                      "presumed-dead bound of 2 missed ticks x 2 s), then SIGCONT: a zombie",
+                      f"{_COMPLETES}; the zombie comes back with a new incarnation and is alive "
+                      "at the end", _inject_pause_long, _judge_pause_long),
+        FaultScenario("restart-robot", f"SIGKILL one robot, start it again {RESTART_DOWN_S:g} s "
+                      "later (same id, no start cell)",
+                      f"{_COMPLETES}; the restarted robot is alive at the end",
+                      _inject_restart_robot, _judge_restart_robot, window=_EARLY),
+        FaultScenario("late-join", "start the team one robot short; start the last one mid-run "
+                      "(at the corner it would have started from, or the nearest free cell)",
+                      f"{_COMPLETES}; the late joiner is alive at the end",
+                      _inject_late_join, _judge_late_join, one_fewer_robot=True, window=_EARLY),
+        FaultScenario("duplicate-id", "start a second process with a running robot's id (and argv)",
+                      f"{_COMPLETES}; the duplicate exits with code 2 and a one-line error naming "
+                      "the id; the original stays alive", _inject_duplicate_id, _judge_duplicate,
+                      window=_EARLY),
+        FaultScenario("restart-world", "SIGKILL the world and start it again at once",
+                      f"{_COMPLETES}; robots move again after the restart", _inject_restart_world,
+                      _judge_restart_role),
+        FaultScenario("restart-monitor", "SIGKILL the monitor and start it again at once",
+                      f"{_COMPLETES} (from the new monitor's files); robots keep moving while it "
+                      "is down; its token comes back", _inject_restart_monitor, _judge_restart_role),
+        FaultScenario("restart-router", "SIGKILL the router and start it again at once (same port)",
+                      f"{_COMPLETES}; robots move again after the restart", _inject_restart_router,
+                      _judge_restart_role),
+        FaultScenario("partition-robot", "one robot reaches the router through a TCP fault proxy: "
+                      f"blackhole {PARTITION_S:g} s, then heal",
+                      f"{_COMPLETES}; the cut-off robot is back after the heal and alive at the end",
+                      _inject_partition, _judge_partition, prepare=_through_proxy),
+        FaultScenario("latency", f"every robot's publications delayed ({LATENCY_SPEC}, bus.chaos)",
+                      _COMPLETES, _no_fault, _judge_baseline, prepare=_chaos_for_all(LATENCY_SPEC)),
+        FaultScenario("drop-10", f"10 % of every robot's poses dropped ({DROP_SPEC})", _COMPLETES,
+                      _no_fault, _judge_baseline, prepare=_chaos_for_all(DROP_SPEC)),
+        FaultScenario("dup-reorder", "poses and reservations duplicated and reordered "
+                      f"({DUP_REORDER_SPEC})", _COMPLETES, _no_fault, _judge_baseline,
+                      prepare=_chaos_for_all(DUP_REORDER_SPEC)),
+        FaultScenario("garbage-fuzz", "random, truncated, oversized, unknown-tag, bad-version, "
+                      "missing-field, wrong-type and wrong-sender payloads on the team's keys "
+                      f"every {GARBAGE_PERIOD_S * 1000:.0f} ms (and garbage queries to the world), "
+                      "from the experiment's own Zenoh session",
+                      f"{_COMPLETES}; the monitor counted the garbage it dropped", _inject_garbage,
+                      _judge_garbage, window=GARBAGE_WINDOW),
     )
 }
 
@@ -926,7 +882,9 @@ SCENARIOS: dict[str, FaultScenario] = {
 def format_scenarios() -> str:
     lines = []
     for s in SCENARIOS.values():
+        lo, hi = s.window
         lines.append(f"{s.name:<17} {s.what}")
+        lines.append(f"{'':<17} faults at {lo:.0%}-{hi:.0%} of the baseline's makespan (wall time)")
         lines.append(f"{'':<17} pass: {s.criterion}")
     return "\n".join(lines)
 

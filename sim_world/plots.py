@@ -69,7 +69,7 @@ def render_line_panels(
         raise ValueError("render_line_panels needs at least one panel")
     n = len(panels)
     panel_w, panel_h = 3.3, 2.6
-    top_in = 0.75 if title else 0.35  # the figure title, then each panel's title
+    top_in = 0.62 if title else 0.35  # the figure title, then each panel's title
     bottom_in = 0.95 + (0.2 if note else 0.0)
     fig_w = 0.7 + n * panel_w + (n - 1) * 0.65 + 0.2
     fig_h = top_in + panel_h + bottom_in
