@@ -127,6 +127,8 @@ def _dec_int(x: Any) -> int:
 
 
 def _enc_int(x: Any) -> int:
+    if type(x) is int:  # the common case, without the slow ABC checks below
+        return x
     if _is_bool(x) or not isinstance(x, numbers.Integral):
         raise _FieldError(f"expected int, got {type(x).__name__}")
     return int(x)
@@ -142,6 +144,10 @@ def _dec_float(x: Any) -> float:
 
 
 def _enc_float(x: Any) -> float:
+    if type(x) is float and math.isfinite(x):
+        return x
+    if type(x) is int:
+        return float(x)
     if _is_bool(x) or not isinstance(x, numbers.Real):
         raise _FieldError(f"expected float, got {type(x).__name__}")
     value = float(x)
@@ -157,6 +163,8 @@ def _dec_bool(x: Any) -> bool:
 
 
 def _enc_bool(x: Any) -> bool:
+    if x is True or x is False:
+        return x
     if not _is_bool(x):
         raise _FieldError(f"expected bool, got {type(x).__name__}")
     return bool(x)
@@ -177,7 +185,7 @@ def _enc_str(x: Any) -> str:
 def _is_sequence(x: Any, *, decoding: bool) -> bool:
     if decoding:
         return type(x) is list  # msgpack arrays decode as lists (use_list=True)
-    return isinstance(x, list | tuple | np.ndarray)
+    return type(x) is tuple or isinstance(x, list | tuple | np.ndarray)
 
 
 def _fixed_tuple(items: tuple[_Conv, ...], *, decoding: bool) -> _Conv:
