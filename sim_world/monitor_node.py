@@ -54,6 +54,7 @@ class MonitorOptions:
     expected_robots: int = 0  # 0: what the world expects
     progress: bool | None = None  # None: only on a terminal
     extra: dict = field(default_factory=dict)  # recorded in result.json (seed, placement, ...)
+    dead_grace_s: float = 5.0  # "no live robot" must hold this long (a router restart is not it)
 
 
 def map_of(info: WorldInfo, spec: str | None) -> GridMap:
@@ -83,6 +84,8 @@ class MonitorServer:
         self._modes: dict[int, str] = {}
         self._started = time.monotonic()
         self._seq = 0
+        self._all_dead_since: float | None = None
+        self._world_answers = True
 
     async def fetch_info(self, stop: asyncio.Event) -> WorldInfo:
         started = time.monotonic()
@@ -161,7 +164,15 @@ class MonitorServer:
             return None
         live = [r for r in known if self.alive.get(r, True)]
         if known and not live:
-            return "no live robot"
+            # Every token gone at once is also what our own lost link (a router restart) looks
+            # like: only a silence that lasts, while the world still answers us, is the end.
+            now = time.monotonic()
+            if self._all_dead_since is None:
+                self._all_dead_since = now
+            if now - self._all_dead_since >= self.options.dead_grace_s and self._world_answers:
+                return "no live robot"
+            return None
+        self._all_dead_since = None
         if live and all(known[r].mode == DONE for r in live):
             return "finished"
         if self._timed_out():
@@ -239,8 +250,8 @@ class MonitorServer:
                 while not stop.is_set():
                     await asyncio.sleep(0.05)
                     bar.update(int(self.model.covered.sum()), tick=self.last_tick, robots=len(self.model.robots))
-                    if len(self.model.robots) < len(self.info.robots) or not starts:
-                        await self._refresh_starts()
+                    if len(self.model.robots) < len(self.info.robots) or not starts or self._all_dead_since:
+                        self._world_answers = await self._refresh_starts()
                     reason = self.verdict()
                     if reason is not None:
                         break
@@ -260,7 +271,8 @@ class MonitorServer:
             for reg in regs:
                 reg.close()
 
-    async def _refresh_starts(self) -> None:
+    async def _refresh_starts(self) -> bool:
+        """Ask the world who joined where; False when it does not answer (our link is down)."""
         assert self.model is not None
         replies = await query_messages(
             self.transport, self.keys.world_info(),
@@ -272,6 +284,8 @@ class MonitorServer:
                 self.info = reply
                 for r, row, col in reply.starts:
                     self.model.add_robot(r, (row, col))
+                return True
+        return False
 
 
 def build_parser() -> OneLineParser:

@@ -223,6 +223,7 @@ class WorldServer:
                 self._monitor_seen = True
                 log.info("the monitor is watching: robots may join")
             return
+        log.info("liveliness: robot %d %s", robot, "alive" if alive else "gone")
         if alive:
             self.dead.discard(robot)
         else:
@@ -272,6 +273,9 @@ class WorldServer:
             if self.options.max_ticks and self.tick >= self.options.max_ticks:
                 break
             robots = self.participants()
+            if not robots:  # nobody to tick for (all dead, or our link is down): do not spin
+                await asyncio.sleep(0.05)
+                continue
             self._waiting = set(robots)
             self._tick_done.clear()
             tick_msg = Tick(robot=WORLD_ID, seq=self._next_seq(), inc=self.inc, tick=self.tick, robots=robots)
