@@ -8,7 +8,9 @@ from __future__ import annotations
 
 from collections.abc import Collection, Iterable
 
-from agents.core.grid import Cell, CoverageModel
+import numpy as np
+
+from agents.core.grid import UNCOVERED_STATE, Cell, CoverageModel
 
 RELAXED = "relaxed"  # mu(s) >= 1 (default)
 STRICT = "strict"  # mu(s) > 1, as printed in the paper
@@ -43,7 +45,19 @@ def find_backtracking_points(model: CoverageModel, rule: str = RELAXED) -> list[
     """
     if rule not in CORNER_RULES:
         raise ValueError(f"unknown corner rule {rule!r}; expected one of {CORNER_RULES}")
-    return [s for s in model.frontier() if is_backtracking_point(model, s, rule)]
+    frontier = model.frontier()
+    if not frontier:
+        return []
+    # corner_score for every frontier cell at once (the same sum, vectorised)
+    uncovered = np.pad(model.grid == UNCOVERED_STATE, 1, constant_values=False)  # outside: wall
+    cells = np.asarray(frontier, dtype=np.intp) + 1
+    rows, cols = cells[:, 0], cells[:, 1]
+    around = [uncovered[rows + dr, cols + dc] for dr, dc in _OFFSETS]
+    score = np.zeros(len(frontier), dtype=np.int8)
+    for a, b in _EQ2_PAIRS:
+        score += around[a] & ~around[b]
+    keep = score > 1 if rule == STRICT else score >= 1
+    return [frontier[i] for i in np.flatnonzero(keep)]
 
 
 def find_frontier_points(model: CoverageModel) -> list[Cell]:
