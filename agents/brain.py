@@ -37,6 +37,7 @@ from agents.core.grid import Cell, CoverageModel, RobotId, neighbours4
 from agents.core.priority import resolve_claims, resolve_reservations
 from agents.core.sidestep import find_sidestep
 from agents.core.theta_star import plan_to_nearest
+from agents.strategies import STRATEGIES as STRATEGIES  # re-exported
 from bus.schemas import (
     BACKTRACKING,
     DONE,
@@ -55,10 +56,7 @@ from bus.schemas import (
     Tick,
 )
 
-# paper: the algorithm as published (with DESIGN.md's decisions); greedy: the baseline every
-# reviewer asks for (nearest uncovered cell, no boustrophedon, no corners); improved: ours
-# (goals go to the closest bidder, and a robot leaves alone goals nearer a sweeping robot).
-STRATEGIES = ("paper", "greedy", "improved")
+
 _TRAIL = 4
 
 
@@ -302,6 +300,7 @@ class RobotBrain:
                 self.model.mark_covered(cell)
         peer.pose_tick = max(peer.pose_tick, msg.tick)
         self.model.mark_covered(msg.cell)
+        self._bodies.discard(msg.cell)  # a body we sensed there was this peer
         self.model.merge_obstacles(msg.obstacles)
         if self._phase == "poses" and msg.tick >= self._tick:
             self._waiting.discard(msg.robot)
@@ -313,12 +312,14 @@ class RobotBrain:
         for n in obstacles:
             if self.model.mark_obstacle(n):
                 self._new_obstacles.append(n)
-        # robot bodies around us: a live peer's, or one we know nothing of (a dead robot)
+        # Robot bodies around us that no peer explains (a dead robot we never heard of). A peer
+        # explains its cell and the cell it reserved this tick (it may have just moved there).
         r, c = cell
         around = {(r + dr, c + dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1)} - {cell}
-        peer_cells = {self.peers[p].cell for p in self._team if p in self.peers}
+        explained = {p.cell for p in self.peers.values()}
+        explained |= {p.reserve.next for p in self.peers.values() if p.reserve and p.reserve.next}
         self._bodies -= around
-        self._bodies |= {o for o in occupied if o not in peer_cells}
+        self._bodies |= {o for o in occupied if o not in explained}
 
     def _on_tick(self, msg: Tick, now: float) -> None:
         if msg.inc < self._world_inc:
@@ -432,13 +433,15 @@ class RobotBrain:
     def _free_blocked(self, dst: Cell, now: float) -> bool:
         """Free mode: a peer wins `dst` if it stands there, or holds a live reservation of it
         that arrived before ours went out (it may have moved already) or comes from a lower id."""
-        live_since = now - self.config.step_period_s * (1 + self.config.window_fraction)
         mine_at = self._step_started
         for r, p in self.peers.items():
             if p.cell == dst:
                 return True
             res = p.reserve
-            if res is not None and res.next == dst and p.reserve_at >= live_since:
+            # a reservation holds until the peer's next pose shows where it went (however slow
+            # it is), or until the peer falls silent
+            live = p.pose_tick <= res.tick and now - p.reserve_at < self.config.peer_timeout_s if res else False
+            if res is not None and res.next == dst and live:
                 if p.reserve_at <= mine_at or r < self.robot:
                     return True
         return False

@@ -15,7 +15,8 @@ import sys
 import time
 from dataclasses import dataclass
 
-from agents.brain import STRATEGIES, BrainConfig, RobotBrain
+from agents.brain import BrainConfig, RobotBrain
+from agents.strategies import STRATEGIES
 from agents.core.grid import Cell
 from agents.core.theta_star import warm_up_planner
 from bus.codec import DropCounter
@@ -38,6 +39,9 @@ from bus.snapshot import fetch_model, serve_model
 from bus.transport import Transport, publish_message, query_messages, subscribe_messages
 
 log = logging.getLogger("sweepteam.robot")
+# Brain events that mean a deadline was missed or the clock jumped: why a lockstep run over Zenoh
+# can leave the paths of `sweepteam sim` for the same seed. Logged, so a divergence is explained.
+_LOGGED_EVENTS = frozenset({"phase_timeout", "tick_overrun", "world_restarted", "rejoin"})
 
 
 class RobotStartError(Exception):
@@ -141,7 +145,9 @@ class RobotNode:
         assert self.brain is not None
         for msg in self.brain.drain_outbox():
             self._out.put_nowait(msg)
-        self.brain.drain_events()  # the monitor reconstructs events from the wire
+        for event in self.brain.drain_events():  # the monitor rebuilds events from the wire
+            if event.get("event") in _LOGGED_EVENTS:
+                log.warning("robot %d: %s", self.options.robot, event)
 
     def _key_for(self, msg: Message) -> str | None:
         r = self.options.robot

@@ -12,7 +12,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from agents.brain import STRATEGIES
+from agents.strategies import STRATEGIES
 from agents.core.backtracking import CORNER_RULES
 from deploy.scenario import PLACEMENTS, ScenarioError, build_scenario
 
@@ -89,7 +89,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--map", default="fig6", help="built-in map name or a map file (default fig6)")
     p.add_argument("--robots", type=int, default=4, help="team size (default 4)")
     p.add_argument("--placement", choices=PLACEMENTS, default="corners", help="where robots start")
-    p.add_argument("--seeds", type=int, default=1, help="runs per scenario, seeds 0..K-1 (default 1)")
+    p.add_argument(
+        "--seeds", type=int, default=1, help="runs per scenario: seeds 0..K-1 (default 1)"
+    )
     p.add_argument("--out", type=Path, default=Path("out/faults"), help="output directory")
     p.add_argument("--timeout", type=float, default=120.0, help="longest one run may take (s)")
     p.add_argument("--mode", choices=("lockstep", "free"), default="lockstep")
@@ -113,21 +115,26 @@ def _add_experiment_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("experiment", help="reproduce the paper's section 4; compare strategies")
     exp = p.add_subparsers(dest="experiment", required=True, parser_class=_Parser)
     q = exp.add_parser("paper", help="Figs. 5, 6, 7 of the paper on fig5/fig6, and paper.md")
-    q.add_argument("--out", type=Path, default=Path("out") / "paper", help="output directory")
+    q.add_argument("--out", type=Path, default=Path("out") / "paper",
+                   help="output directory (default out/paper)")
     q.add_argument("--seed", type=int, default=0,
                    help="seed of the runs; Fig. 7 uses seeds SEED..SEED+9 (default 0)")
     q.add_argument("--runs", type=int, default=10, help="random placements in Fig. 7 (10)")
     q.add_argument("--workers", type=int, default=2, help="simulations run at a time")
     q.add_argument("--quiet", action="store_true", help="no progress and no summary line")
     q = exp.add_parser("sweep", help="every (map, team size, seed, strategy): runs.csv, plots")
-    q.add_argument("--maps", default="office,warehouse,cave", help="comma-separated map names")
-    q.add_argument("--robots", default="1,2,4,8", help="comma-separated team sizes")
+    q.add_argument("--maps", default="office,warehouse,cave",
+                   help="comma-separated map names (default office,warehouse,cave)")
+    q.add_argument("--robots", default="1,2,4,8",
+                   help="comma-separated team sizes (default 1,2,4,8)")
     q.add_argument("--seeds", type=int, default=10,
                    help="seeds 0..N-1: 0 = corner placement, s >= 1 = random with seed s")
     q.add_argument("--strategies", default=None,
                    help=f"comma-separated (default: every strategy: {','.join(STRATEGIES)})")
-    q.add_argument("--corner-rule", choices=CORNER_RULES, default="relaxed")
-    q.add_argument("--out", type=Path, default=Path("out") / "sweep", help="output directory")
+    q.add_argument("--corner-rule", choices=CORNER_RULES, default="relaxed",
+                   help="relaxed = mu(s) >= 1 (default), strict = mu(s) > 1")
+    q.add_argument("--out", type=Path, default=Path("out") / "sweep",
+                   help="output directory (default out/sweep)")
     q.add_argument("--workers", type=int, default=2, help="simulations run at a time")
     q.add_argument("--quiet", action="store_true", help="no progress and no summary line")
 
@@ -250,7 +257,9 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     from deploy.bench import format_bench_table, run_bench, write_bench_json
 
     if args.workers < 1:
-        raise UsageError(f"sweepteam bench: error: --workers must be at least 1, got {args.workers}")
+        raise UsageError(
+            f"sweepteam bench: error: --workers must be at least 1, got {args.workers}"
+        )
     work_dir = None if args.out is None or args.out.suffix == ".json" else args.out
     doc = run_bench(args.what, quick=args.quick, seed=args.seed, workers=args.workers,
                     progress=False if args.quiet else None, work_dir=work_dir)

@@ -8,13 +8,16 @@ simulator and the monitor process feed it the same messages, so both write the s
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from agents.core.grid import Cell, RobotId
 from bus.schemas import BACKTRACKING, YIELDING, GoalClaim, Message, Pose, Status
 from sim_world.maps import reachable_mask
-from sim_world.render import RobotTrace
+
+if TYPE_CHECKING:
+    from sim_world.render import RobotTrace
 
 
 @dataclass(slots=True)
@@ -146,6 +149,8 @@ class TeamMonitor:
         return max((rec.last_move_tick for rec in self.robots.values()), default=0)
 
     def traces(self) -> list[RobotTrace]:
+        from sim_world.render import RobotTrace  # matplotlib only when a picture is wanted
+
         return [
             RobotTrace(
                 robot=robot,

@@ -1,0 +1,11 @@
+"""The coverage strategies a team can run (`--strategy`), kept apart from the brain so that the
+command line can list them without loading the planner.
+
+- paper: the algorithm as published, with DESIGN.md's decisions;
+- greedy: the baseline every reviewer asks for: nearest uncovered cell, no boustrophedon order,
+  no corner detection;
+- improved: ours: Warnsdorff sweep steps, goals to the closest bidder, and goals left to a
+  sweeping robot that is nearer to them.
+"""
+
+STRATEGIES = ("paper", "greedy", "improved")
