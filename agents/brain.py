@@ -68,7 +68,7 @@ class BrainConfig:
     patience_ticks: int = 3  # bounded wait before a blocked robot yields or re-plans
     ahead_cells: int = 24  # how much of its path a robot announces in Reserve.ahead
     status_every: int = 50  # ticks between Status messages (also sent on every mode change)
-    phase_timeout_s: float = 1.0  # lockstep: leave a silent peer out of the phase after this
+    phase_timeout_s: float = 2.5  # lockstep: leave a silent peer out of the phase after this
     lockstep: bool = True  # False: free mode, each robot steps on its own clock
     step_period_s: float = 0.05  # free mode: one step per period
     window_fraction: float = 0.4  # free mode: reservations settle for this part of a period
@@ -650,7 +650,10 @@ class RobotBrain:
         for goals, is_fallback in ((points, False), (fallback, True)):
             if not goals:
                 continue
-            for blocked in (occupied, None):  # around other robots first, through them if needed
+            # around every robot first; else through live ones (they move or step aside), never
+            # through a dead robot's body
+            bodies = occupied - {p.cell for p in others.values()}
+            for blocked in (occupied, bodies):
                 plan = plan_to_nearest(self._passable(blocked), self.cell, goals)
                 if plan is not None:
                     break
@@ -764,11 +767,13 @@ class RobotBrain:
     ) -> None:
         """Bounded wait, then yield (head-on, higher id) or re-plan around the blocker."""
         patience = self.config.patience_ticks
-        if blocker is None or self._blocked_ticks < patience:
+        if self._blocked_ticks < patience:
             return
-        peer = others[blocker]
+        peer = others.get(blocker) if blocker is not None else None  # None: a body, not a peer
         head_on = (
-            peer.mode in (BACKTRACKING, YIELDING)
+            peer is not None
+            and blocker is not None
+            and peer.mode in (BACKTRACKING, YIELDING)
             and peer.reserve is not None
             and self.cell in peer.reserve.ahead[: self.config.ahead_cells]
         )

@@ -231,6 +231,9 @@ class RobotNode:
         log.warning("robot %d: rejoining with incarnation %d: %s", self.options.robot, self.incarnation, why)
         self.brain.rejoin(self.incarnation)
         self._flush()
+        if self.token is None:
+            # stay fenced a moment, so that watchers see the token go and come back as two events
+            await asyncio.sleep(0.5)
         await self._ping_world()
         if self.token is None:
             self.token = self.transport.declare_token(self.keys.alive(self.options.robot, self.transport.zid))

@@ -61,6 +61,7 @@ from bus.transport import (
 
 __all__ = [
     "CHAOS_FAMILIES",
+    "ChaosConfigWithStats",
     "ChaosOptions",
     "ChaosTransport",
     "format_chaos_spec",
@@ -201,10 +202,33 @@ def parse_chaos_options(spec: str) -> ChaosOptions:
     return ChaosOptions(config=config, seed=seed, stats_path=stats)
 
 
+@dataclass(frozen=True, slots=True)
+class ChaosConfigWithStats(ChaosConfig):
+    """A `ChaosConfig` that also says where `ChaosTransport` writes its counters (``stats=``)."""
+
+    stats_path: Path | None = None
+
+
 def parse_chaos_spec(spec: str) -> tuple[ChaosConfig, int]:
-    """``"drop=0.1,families=pose,seed=3"`` -> (ChaosConfig(drop=0.1, families={"pose"}), 3)."""
+    """``"drop=0.1,families=pose,seed=3"`` -> (ChaosConfig(drop=0.1, families={"pose"}), 3).
+
+    With ``stats=PATH`` the config is a `ChaosConfigWithStats`, so that
+    ``ChaosTransport(inner, config, rng)`` writes its counters there without more wiring.
+    """
     options = parse_chaos_options(spec)
-    return options.config, options.seed
+    if options.stats_path is None:
+        return options.config, options.seed
+    c = options.config
+    config = ChaosConfigWithStats(
+        drop=c.drop,
+        duplicate=c.duplicate,
+        reorder=c.reorder,
+        delay_s=c.delay_s,
+        families=c.families,
+        reorder_hold_s=c.reorder_hold_s,
+        stats_path=options.stats_path,
+    )
+    return config, options.seed
 
 
 def format_chaos_spec(
@@ -256,6 +280,8 @@ class ChaosTransport:
         self.seed = seed
         self.name = name or getattr(inner, "name", "transport")
         self.stats: dict[str, Counter[str]] = {}
+        if stats_path is None:
+            stats_path = getattr(config, "stats_path", None)
         self._stats_path = Path(stats_path) if stats_path is not None else None
         self._stats_written_at: float | None = None
         self._stats_dirty = False

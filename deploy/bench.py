@@ -139,7 +139,8 @@ def run_sim_case(case: SimCase) -> dict[str, Any]:
         "cpu_s": round(cpu_s, 3),
         "import_s": round(import_s, 3),
         "ticks_per_s": round(ticks / wall_s, 1) if wall_s > 0 else None,
-        "us_per_cell": round(wall_s / free_cells * 1e6, 2),
+        # per covered cell, so a capped run is comparable with complete ones
+        "us_per_cell": round(wall_s / max(r["covered_cells"], 1) * 1e6, 2),
         "ms_per_tick": round(wall_s / max(ticks, 1) * 1e3, 4),
         "peak_rss_mb": round(peak_mb, 1),
         "idle_rss_mb": round(idle_mb, 1),
@@ -148,11 +149,24 @@ def run_sim_case(case: SimCase) -> dict[str, Any]:
     }
 
 
+# Imported once by the fork server, so a case's fresh process starts in milliseconds.
+_PRELOAD = ["deploy.bench", "deploy.scenario", "sim_world.simulator", "agents.core.theta_star"]
+
+
+def _fresh_process_context() -> multiprocessing.context.BaseContext:
+    """A fork server (Linux, macOS) that has imported the simulator once; else spawn."""
+    if "forkserver" in multiprocessing.get_all_start_methods():
+        context = multiprocessing.get_context("forkserver")
+        context.set_forkserver_preload(_PRELOAD)
+        return context
+    return multiprocessing.get_context("spawn")
+
+
 def run_sim_cases(
     cases: Sequence[SimCase], *, workers: int, label: str, progress: bool | None
 ) -> list[dict[str, Any]]:
-    """Each case in a fresh spawn process (so ru_maxrss is its own); results in case order."""
-    context = multiprocessing.get_context("spawn")
+    """Each case in a fresh process (so ru_maxrss is its own); results in case order."""
+    context = _fresh_process_context()
     results: list[dict[str, Any] | None] = [None] * len(cases)
     # Longest first (a rough cost model: cells x ticks), so two workers finish together.
     order = sorted(range(len(cases)), key=lambda i: -_cost_guess(cases[i]))
@@ -380,6 +394,8 @@ async def _run_bus_case(case: BusCase, out_dir: Path, *, queries: int) -> dict[s
     return {
         **asdict(case),
         "verdict": r.get("verdict"),
+        "robots_joined": len(r.get("robots", [])),
+        "robots_alive_at_end": sum(1 for rec in r.get("robots", []) if rec.get("alive")),
         "coverage": r.get("coverage"),
         "collisions": r.get("collisions"),
         "ticks": ticks,
@@ -563,8 +579,9 @@ def _format_sim(sim: dict[str, Any]) -> list[str]:
         f"growth exponent in free cells at {e['robots']} robots ({e['points']} complete runs; "
         f"1.0 = linear): wall {_fmt(e['wall_vs_cells'], '.2f')}, cpu "
         f"{_fmt(e['cpu_vs_cells'], '.2f')}; time per tick {_fmt(e['ms_per_tick_vs_cells'], '.2f')}",
-        "x small: us per cell over the smallest map's; x 1 robot: wall time of 1 robot over n's "
-        "on the same map; run MB: peak RSS over the same process just before the run",
+        "us/cell: wall time per covered cell; x small: over the smallest map's; x 1 robot: "
+        "wall time of 1 robot over n's on the same map; run MB: peak RSS over the same process "
+        "just before the run",
     ]
     for name, est in sim.get("estimated_full_wall_s", {}).items():
         lines.append(f"{name} to completion, extrapolated with the wall exponent: ~{est:.0f} s")
@@ -592,6 +609,8 @@ def _format_bus(bus: dict[str, Any]) -> list[str]:
             f"{_fmt(s['p50_ms'], '.2f'):>9} {_fmt(s['p99_ms'], '.2f'):>7} "
             f"{_fmt(r['robot_rss_mb'], '.0f'):>8} {_fmt(r['team_rss_mb'], '.0f'):>8}"
             + ("" if r["verdict"] == "finished" else f"  ({r['verdict']} after {r['cap_s']:.0f} s)")
+            + ("" if r["robots_alive_at_end"] == r["robots"]
+               else f"  ({r['robots_alive_at_end']} of {r['robots']} robots alive at the end)")
         )
     lines += [
         "bus t/s: ticks / world clock time (result.json ticks_per_s); sim t/s: the same scenario "

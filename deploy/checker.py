@@ -35,7 +35,10 @@ World refusals (``collisions`` in `result.json`) are reported, not judged: the w
 a move is the last line of defence working; `sweepteam faults` demands zero separately.
 
 Ticks restart at 0 when the world restarts: the checker keeps one increasing tick ("epoch"
-offset) so that windows stay meaningful across a restart.
+offset) so that windows stay meaningful across a restart. A ``monitor_rebuilt`` (a restarted
+monitor, which saw nothing before it came up), ``world_restarted`` or ``positions`` event
+re-synchronises the replay: from its ``positions`` ([[robot, row, col], ...]) if it has them,
+else from each robot's next move; the report says so in a note.
 
 Exit codes of the command: 0 all invariants hold, 1 some are violated, 2 the directory cannot
 be read (one line naming what is wrong).
@@ -76,6 +79,9 @@ _TITLES = {
 _SIM_RELEASES = frozenset(
     {"arrived", "goal_lost", "claim_lost", "yield", "replan_blocked", "rejoin", "done"}
 )
+# A restarted monitor saw nothing before it came up; a restarted world lost the log of the tick
+# it died in. Such an event re-synchronises the replay (from its "positions" when it has them).
+_RESYNC_EVENTS = frozenset({"monitor_rebuilt", "world_restarted", "positions"})
 _WORLD_RESTART_DROP = 2  # move ticks going back by more than this: a new world's clock
 _EXAMPLES = 4  # violations shown per invariant in the text report
 
@@ -370,24 +376,29 @@ def check_events(
         """A restarted monitor wrote this file: it saw nothing before `tick`. Take the positions
         from the event if it has them, else from each robot's next move."""
         known = event.get("positions")
-        report.facts["monitor_restarts"] = report.facts.get("monitor_restarts", 0) + 1
+        kind = event.get("event")
+        what = "a restarted world" if kind == "world_restarted" else "a restarted monitor"
+        if kind != "positions":
+            key = "world_restarts_logged" if kind == "world_restarted" else "monitor_restarts"
+            report.facts[key] = report.facts.get(key, 0) + 1
         if isinstance(known, list) and known:
             positions.clear()
             for item in known:
                 if isinstance(item, list | tuple) and len(item) == 3:
                     positions[int(item[0])] = (int(item[1]), int(item[2]))
                     covered.add(positions[int(item[0])])
-            report.notes.append(
-                f"events before tick {tick} are missing (a restarted monitor); positions taken "
-                "from its monitor_rebuilt event"
-            )
+            if kind != "positions":
+                report.notes.append(
+                    f"events before tick {tick} may be missing ({what}); positions taken from "
+                    f"its {kind} event"
+                )
             return
         resync.update(positions)
         resync.update(starts)
         report.notes.append(
-            f"events before tick {tick} are missing (a restarted monitor) and monitor_rebuilt "
-            "has no positions: each robot's position is re-synchronised from its next move "
-            "(bodies that never move again are not checked)"
+            f"events before tick {tick} may be missing ({what}) and {kind} has no positions: "
+            "each robot's position is re-synchronised from its next move (bodies that never "
+            "move again are not checked)"
         )
 
     def end_group() -> None:
@@ -443,7 +454,7 @@ def check_events(
                 group_tick = tick
         elif tick is not None:
             mono = max(mono, tick + offset)
-        if kind == "monitor_rebuilt":
+        if kind in _RESYNC_EVENTS:
             end_group()
             resync_from(e, tick)
             continue
@@ -698,7 +709,7 @@ def format_report(report: CheckReport) -> str:
                 f", {cov['uncovered']} uncovered: "
                 f"{cov['explained_by_bodies_or_no_survivor']} cut off or no survivor, "
                 f"{cov['unexplained']} unexplained"
-                if cov.get("uncovered")
+                if cov.get("uncovered") and (cov.get("result_coverage") or 0) < 1.0
                 else ""
             )
             + (f"; dead robots {cov['dead']}" if cov.get("dead") else "")

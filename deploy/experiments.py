@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from deploy.scenario import ScenarioError, build_scenario
+from deploy.scenario import build_scenario
 from sim_world.maps import MapError, load_map
 from sim_world.plots import LinePanel, LineSeries, render_grouped_bars, render_line_panels
 from sim_world.progress import Progress
@@ -76,8 +76,9 @@ class RunSpec:
     seed: int
     strategy: str = "paper"
     corner_rule: str = "relaxed"
-    out_dir: str | None = None  # write result.json, events.jsonl, coverage.png here
+    out_dir: str | None = None  # write result.json (and events.jsonl, coverage.png) here
     title: str = ""  # coverage.png title; "{lengths}" is replaced by the path lengths
+    render: bool = True  # False: result.json only
 
 
 def run_spec(spec: RunSpec) -> dict[str, Any]:
@@ -95,7 +96,11 @@ def run_spec(spec: RunSpec) -> dict[str, Any]:
     )
     outcome = simulate(scenario.grid_map, list(scenario.starts), options)
     result = outcome.result
-    if spec.out_dir is not None:
+    if spec.out_dir is not None and not spec.render:
+        out = Path(spec.out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "result.json").write_text(json.dumps(result, indent=2) + "\n")
+    elif spec.out_dir is not None:
         lengths = ", ".join(
             f"R{r['id']} = {r['path_length']:.2f}" for r in result["robots"]
         )
@@ -184,8 +189,7 @@ def paper_specs(out_dir: Path, seed: int = 0, runs: int = FIG7_RUNS) -> list[Run
     ]
     specs += [
         RunSpec("fig6", 4, "random", seed + i, out_dir=str(out_dir / "fig7" / f"seed{seed + i}"),
-                title=f"Fig. 7 run {i + 1} (map fig6, random placement, seed {seed + i}); "
-                "path lengths {lengths}")
+                render=False)
         for i in range(runs)
     ]
     specs.append(
@@ -473,13 +477,12 @@ def format_paper_md(report: PaperReport) -> str:
         f"times (relaxed: {fallbacks_of(report.fig6)}) and coverage is "
         f"{100 * report.strict['coverage']:.1f}%. Each firing is a robot at an ending point for "
         "which mu(s) > 1 found no backtracking point while covered cells still had uncovered "
-        "neighbours: without the fallback that robot would have stopped there. Which rule gives "
-        "the shorter total on this map is a property of the map, not a verdict on the rules.",
+        "neighbours: without the fallback that robot would have stopped there.",
         "",
         "## Files",
         "",
         *(f"- `{f}`" for f in report.files),
-        "- each run directory also holds `events.jsonl` and `coverage.png`",
+        "- `fig5/`, `fig6/` and `fig6-strict/` also hold `events.jsonl` and `coverage.png`",
         "",
     ]
     return "\n".join(lines)
@@ -517,7 +520,8 @@ def _corner_sentence(c: dict[str, Any], report: PaperReport) -> str:
     return (
         f"Corners: the corner placement's total ({c['corner_total']:.2f}) ranks {c['rank']} of "
         f"{c['of']}, {gap:.1f}% above the best random placement (seed {c['best_random_seed']}, "
-        f"{c['best_random_total']:.2f}), yet {_relative(c['corner_total'], c['mean_random_total'])} "
+        f"{c['best_random_total']:.2f}), yet "
+        f"{_relative(c['corner_total'], c['mean_random_total'])} "
         "the mean of the random placements: on our map the corners are a good placement but not "
         "the best one, so the claim does not hold as stated."
     )
@@ -764,7 +768,8 @@ def _four_robot_table(rows: Sequence[dict[str, Any]], config: SweepConfig) -> li
     if has_paper:
         head += " overlap vs paper | makespan vs paper |"
         rule += "---:|---:|"
-    head += f" target (overlap <= {TARGET_OVERLAP:.2f}, makespan <= {TARGET_MAKESPAN_RATIO:.2f} x ideal) |"
+    head += (f" target (overlap <= {TARGET_OVERLAP:.2f}, makespan <= "
+             f"{TARGET_MAKESPAN_RATIO:.2f} x ideal) |")
     rule += "---|"
     lines = [head, rule]
     for m in config.maps:
@@ -804,7 +809,6 @@ __all__ = [
     "ExperimentError",
     "PaperReport",
     "RunSpec",
-    "ScenarioError",
     "SweepConfig",
     "check_sweep",
     "run_paper",

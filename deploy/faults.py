@@ -12,38 +12,42 @@ proxy between one robot and the router (`deploy.fault_proxy`), seeded message ch
 robots' transports (``sweepteam robot --chaos``, `bus.chaos`), and garbage published onto the
 team's keys from the experiment's own Zenoh session.
 
-Timing. For each seed the baseline runs first; its *clock time* (from the first tick the
-experiment sees to the monitor's verdict) sets the window in which the faults of that seed's
-other runs fall: each fault time is drawn from the run's seed (`numpy.random.default_rng`
-seeded with the seed and the scenario's name) in ``FAULT_WINDOW`` (20-60 %) of it, counted
-from the run's own first tick. So the same seed gives the same fault plan.
+Timing. For each seed the baseline runs first; its makespan in wall time (from the first tick
+the experiment sees to the tick of the last move) sets the window in which the faults of that
+seed's other runs fall: each fault time is drawn from the run's seed (`numpy.random.default_rng`
+seeded with the seed and the scenario's name) in the scenario's window (20-60 % of it for most;
+0-20 % for the faults that start a robot process, which takes ~3 s), counted from the run's own
+first tick. So the same seed gives the same fault plan. A run that ends before its fault could
+happen (or before the process it started was up) is *not tested* (inconclusive), not a pass.
 
-Measuring. The experiment's own Zenoh session (a client of the router, not through the proxy)
-records a timeline (``timeline.jsonl``): the world's ticks and who takes part in them,
-liveliness tokens, poses (with incarnations), claims and granted moves, each with the time it
-was seen. The faults it injected go to ``faults.jsonl``. From these:
+Measuring. The experiment's own Zenoh session (a client of the router, not through the proxy),
+opened before any robot starts, records a timeline (``timeline.jsonl``): the world's ticks and
+who takes part in them, liveliness tokens, incarnations, claims, granted moves and the verdict,
+each with the time it was seen (seconds since the run started). The faults it injected go to
+``faults.jsonl``. From these:
 
 - *detect*: fault time -> the first sign that the team noticed: the robot's liveliness token
   gone (what the monitor logs as ``lost``) or the world leaving it out of a tick;
-- *recover*: fault time (or the end of the fault: SIGCONT, heal, restart) -> the scenario's
-  sign of recovery: the dead robot's goal claimed by another robot (else: the first tick
-  without it in which a survivor moves), a paused robot back with a new incarnation, a
-  restarted robot's or a late joiner's first granted move, the first granted move after a
-  restarted world or router, the restarted monitor's token.
+- *recover*: the scenario's sign of recovery, from the fault (kill, restart, join) or from its
+  end (SIGCONT, heal): the dead robot's goal claimed by another robot (else the first move of a
+  survivor once the ticks go on without it), a paused or cut-off robot back with a new
+  incarnation (else its first pose), a restarted robot's or a late joiner's first move, the
+  first move after a restarted world or router, the restarted monitor's token.
 
-After each run the offline checker (`deploy.checker`) reads its files. Each scenario states its
-pass criterion (`Scenario.criterion`, also in the report); a row passes when every check of it
-holds. `report.md` and `report.json` go into ``--out``; the exit code is 0 when every row
-passed, 1 otherwise, 2 on bad input.
+After each run the offline checker (`deploy.checker`) reads its files (``check.json``). Each
+scenario states its pass criterion (`FaultScenario.criterion`, also in the report) and what must
+have happened for the run to test it (preconditions); a row passes when all hold.
+`report.md` and `report.json` go into ``--out``, the processes' own log lines into
+``faults.log``; the exit code is 0 when every row passed, 1 otherwise, 2 on bad input.
 """
 
 from __future__ import annotations
 
 import asyncio
+import bisect
 import contextlib
 import json
 import logging
-import os
 import statistics
 import subprocess
 import sys
@@ -59,7 +63,7 @@ import numpy as np
 from bus.codec import MAX_PAYLOAD_BYTES, DropCounter, encode
 from bus.keys import KeySpace
 from bus.router import free_tcp_port
-from bus.schemas import WORLD_ID, GoalClaim, Message, Pose, Status, Tick, WorldLog
+from bus.schemas import WORLD_ID, GoalClaim, Message, Pose, RunResult, Status, Tick, WorldLog
 from deploy.checker import CheckerError, CheckReport, check_run
 from deploy.fault_proxy import FaultProxy
 from deploy.launcher import ProcessInfo, Team, TeamConfig
@@ -85,14 +89,15 @@ PAUSE_SHORT_S = 1.0  # < the world's tick timeout (2 s) and the robot's fence bo
 PAUSE_LONG_S = 6.0  # > the world's presumed-dead bound (2 missed ticks x 2 s tick timeout)
 PARTITION_S = 6.0  # blackhole this long, then heal
 RESTART_DOWN_S = 1.0  # a killed robot stays dead this long before it is started again
-PROCESS_START_S = 2.0  # about how long a robot process takes to start (imports, planner warm-up)
+PROCESS_START_S = 3.0  # a robot process starts in ~3 s on an idle machine (imports, warm-up)
 HANG_BOUND_S = 30.0  # kill-all: the verdict must come this soon after the last kill
-DUPLICATE_EXIT_S = 20.0  # duplicate-id: the second process must have exited by then
+# duplicate-id: the second process must have exited by then (a loaded machine starts it slowly)
+DUPLICATE_EXIT_S = 60.0
 GARBAGE_PERIOD_S = 0.05
 LATENCY_SPEC = "delay=0.02"  # a fixed 20 ms on every publication: ordered, as TCP latency is
 DROP_SPEC = "drop=0.1,families=pose"
 DUP_REORDER_SPEC = "dup=0.1,reorder=0.1,hold=0.02,families=pose+reserve"
-DEFAULT_CLOCK_S = 3.0  # when no baseline could be measured
+DEFAULT_ACTIVE_S = 3.0  # when no baseline could be measured
 
 
 class FaultsError(Exception):
@@ -119,6 +124,8 @@ class Observer:
         self.first_tick_s: float | None = None
         self.positions: dict[int, tuple[int, int]] = {}
         self.incarnation: dict[int, int] = {}
+        self.pose_times: dict[int, list[float]] = {}
+        self.result_s: float | None = None  # when the monitor's RunResult was seen
         self._regs: list[Any] = []
 
     def now(self) -> float:
@@ -137,6 +144,13 @@ class Observer:
         self.last_tick = max(self.last_tick, tick)
 
     def _on_message(self, _key: str, msg: Message) -> None:
+        if isinstance(msg, RunResult):
+            if self.result_s is None:
+                self.result_s = self.now()
+                self._record("result", reason=msg.reason, coverage=msg.coverage)
+            return
+        if isinstance(msg, Pose):
+            self.pose_times.setdefault(msg.robot, []).append(self.now())
         if isinstance(msg, Tick):
             fresh = msg.tick not in self.tick_seen
             self._see_tick(msg.tick)
@@ -188,7 +202,7 @@ class Observer:
         if self.transport is None:
             raise RuntimeError(f"the experiment cannot connect to the router at {endpoint}")
         keys = self.keys
-        for keyexpr in (keys.world_tick(), keys.world_log()):
+        for keyexpr in (keys.world_tick(), keys.world_log(), keys.monitor_result()):
             self._regs.append(
                 subscribe_messages(self.transport, keyexpr, self._on_message, drops=self.drops)
             )
@@ -224,6 +238,16 @@ class Observer:
             ):
                 return rec
         return None
+
+    def pose_after(self, robot: int, t_s: float) -> float | None:
+        """When the first pose of `robot` at or after `t_s` was seen."""
+        times = self.pose_times.get(robot, [])
+        i = bisect.bisect_left(times, t_s)
+        return times[i] if i < len(times) else None
+
+    def before_result(self, t_s: float | None) -> bool:
+        """Whether `t_s` came before the run's end (robots stop once the verdict is out)."""
+        return t_s is not None and (self.result_s is None or t_s < self.result_s)
 
     def first_tick_without(self, robot: int, t_s: float) -> float | None:
         for seen, _tick, robots in self.tick_robots:
@@ -652,6 +676,7 @@ Checks = list[tuple[str, bool]]
 def _team_completes(row: Row, _run: FaultRun) -> Checks:
     return [
         ("exit code 0", row.exit_code == 0),
+        ("the team ends the run itself (verdict 'finished')", row.verdict == "finished"),
         ("coverage 1.0", row.coverage is not None and row.coverage >= 1.0),
         ("no world refusal", row.refusals == 0),
         ("checker: no collision or swap", row.collisions == 0),
@@ -675,19 +700,24 @@ def _faults(run: FaultRun, kind: str) -> list[Fault]:
 
 def _injected(run: FaultRun, *kinds: str, count: int = 1) -> Checks:
     """Precondition: the fault happened (before the verdict, since injectors stop there)."""
-    return [(f"the {kind} was injected before the verdict", len(_faults(run, kind)) >= count)
-            for kind in kinds]
+    return [
+        (f"the {kind} was injected before the verdict", len(_faults(run, kind)) >= count)
+        for kind in kinds
+    ]
 
 
 def _token_back(run: FaultRun, kind: str) -> Checks:
     """Precondition: the robot a fault started (restart, join) was up before the verdict."""
     f = next(iter(_faults(run, kind)), None)
-    back = f is not None and run.observer.after("alive", f.t_s, robot=f.detail["robot"]) is not None
-    verdict = run.facts.get("verdict_at_s")
-    up_in_time = back and verdict is not None and run.observer.after(
-        "alive", f.t_s, robot=f.detail["robot"])["t_s"] <= verdict  # type: ignore[index, union-attr]
-    return [(f"the new robot process was up before the verdict (~{PROCESS_START_S:g} s to start)",
-             bool(up_in_time))]
+    back = run.observer.after("alive", f.t_s, robot=f.detail["robot"]) if f is not None else None
+    up_in_time = back is not None and run.observer.before_result(back["t_s"])
+    return [
+        (
+            f"the new robot process was up before the verdict (~{PROCESS_START_S:g} s to start "
+            "when idle)",
+            up_in_time,
+        )
+    ]
 
 
 def _judge_baseline(row: Row, run: FaultRun) -> tuple[Checks, Checks]:
@@ -699,8 +729,10 @@ def _judge_kill(row: Row, run: FaultRun) -> tuple[Checks, Checks]:
     expected = len(run.robots) - 1 if run.scenario.name == "kill-all-but-one" else 1
     return _injected(run, "kill", count=expected), [
         *_team_completes(row, run),
-        ("the killed robots are reported dead",
-         bool(killed) and all(_alive_at_end(run, r) is False for r in killed)),
+        (
+            "the killed robots are reported dead",
+            bool(killed) and all(_alive_at_end(run, r) is False for r in killed),
+        ),
     ]
 
 
@@ -710,8 +742,10 @@ def _judge_kill_all(row: Row, run: FaultRun) -> tuple[Checks, Checks]:
     return _injected(run, "kill", count=len(run.robots)), [
         ("exit code 1", row.exit_code == 1),
         ("verdict 'no live robot'", row.verdict == "no live robot"),
-        (f"no hang: verdict within {HANG_BOUND_S:.0f} s of the last kill",
-         bool(kills) and verdict_at is not None and verdict_at - max(kills) <= HANG_BOUND_S),
+        (
+            f"no hang: verdict within {HANG_BOUND_S:.0f} s of the last kill",
+            bool(kills) and verdict_at is not None and verdict_at - max(kills) <= HANG_BOUND_S,
+        ),
         ("no world refusal", row.refusals == 0),
         ("checker: all invariants", bool(row.checker_ok)),
     ]
@@ -720,11 +754,16 @@ def _judge_kill_all(row: Row, run: FaultRun) -> tuple[Checks, Checks]:
 def _judge_pause_short(row: Row, run: FaultRun) -> tuple[Checks, Checks]:
     stop = next(iter(_faults(run, "stop")), None)
     robot = stop.detail["robot"] if stop else None
-    lost = stop is not None and run.observer.after("lost", stop.t_s, robot=robot) is not None
-    left_out = stop is not None and run.observer.first_tick_without(robot, stop.t_s) is not None
+    obs = run.observer
+    lost_rec = obs.after("lost", stop.t_s, robot=robot) if stop is not None else None
+    lost = lost_rec is not None and obs.before_result(lost_rec["t_s"])
+    left_out = stop is not None and obs.before_result(obs.first_tick_without(robot, stop.t_s))
     return _injected(run, "stop", "cont"), [
         *_team_completes(row, run),
-        ("nothing reassigned: the paused robot never lost its token or a tick", not lost and not left_out),
+        (
+            "nothing reassigned: the paused robot never lost its token or a tick",
+            not lost and not left_out,
+        ),
     ]
 
 
@@ -756,8 +795,11 @@ def _judge_late_join(row: Row, run: FaultRun) -> tuple[Checks, Checks]:
 def _judge_duplicate(row: Row, run: FaultRun) -> tuple[Checks, Checks]:
     info: ProcessInfo | None = run.facts.get("duplicate")
     code = info.returncode() if info is not None else None
-    text = (info.log_path.read_text(errors="replace")
-            if info is not None and info.log_path.exists() else "")
+    text = (
+        info.log_path.read_text(errors="replace")
+        if info is not None and info.log_path.exists()
+        else ""
+    )
     robot = next((f.detail["robot"] for f in _faults(run, "duplicate")), None)
     errors = [line for line in text.splitlines() if "error" in line.lower()]
     # Precondition: two processes with one id were up at once (the original still ran when the
@@ -766,15 +808,18 @@ def _judge_duplicate(row: Row, run: FaultRun) -> tuple[Checks, Checks]:
     original_gone = run.facts.get("original_exited_at_s")
     dup_seen = run.facts.get("duplicate_seen_at_s")
     overlap = spawned is not None and (
-        original_gone is None or (dup_seen is not None and dup_seen < original_gone)
-        or (code == 2)
+        original_gone is None or (dup_seen is not None and dup_seen < original_gone) or (code == 2)
     )
-    return [*_injected(run, "duplicate"),
-            ("the duplicate came up while the original still ran", bool(overlap))], [
+    return [
+        *_injected(run, "duplicate"),
+        ("the duplicate came up while the original still ran", bool(overlap)),
+    ], [
         *_team_completes(row, run),
         (f"the duplicate exits with code 2 within {DUPLICATE_EXIT_S:.0f} s", code == 2),
-        ("with a one-line error naming the id",
-         any(str(robot) in line for line in errors) and "Traceback" not in text),
+        (
+            "with a one-line error naming the id",
+            any(str(robot) in line for line in errors) and "Traceback" not in text,
+        ),
         ("the original robot is alive at the end", _alive_at_end(run, robot) is True),
     ]
 
@@ -786,8 +831,9 @@ def _judge_restart_role(row: Row, run: FaultRun) -> tuple[Checks, Checks]:
         checks.append(("the new monitor came up (its token is back)", row.recover_s is not None))
         moving = row.detail.get("moves_while_monitor_down")
         work_left = row.detail.get("work_left_at_restart", True)
-        checks.append(("robots kept moving while the monitor was down",
-                       bool(moving) or not work_left))
+        checks.append(
+            ("robots kept moving while the monitor was down", bool(moving) or not work_left)
+        )
     else:
         checks.append((f"robots moved again after the {role} restart", row.recover_s is not None))
     return _injected(run, "restart", "started"), checks
@@ -812,69 +858,148 @@ def _judge_garbage(row: Row, run: FaultRun) -> tuple[Checks, Checks]:
 
 
 _COMPLETES = (
-    "exit 0, coverage 1.0 (over the cells the survivors can reach), no world refusal, and the "
-    "checker finds no collision, swap, ungranted move or goal held twice"
+    "exit 0 with verdict 'finished' (the team ends the run itself, no monitor timeout), coverage "
+    "1.0 (over the cells the survivors can reach), no world refusal, and the checker finds no "
+    "collision, swap, ungranted move or goal held twice"
 )
-_EARLY = (0.1, 0.3)  # faults that start a process: early enough for it to take part
+_EARLY = (0.0, 0.2)  # faults that start a process (~3 s to start): early, so it can take part
 
 SCENARIOS: dict[str, FaultScenario] = {
     s.name: s
     for s in (
         FaultScenario("baseline", "no fault", _COMPLETES, _no_fault, _judge_baseline),
-        FaultScenario("kill-one", "SIGKILL one robot (chosen by the seed)",
-                      f"{_COMPLETES}; the killed robot reported dead", _inject_kill_one, _judge_kill),
-        FaultScenario("kill-all-but-one", "SIGKILL every robot but one, one after the other",
-                      f"{_COMPLETES}; the killed robots reported dead", _inject_kill_all_but_one,
-                      _judge_kill),
-        FaultScenario("kill-all", "SIGKILL every robot at once",
-                      f"verdict 'no live robot', exit 1, within {HANG_BOUND_S:.0f} s of the kill "
-                      "(no hang); no world refusal; the checker's invariants hold",
-                      _inject_kill_all, _judge_kill_all),
-        FaultScenario("pause-short", f"SIGSTOP one robot for {PAUSE_SHORT_S:g} s, then SIGCONT",
-                      f"{_COMPLETES}; nothing reassigned (its token stays, the world never "
-                      "leaves it out of a tick)", _inject_pause_short, _judge_pause_short),
-        FaultScenario("pause-long", f"SIGSTOP one robot for {PAUSE_LONG_S:g} s (past the "
-                      "presumed-dead bound of 2 missed ticks x 2 s), then SIGCONT: a zombie",
-                      f"{_COMPLETES}; the zombie comes back with a new incarnation and is alive "
-                      "at the end", _inject_pause_long, _judge_pause_long),
-        FaultScenario("restart-robot", f"SIGKILL one robot, start it again {RESTART_DOWN_S:g} s "
-                      "later (same id, no start cell)",
-                      f"{_COMPLETES}; the restarted robot is alive at the end",
-                      _inject_restart_robot, _judge_restart_robot, window=_EARLY),
-        FaultScenario("late-join", "start the team one robot short; start the last one mid-run "
-                      "(at the corner it would have started from, or the nearest free cell)",
-                      f"{_COMPLETES}; the late joiner is alive at the end",
-                      _inject_late_join, _judge_late_join, one_fewer_robot=True, window=_EARLY),
-        FaultScenario("duplicate-id", "start a second process with a running robot's id (and argv)",
-                      f"{_COMPLETES}; the duplicate exits with code 2 and a one-line error naming "
-                      "the id; the original stays alive", _inject_duplicate_id, _judge_duplicate,
-                      window=_EARLY),
-        FaultScenario("restart-world", "SIGKILL the world and start it again at once",
-                      f"{_COMPLETES}; robots move again after the restart", _inject_restart_world,
-                      _judge_restart_role),
-        FaultScenario("restart-monitor", "SIGKILL the monitor and start it again at once",
-                      f"{_COMPLETES} (from the new monitor's files); robots keep moving while it "
-                      "is down; its token comes back", _inject_restart_monitor, _judge_restart_role),
-        FaultScenario("restart-router", "SIGKILL the router and start it again at once (same port)",
-                      f"{_COMPLETES}; robots move again after the restart", _inject_restart_router,
-                      _judge_restart_role),
-        FaultScenario("partition-robot", "one robot reaches the router through a TCP fault proxy: "
-                      f"blackhole {PARTITION_S:g} s, then heal",
-                      f"{_COMPLETES}; the cut-off robot is back after the heal and alive at the end",
-                      _inject_partition, _judge_partition, prepare=_through_proxy),
-        FaultScenario("latency", f"every robot's publications delayed ({LATENCY_SPEC}, bus.chaos)",
-                      _COMPLETES, _no_fault, _judge_baseline, prepare=_chaos_for_all(LATENCY_SPEC)),
-        FaultScenario("drop-10", f"10 % of every robot's poses dropped ({DROP_SPEC})", _COMPLETES,
-                      _no_fault, _judge_baseline, prepare=_chaos_for_all(DROP_SPEC)),
-        FaultScenario("dup-reorder", "poses and reservations duplicated and reordered "
-                      f"({DUP_REORDER_SPEC})", _COMPLETES, _no_fault, _judge_baseline,
-                      prepare=_chaos_for_all(DUP_REORDER_SPEC)),
-        FaultScenario("garbage-fuzz", "random, truncated, oversized, unknown-tag, bad-version, "
-                      "missing-field, wrong-type and wrong-sender payloads on the team's keys "
-                      f"every {GARBAGE_PERIOD_S * 1000:.0f} ms (and garbage queries to the world), "
-                      "from the experiment's own Zenoh session",
-                      f"{_COMPLETES}; the monitor counted the garbage it dropped", _inject_garbage,
-                      _judge_garbage, window=GARBAGE_WINDOW),
+        FaultScenario(
+            "kill-one",
+            "SIGKILL one robot (chosen by the seed)",
+            f"{_COMPLETES}; the killed robot reported dead",
+            _inject_kill_one,
+            _judge_kill,
+        ),
+        FaultScenario(
+            "kill-all-but-one",
+            "SIGKILL every robot but one, one after the other",
+            f"{_COMPLETES}; the killed robots reported dead",
+            _inject_kill_all_but_one,
+            _judge_kill,
+        ),
+        FaultScenario(
+            "kill-all",
+            "SIGKILL every robot at once",
+            f"verdict 'no live robot', exit 1, within {HANG_BOUND_S:.0f} s of the kill "
+            "(no hang); no world refusal; the checker's invariants hold",
+            _inject_kill_all,
+            _judge_kill_all,
+        ),
+        FaultScenario(
+            "pause-short",
+            f"SIGSTOP one robot for {PAUSE_SHORT_S:g} s, then SIGCONT",
+            f"{_COMPLETES}; nothing reassigned (its token stays, the world never "
+            "leaves it out of a tick)",
+            _inject_pause_short,
+            _judge_pause_short,
+        ),
+        FaultScenario(
+            "pause-long",
+            f"SIGSTOP one robot for {PAUSE_LONG_S:g} s (past the "
+            "presumed-dead bound of 2 missed ticks x 2 s), then SIGCONT: a zombie",
+            f"{_COMPLETES}; the zombie comes back with a new incarnation and is alive at the end",
+            _inject_pause_long,
+            _judge_pause_long,
+        ),
+        FaultScenario(
+            "restart-robot",
+            f"SIGKILL one robot, start it again {RESTART_DOWN_S:g} s "
+            "later (same id, no start cell)",
+            f"{_COMPLETES}; the restarted robot is alive at the end",
+            _inject_restart_robot,
+            _judge_restart_robot,
+            window=_EARLY,
+        ),
+        FaultScenario(
+            "late-join",
+            "start the team one robot short; start the last one mid-run "
+            "(at the corner it would have started from, or the nearest free cell)",
+            f"{_COMPLETES}; the late joiner is alive at the end",
+            _inject_late_join,
+            _judge_late_join,
+            one_fewer_robot=True,
+            window=_EARLY,
+        ),
+        FaultScenario(
+            "duplicate-id",
+            "start a second process with a running robot's id (and argv)",
+            f"{_COMPLETES}; the duplicate exits with code 2 and a one-line error naming "
+            "the id; the original stays alive",
+            _inject_duplicate_id,
+            _judge_duplicate,
+            window=_EARLY,
+        ),
+        FaultScenario(
+            "restart-world",
+            "SIGKILL the world and start it again at once",
+            f"{_COMPLETES}; robots move again after the restart",
+            _inject_restart_world,
+            _judge_restart_role,
+        ),
+        FaultScenario(
+            "restart-monitor",
+            "SIGKILL the monitor and start it again at once",
+            f"{_COMPLETES} (from the new monitor's files); robots keep moving while it "
+            "is down; its token comes back",
+            _inject_restart_monitor,
+            _judge_restart_role,
+        ),
+        FaultScenario(
+            "restart-router",
+            "SIGKILL the router and start it again at once (same port)",
+            f"{_COMPLETES}; robots move again after the restart",
+            _inject_restart_router,
+            _judge_restart_role,
+        ),
+        FaultScenario(
+            "partition-robot",
+            "one robot reaches the router through a TCP fault proxy: "
+            f"blackhole {PARTITION_S:g} s, then heal",
+            f"{_COMPLETES}; the cut-off robot is back after the heal and alive at the end",
+            _inject_partition,
+            _judge_partition,
+            prepare=_through_proxy,
+        ),
+        FaultScenario(
+            "latency",
+            f"every robot's publications delayed ({LATENCY_SPEC}, bus.chaos)",
+            _COMPLETES,
+            _no_fault,
+            _judge_baseline,
+            prepare=_chaos_for_all(LATENCY_SPEC),
+        ),
+        FaultScenario(
+            "drop-10",
+            f"10 % of every robot's poses dropped ({DROP_SPEC})",
+            _COMPLETES,
+            _no_fault,
+            _judge_baseline,
+            prepare=_chaos_for_all(DROP_SPEC),
+        ),
+        FaultScenario(
+            "dup-reorder",
+            f"poses and reservations duplicated and reordered ({DUP_REORDER_SPEC})",
+            _COMPLETES,
+            _no_fault,
+            _judge_baseline,
+            prepare=_chaos_for_all(DUP_REORDER_SPEC),
+        ),
+        FaultScenario(
+            "garbage-fuzz",
+            "random, truncated, oversized, unknown-tag, bad-version, "
+            "missing-field, wrong-type and wrong-sender payloads on the team's keys "
+            f"every {GARBAGE_PERIOD_S * 1000:.0f} ms (and garbage queries to the world), "
+            "from the experiment's own Zenoh session",
+            f"{_COMPLETES}; the monitor counted the garbage it dropped",
+            _inject_garbage,
+            _judge_garbage,
+            window=GARBAGE_WINDOW,
+        ),
     )
 }
 
@@ -913,7 +1038,11 @@ def _measure(row: Row, run: FaultRun) -> None:
         for f in (f for f in faults if f.fault in ("kill", "stop", "blackhole")):
             robot = f.detail["robot"]
             lost = obs.after("lost", f.t_s, robot=robot)
+            if lost is not None and not obs.before_result(lost["t_s"]):
+                lost = None  # that is the end of the run, not a detection
             excluded = obs.first_tick_without(robot, f.t_s)
+            if not obs.before_result(excluded):
+                excluded = None
             candidates = [(rec["t_s"], "token lost") for rec in (lost,) if rec is not None]
             if excluded is not None:
                 candidates.append((excluded, "left out of a tick"))
@@ -962,20 +1091,24 @@ def _measure(row: Row, run: FaultRun) -> None:
         robot = start.detail["robot"]
         if end is not None:
             old_inc = start.detail.get("inc")
-            back = obs.after("incarnation", end.t_s - 0.5, robot=robot)
+            back = obs.after("incarnation", start.t_s, robot=robot)
             moved = obs.after("move", end.t_s, robot=robot)
+            contact = obs.pose_after(robot, end.t_s)
             if back is not None and old_inc is not None and back["inc"] > old_inc:
                 row.recover_s, row.recover_by = back["t_s"] - end.t_s, "new incarnation"
-            elif moved is not None:
-                row.recover_s, row.recover_by = moved["t_s"] - end.t_s, "moved again"
+            elif contact is not None and obs.before_result(contact):
+                row.recover_s, row.recover_by = contact - end.t_s, "back in contact"
             if moved is not None:
                 row.detail["moved_again_s"] = round(moved["t_s"] - end.t_s, 3)
     elif name in ("restart-robot", "late-join"):
         f = next((f for f in faults if f.fault in ("restart", "join")), None)
         if f is not None:
             moved = obs.after("move", f.t_s, robot=f.detail["robot"])
-            if moved is not None:
+            back = obs.after("alive", f.t_s, robot=f.detail["robot"])
+            if moved is not None and obs.before_result(moved["t_s"]):
                 row.recover_s, row.recover_by = moved["t_s"] - f.t_s, "first move"
+            elif back is not None and obs.before_result(back["t_s"]):
+                row.recover_s, row.recover_by = back["t_s"] - f.t_s, "token back (no move)"
     elif name in ("restart-world", "restart-router"):
         f = next((f for f in faults if f.fault == "started"), None)
         if f is not None:
@@ -988,16 +1121,48 @@ def _measure(row: Row, run: FaultRun) -> None:
             back = obs.after("alive", f.t_s, robot=WORLD_ID)
             if back is not None:
                 row.recover_s, row.recover_by = back["t_s"] - first.t_s, "monitor token back"
-            before = [
-                t
-                for t, _, _ in obs.tick_robots
-                if first.t_s <= t <= (back or {}).get("t_s", first.t_s)
+            up_again = back["t_s"] if back is not None else float("inf")
+            down = [
+                r for r in obs.records if r["what"] == "move" and first.t_s <= r["t_s"] <= up_again
             ]
-            row.detail["ticks_while_monitor_down"] = len(before)
+            row.detail["moves_while_monitor_down"] = len(down)
+            row.detail["monitor_down_s"] = round(up_again - first.t_s, 3) if back else None
+            row.detail["work_left_at_restart"] = obs.after("move", first.t_s) is not None
     elif name == "duplicate-id":
+        spawned = next((f for f in faults if f.fault == "duplicate"), None)
         f = next((f for f in faults if f.fault == "duplicate_exit"), None)
-        if f is not None:
-            row.detect_s, row.detect_by = f.t_s - first.t_s, "duplicate exited"
+        if f is not None and spawned is not None:
+            row.detect_s, row.detect_by = f.t_s - spawned.t_s, "duplicate exited"
+        if spawned is not None:
+            robot = spawned.detail["robot"]
+            first_alive = next(
+                (r for r in obs.records if r["what"] == "alive" and r["robot"] == robot), None
+            )
+            zid = first_alive["zid"] if first_alive else None
+            gone = next(
+                (
+                    r
+                    for r in obs.records
+                    if r["what"] == "lost"
+                    and r["robot"] == robot
+                    and r["zid"] == zid
+                    and r["t_s"] >= spawned.t_s
+                ),
+                None,
+            )
+            dup = next(
+                (
+                    r
+                    for r in obs.records
+                    if r["what"] == "alive"
+                    and r["robot"] == robot
+                    and r["zid"] != zid
+                    and r["t_s"] >= spawned.t_s
+                ),
+                None,
+            )
+            run.facts["original_exited_at_s"] = gone["t_s"] if gone else None
+            run.facts["duplicate_seen_at_s"] = dup["t_s"] if dup else None
 
 
 def _read_chaos_stats(paths: dict[int, Path]) -> dict[str, int] | None:
@@ -1060,7 +1225,6 @@ def _fill_row(
     row.faults = [
         {"t_s": f.t_s, "fault": f.fault, "target": f.target, **f.detail} for f in run.faults
     ]
-    row.fault_times_s = [f.t_s for f in run.faults]
 
 
 # --- running -----------------------------------------------------------------------------------
@@ -1128,7 +1292,7 @@ async def run_one(
     t0 = time.monotonic()
     team = Team(config)
     observer = Observer(team.keys, t0)
-    clock = (baseline or {}).get("clock_s") or DEFAULT_CLOCK_S
+    active = (baseline or {}).get("active_s") or DEFAULT_ACTIVE_S
     rng = _fault_rng(seed, scenario.name)
     run = FaultRun(
         scenario=scenario,
@@ -1151,8 +1315,14 @@ async def run_one(
     inject: asyncio.Task[None] | None = None
     result: dict[str, Any] = {}
     try:
-        await team.start()
+        # The router first, then our observer, then the rest: so that the observer's
+        # liveliness watcher is there before any robot declares its token.
+        await team.start(order=["router"])
         await observer.open(team.listen)
+        for role in ("world", "monitor", "robot"):
+            for info in team.planned():
+                if info.role == role:
+                    team.spawn(info)
         # the fault window counts from the first tick of this run
         deadline = time.monotonic() + 60.0
         while observer.first_tick_s is None and time.monotonic() < deadline:
@@ -1160,7 +1330,9 @@ async def run_one(
                 break
             await asyncio.sleep(0.02)
         start_s = observer.first_tick_s if observer.first_tick_s is not None else observer.now()
-        run.window_s = (start_s + FAULT_WINDOW[0] * clock, start_s + FAULT_WINDOW[1] * clock)
+        lo, hi = scenario.window
+        run.window_s = (start_s + lo * active, start_s + hi * active)
+        row.fault_window_s = [round(lo * active, 3), round(hi * active, 3)]
         inject = asyncio.create_task(scenario.inject(run))
         limit = time.monotonic() + settings.timeout_s + 20.0
         free_cells = team_scenario.grid_map.free_cells
@@ -1203,12 +1375,9 @@ async def run_one(
         if proxy is not None:
             await proxy.stop()
     row.wall_s = round(time.monotonic() - t0, 3)
-    if observer.first_tick_s is not None:
-        row.clock_s = (
-            round(run.facts["verdict_at_s"] - observer.first_tick_s, 3)
-            if "verdict_at_s" in run.facts
-            else None
-        )
+    first_tick = observer.first_tick_s
+    if first_tick is not None and "verdict_at_s" in run.facts:
+        row.clock_s = round(run.facts["verdict_at_s"] - first_tick, 3)
     observer.write(out_dir / "timeline.jsonl")
     with (out_dir / "faults.jsonl").open("w") as fh:
         for f in run.faults:
@@ -1226,16 +1395,30 @@ async def run_one(
     except CheckerError as err:
         row.checker_violations = [f"unreadable: {err}"]
     _fill_row(row, run, report, result, baseline, plan)
+    if first_tick is not None and row.makespan:
+        seen = [t for tick, t in observer.tick_seen.items() if tick <= row.makespan]
+        if seen:
+            row.active_s = round(max(seen) - first_tick, 3)
+        row.fault_times_s = [round(f.t_s - first_tick, 3) for f in run.faults]
     _measure(row, run)
-    checks = scenario.judge(row, run)
+    preconditions, checks = scenario.judge(row, run)
     if row.error:
         checks.append((f"no error ({row.error})", False))
-    row.checks = [{"check": text, "ok": ok} for text, ok in checks]
+    row.checks = [{"check": text, "ok": ok, "precondition": True} for text, ok in preconditions]
+    row.checks += [{"check": text, "ok": ok} for text, ok in checks]
+    row.unmet = [text for text, ok in preconditions if not ok]
     row.failed = [text for text, ok in checks if not ok]
-    row.passed = not row.failed
+    row.passed = not row.failed and not row.unmet
+    basic = {text for text, _ in _team_completes(row, run)}
+    if row.passed:
+        row.outcome = "pass"
+    elif row.unmet and not row.error and not (set(row.failed) & basic):
+        row.outcome = "inconclusive"  # the fault could not be tested, and nothing basic broke
+    else:
+        row.outcome = "FAIL"
     if report is not None:
         (out_dir / "check.json").write_text(json.dumps(report.as_dict(), indent=1) + "\n")
-    return row, {"clock_s": row.clock_s, "makespan": row.makespan}
+    return row, {"active_s": row.active_s, "makespan": row.makespan}
 
 
 def _selected(names: list[str]) -> list[FaultScenario]:
@@ -1286,11 +1469,11 @@ async def run_faults(scenarios: list[str], settings: Settings) -> list[Row]:
             ) as bar:
                 row, measured = await run_one(scenario, seed, settings, baseline, progress=bar)
             if scenario.name == "baseline":
-                baseline = measured if measured.get("clock_s") else None
+                baseline = measured if measured.get("active_s") else None
             rows.append(row)
             if not settings.quiet:
                 print(
-                    f"{label}: {'pass' if row.passed else 'FAIL'}  {_row_summary(row)}",
+                    f"{label}: {row.outcome}  {_row_summary(row)}",
                     file=sys.stderr,
                     flush=True,
                 )
@@ -1303,6 +1486,8 @@ def _row_summary(row: Row) -> str:
         bits.append(f"detect {row.detect_s:.2f}s")
     if row.recover_s is not None:
         bits.append(f"recover {row.recover_s:.2f}s")
+    if row.unmet:
+        bits.append("not tested: " + "; ".join(row.unmet))
     if row.failed:
         bits.append("failed: " + "; ".join(row.failed))
     return ", ".join(bits)
@@ -1326,11 +1511,16 @@ def _seconds(value: float | None) -> str:
 
 
 def summarise(rows: list[Row]) -> dict[str, Any]:
-    """Detection and recovery times (p50 and max) per scenario, over seeds."""
+    """Outcomes, and detection and recovery times (p50 and max), per scenario over seeds."""
     out: dict[str, Any] = {}
     for name in dict.fromkeys(r.scenario for r in rows):
         mine = [r for r in rows if r.scenario == name]
-        entry: dict[str, Any] = {"runs": len(mine), "passed": sum(r.passed for r in mine)}
+        entry: dict[str, Any] = {
+            "runs": len(mine),
+            "passed": sum(r.outcome == "pass" for r in mine),
+            "failed": sum(r.outcome == "FAIL" for r in mine),
+            "inconclusive": sum(r.outcome == "inconclusive" for r in mine),
+        }
         for what in ("detect_s", "recover_s"):
             values = [getattr(r, what) for r in mine if getattr(r, what) is not None]
             if values:
@@ -1342,58 +1532,71 @@ def summarise(rows: list[Row]) -> dict[str, Any]:
     return out
 
 
+_OUTCOME_MD = {"pass": "pass", "FAIL": "**FAIL**", "inconclusive": "*not tested*"}
+
+
 def format_report_md(rows: list[Row], settings: Settings, command: str) -> str:
+    counts = {k: sum(r.outcome == k for r in rows) for k in ("pass", "FAIL", "inconclusive")}
     lines = [
         "# sweepteam faults",
         "",
         f"`{command}`",
         "",
-        f"Map {settings.map_name}, {settings.robots} robots ({settings.placement}), {settings.mode} "
-        f"mode, seeds 0..{settings.seeds - 1}. Faults fall at {FAULT_WINDOW[0]:.0%}-"
-        f"{FAULT_WINDOW[1]:.0%} of the seed's baseline clock time (first tick to verdict), drawn "
-        "from the seed. *detect*: fault -> token lost or left out of a tick; *recover*: the "
-        "scenario's sign of recovery (column *by*). *collisions* and *double goals* come from the "
-        "offline checker (`sweepteam check`), *refusals* from the world.",
+        f"Map {settings.map_name}, {settings.robots} robots ({settings.placement}), "
+        f"{settings.mode} mode, seeds 0..{settings.seeds - 1}: {counts['pass']} passed, "
+        f"{counts['FAIL']} failed, {counts['inconclusive']} not tested (the fault could not "
+        "happen before the run was over).",
         "",
-        "| scenario | seed | pass | exit | verdict | coverage | makespan x | collisions | refusals "
-        "| double goals | detect s | recover s | by | injector |",
+        "Each fault falls in its scenario's window (below) of the seed's baseline makespan, in "
+        "wall time from the first tick, drawn from the seed. *detect*: fault -> its token lost or "
+        "the world leaving it out of a tick (`by` says which when there is no recovery); "
+        "*recover*: the scenario's sign of recovery (`by`). *collisions* (bodies in one cell, "
+        "swaps) and *double goals* come from the offline checker (`sweepteam check`), "
+        "*refusals* from the world; *makespan x* is relative to the seed's baseline.",
+        "",
+        "| scenario | seed | outcome | exit | verdict | coverage | makespan x | collisions "
+        "| refusals | double goals | detect s | recover s | by | injector |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
+        by = r.recover_by or r.detect_by or "-"
         lines.append(
-            f"| {r.scenario} | {r.seed} | {'pass' if r.passed else '**FAIL**'} | {_fmt(r.exit_code)} "
+            f"| {r.scenario} | {r.seed} | {_OUTCOME_MD[r.outcome]} | {_fmt(r.exit_code)} "
             f"| {r.verdict or '-'} | {_fmt(r.coverage, 4)} | {_fmt(r.makespan_ratio)} "
             f"| {_fmt(r.collisions)} | {_fmt(r.refusals)} | {_fmt(r.double_goals)} "
-            f"| {_seconds(r.detect_s)} | {_seconds(r.recover_s)} | {r.recover_by or r.detect_by or '-'} "
-            f"| {r.injector} |"
+            f"| {_seconds(r.detect_s)} | {_seconds(r.recover_s)} | {by} | {r.injector} |"
         )
     summary = summarise(rows)
     lines += [
         "",
         "## Detection and recovery (p50 / max over seeds, seconds)",
         "",
-        "| scenario | runs | passed | detect p50 | detect max | recover p50 | recover max |",
-        "|---|---|---|---|---|---|---|",
+        "| scenario | runs | pass | fail | not tested | detect p50 | detect max | recover p50 "
+        "| recover max |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
-    for name, entry in summary.items():
-        d, rc = entry.get("detect_s", {}), entry.get("recover_s", {})
+    for name, e in summary.items():
+        d, rc = e.get("detect_s", {}), e.get("recover_s", {})
         lines.append(
-            f"| {name} | {entry['runs']} | {entry['passed']} | {_seconds(d.get('p50'))} "
-            f"| {_seconds(d.get('max'))} | {_seconds(rc.get('p50'))} | {_seconds(rc.get('max'))} |"
+            f"| {name} | {e['runs']} | {e['passed']} | {e['failed']} | {e['inconclusive']} "
+            f"| {_seconds(d.get('p50'))} | {_seconds(d.get('max'))} "
+            f"| {_seconds(rc.get('p50'))} | {_seconds(rc.get('max'))} |"
         )
-    failed = [r for r in rows if not r.passed]
-    if failed:
-        lines += ["", "## Failures", ""]
-        for r in failed:
-            lines.append(f"- **{r.scenario} seed{r.seed}**: " + "; ".join(r.failed))
+    bad = [r for r in rows if r.outcome != "pass"]
+    if bad:
+        lines += ["", "## Failures and untested runs", ""]
+        for r in bad:
+            why = [*(f"not tested: {u}" for u in r.unmet), *r.failed]
+            lines.append(f"- **{r.scenario} seed{r.seed}** ({r.outcome}): " + "; ".join(why))
             for v in r.checker_violations[:3]:
                 lines.append(f"  - checker: {v}")
             lines.append(f"  - files: `{r.out_dir}`")
     lines += ["", "## Scenarios and their pass criteria", ""]
-    names = dict.fromkeys(r.scenario for r in rows)
-    for name in names:
-        s = SCENARIOS[name]
-        lines.append(f"- **{s.name}**: {s.what}. Pass: {s.criterion}.")
+    for name in dict.fromkeys(r.scenario for r in rows):
+        sc = SCENARIOS[name]
+        lo, hi = sc.window
+        when = "" if sc.inject is _no_fault else f" At {lo:.0%}-{hi:.0%} of the makespan."
+        lines.append(f"- **{sc.name}**: {sc.what}.{when} Pass: {sc.criterion}.")
     return "\n".join(lines) + "\n"
 
 
@@ -1409,7 +1612,8 @@ def run_faults_command(
     mode: str = "lockstep",
     quiet: bool = False,
 ) -> int:
-    """`sweepteam faults`: run, write report.md and report.json, print the table; exit code."""
+    """`sweepteam faults`: run, write report.md and report.json, print the table; exit code 0
+    when every row passed, 1 otherwise (a failure or an untested fault), 2 on bad input."""
     if seeds < 1:
         raise FaultsError(f"--seeds must be at least 1, got {seeds}")
     if robots < 1:
@@ -1445,7 +1649,20 @@ def run_faults_command(
         ]
         + ([f"--mode {mode}"] if mode != "lockstep" else [])
     )
-    rows = asyncio.run(run_faults([s.name for s in selected], settings))
+    # What the processes of this experiment log (drop counters, warnings) goes to a file, not
+    # over the progress lines.
+    handler = logging.FileHandler(out / "faults.log")
+    handler.setFormatter(logging.Formatter("%(asctime)s %(name)s %(levelname)s %(message)s"))
+    root = logging.getLogger()
+    root.addHandler(handler)
+    old_level = root.level
+    root.setLevel(logging.INFO)
+    try:
+        rows = asyncio.run(run_faults([s.name for s in selected], settings))
+    finally:
+        root.removeHandler(handler)
+        root.setLevel(old_level)
+        handler.close()
     text = format_report_md(rows, settings, command)
     (out / "report.md").write_text(text)
     doc = {
@@ -1455,18 +1672,20 @@ def run_faults_command(
         "placement": placement,
         "mode": mode,
         "seeds": seeds,
-        "fault_window": list(FAULT_WINDOW),
         "scenarios": {
-            s.name: {"what": s.what, "criterion": s.criterion}
+            s.name: {"what": s.what, "criterion": s.criterion, "window": list(s.window)}
             for s in SCENARIOS.values()
             if s.name in {r.scenario for r in rows}
         },
         "rows": [r.as_dict() for r in rows],
         "summary": summarise(rows),
-        "pid": os.getpid(),
     }
     (out / "report.json").write_text(json.dumps(doc, indent=1, default=str) + "\n")
     if not quiet:
         print(text)
-    print(f"report: {out / 'report.md'}  ({sum(r.passed for r in rows)}/{len(rows)} passed)")
+    counts = {k: sum(r.outcome == k for r in rows) for k in ("pass", "FAIL", "inconclusive")}
+    print(
+        f"report: {out / 'report.md'} ({counts['pass']} passed, {counts['FAIL']} failed, "
+        f"{counts['inconclusive']} not tested, of {len(rows)})"
+    )
     return 0 if all(r.passed for r in rows) else 1

@@ -85,6 +85,7 @@ class MonitorServer:
         self._started = time.monotonic()
         self._seq = 0
         self._all_dead_since: float | None = None
+        self._world_inc: int | None = None
         self._world_answers = True
 
     async def fetch_info(self, stop: asyncio.Event) -> WorldInfo:
@@ -118,13 +119,26 @@ class MonitorServer:
                 "tick": msg.tick, "robot": msg.robot, "event": "claim" if msg.goal else "release",
                 "goal": list(msg.goal) if msg.goal else None,
                 "waypoints": [list(w) for w in msg.path],
+                "seq": msg.seq, "inc": msg.inc, "t_s": self._t(),
             })
         elif isinstance(msg, Status) and msg.robot not in self.alive:
             self.alive[msg.robot] = True
 
+    def _t(self) -> float:
+        """Seconds since the monitor started (wall time on events, for detection times)."""
+        return round(time.monotonic() - self._started, 3)
+
     def _on_world(self, _key: str, msg: Message) -> None:
         if not isinstance(msg, WorldLog):
             return
+        if self._world_inc is not None and msg.inc != self._world_inc and msg.inc > 0:
+            # a restarted world: where it found the robots (the old world's last tick is lost)
+            self.events.append({
+                "tick": msg.tick, "robot": 0, "event": "world_restarted", "t_s": self._t(),
+                "positions": [[r, row, col] for r, row, col in msg.positions],
+            })
+        if msg.inc > 0:
+            self._world_inc = msg.inc
         if msg.tick >= self.last_tick:
             self.world_elapsed_s = msg.elapsed_s
         self.last_tick = max(self.last_tick, msg.tick)
@@ -145,13 +159,16 @@ class MonitorServer:
         parsed = self.keys.parse_alive_key(key)
         if parsed is None:
             return
-        robot = parsed[0]
+        robot, zid = parsed
         if robot == WORLD_ID:  # a monitor's own token (ours or another's)
             return
         self.alive[robot] = alive
         if self.model is not None and robot in self.model.robots:
             self.model.robots[robot].alive = alive
-        self.events.append({"tick": self.last_tick, "robot": robot, "event": "alive" if alive else "lost"})
+        self.events.append({
+            "tick": self.last_tick, "robot": robot, "event": "alive" if alive else "lost", "zid": zid,
+            "t_s": self._t(),
+        })
 
     # -- the verdict ------------------------------------------------------------------------
 

@@ -310,6 +310,7 @@ class WorldServer:
     async def _publish_log(self) -> None:
         entry = WorldLog(
             seq=self._next_seq(),
+            inc=self.inc,
             tick=self.tick,
             moves=tuple(self._moves),
             refused=tuple(self._refused),

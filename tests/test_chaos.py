@@ -264,3 +264,22 @@ def test_format_round_trips() -> None:
     assert options.stats_path == Path("/tmp/x.json")
     again = format_chaos_spec(options.config, options.seed, stats_path=options.stats_path)
     assert parse_chaos_options(again) == options
+
+
+async def test_a_spec_with_stats_reaches_the_plain_constructor(tmp_path: Path) -> None:
+    # how a robot process wires it: parse_chaos_spec, then the constructor
+    stats = tmp_path / "robot1.json"
+    config, seed = parse_chaos_spec(f"drop=1,families=pose,seed=2,stats={stats}")
+    assert seed == 2 and config.drop == 1.0
+    chaotic = ChaosTransport(InProcBus().join(), config, np.random.default_rng(seed))
+    await chaotic.publish(KEYS.pose(1), b"p")
+    await chaotic.close()
+    assert json.loads(stats.read_text())["stats"]["pose"]["dropped"] == 1
+
+
+async def test_stats_are_written_while_publishing_without_a_close(tmp_path: Path) -> None:
+    # a robot that is killed never closes its transport: the file is at most a second old
+    stats = tmp_path / "s.json"
+    sender, _listener, _got = await pair(ChaosConfig(drop=1.0), stats_path=stats)
+    await publish_n(sender, KEYS.pose(1), 3)
+    assert json.loads(stats.read_text())["stats"]["pose"]["dropped"] >= 1

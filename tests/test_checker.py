@@ -360,3 +360,48 @@ def test_a_negative_window_is_bad_input(tmp_path: Path, capsys: pytest.CaptureFi
     run = write_run(tmp_path, [], starts={1: (1, 1)})
     assert main(["check", str(run), "--window-ticks", "-1"]) == 2
     assert "--window-ticks" in capsys.readouterr().err
+
+
+def test_a_restarted_monitors_file_is_replayed_from_its_rebuild(tmp_path: Path) -> None:
+    # the first monitor saw ticks 0..40 and died; this file is the new one's, from tick 41 on
+    events = [
+        {"tick": 41, "robot": 0, "event": "monitor_rebuilt", "covered": 9},
+        alive(41, 1),
+        alive(41, 2),
+        move(42, 1, (3, 3), (3, 4)),
+        move(42, 2, (1, 5), (1, 4)),
+        move(43, 2, (1, 4), (1, 3)),
+    ]
+    run = write_run(tmp_path, events, starts={1: (1, 1), 2: (1, 3)})
+    report = check_run(run)
+    assert report.ok, format_report(report)
+    assert any("restarted monitor" in n for n in report.notes)
+    # ... but from the rebuild on, a move that does not start where the robot is still fails
+    bad = write_run(
+        tmp_path, [*events, move(44, 2, (2, 2), (2, 3))], starts={1: (1, 1), 2: (1, 3)}, name="bad"
+    )
+    assert violated(bad) == {"ungranted": 1}
+    # with the positions in the rebuild event, those are where the replay starts
+    exact = [
+        {"tick": 41, "robot": 0, "event": "monitor_rebuilt", "positions": [[1, 3, 3], [2, 1, 4]]},
+        move(42, 1, (3, 3), (3, 4)),
+        move(42, 2, (1, 4), (1, 5)),
+    ]
+    assert violated(write_run(tmp_path, exact, starts={1: (1, 1), 2: (1, 3)}, name="x")) == {}
+    collide = [exact[0], move(42, 1, (3, 3), (2, 4)), move(43, 1, (2, 4), (1, 4))]
+    assert violated(write_run(tmp_path, collide, starts={1: (1, 1), 2: (1, 3)}, name="y")) == {
+        "collision": 1
+    }
+
+
+def test_a_world_restart_event_with_positions_resynchronises(tmp_path: Path) -> None:
+    # the old world granted (1, 2) -> (1, 3) but died before its log went out
+    lost_log = [move(5, 1, (1, 1), (1, 2)), move(7, 1, (1, 3), (1, 4))]
+    assert violated(write_run(tmp_path, lost_log, starts={1: (1, 1)}, name="a")) == {"ungranted": 1}
+    logged = [
+        lost_log[0],
+        {"tick": 7, "robot": 0, "event": "world_restarted", "positions": [[1, 1, 3]]},
+        lost_log[1],
+    ]
+    report = check_run(write_run(tmp_path, logged, starts={1: (1, 1)}, name="b"))
+    assert report.ok and any("restarted world" in n for n in report.notes)

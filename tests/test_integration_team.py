@@ -8,6 +8,7 @@ does that for a team, the test itself for anything else it runs.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import os
 import random
@@ -101,6 +102,18 @@ async def test_four_robots_cover_fig6(tmp_path: Path, mode: str, step_period_s: 
     assert outcome.result["mode"] == mode
 
 
+def deadline_misses(team: Team) -> list[str]:
+    """What the robots logged about missed lockstep deadlines (agents.robot_node logs them)."""
+    lines = []
+    for p in team.processes:
+        if p.role == "robot":
+            lines += [line for line in p.log_path.read_text().splitlines()
+                      if "phase_timeout" in line or "tick_overrun" in line]
+    lines += [line for line in team.process("world").log_path.read_text().splitlines()
+              if "skipping silent robots" in line]
+    return lines
+
+
 @pytest.mark.timeout(90)
 async def test_lockstep_over_zenoh_gives_the_simulation_paths(tmp_path: Path) -> None:
     scenario = build_scenario("fig6", robots=FIG6_ROBOTS, placement="corners", seed=0)
@@ -115,15 +128,9 @@ async def test_lockstep_over_zenoh_gives_the_simulation_paths(tmp_path: Path) ->
     ) as team:
         outcome = await team.wait_done(timeout_s=80)
     assert_team_done(outcome)
+    missed = deadline_misses(team)
+    assert not missed, f"a deadline was missed (overloaded machine?), paths may differ: {missed}"
 
-    sim_robots = {r["id"]: r for r in sim.result["robots"]}
-    for robot in outcome.result["robots"]:
-        expected = sim_robots[robot["id"]]
-        assert robot["start"] == expected["start"]
-        assert robot["path_length"] == pytest.approx(expected["path_length"], abs=1e-6)
-        assert robot["end"] == expected["end"], f"robot {robot['id']}"
-        assert robot["regions"] == expected["regions"], f"robot {robot['id']}"
-        assert robot["backtracks"] == expected["backtracks"], f"robot {robot['id']}"
     sim_moves = granted_moves(tmp_path / "sim" / "events.jsonl")
     zenoh_moves = granted_moves(tmp_path / "zenoh" / "events.jsonl")
     assert sorted(zenoh_moves) == sorted(sim_moves) == list(range(1, FIG6_ROBOTS + 1))
@@ -135,6 +142,14 @@ async def test_lockstep_over_zenoh_gives_the_simulation_paths(tmp_path: Path) ->
             f"robot {robot}: {len(got)} moves over Zenoh, {len(trace)} in the simulation; first "
             f"difference at move {first}: {got[first:first + 3]} vs {trace[first:first + 3]}"
         )
+    sim_robots = {r["id"]: r for r in sim.result["robots"]}
+    for robot in outcome.result["robots"]:
+        expected = sim_robots[robot["id"]]
+        assert robot["start"] == expected["start"]
+        assert robot["path_length"] == pytest.approx(expected["path_length"], abs=1e-6)
+        assert robot["end"] == expected["end"], f"robot {robot['id']}"
+        assert robot["regions"] == expected["regions"], f"robot {robot['id']}"
+        assert robot["backtracks"] == expected["backtracks"], f"robot {robot['id']}"
 
 
 @pytest.mark.timeout(120)
@@ -260,9 +275,10 @@ def test_sigterm_stops_sweepteam_run_and_every_process_it_started(tmp_path: Path
         proc = subprocess.Popen(
             argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT
         )
+    pids: list[int] = []
+    rc: int | None = None
     try:
         deadline = time.monotonic() + 60
-        pids: list[int] = []
         while time.monotonic() < deadline and proc.poll() is None:
             doc = _read_processes(out)
             if doc is not None and len(doc["processes"]) == 3 + FIG6_ROBOTS:
@@ -276,16 +292,30 @@ def test_sigterm_stops_sweepteam_run_and_every_process_it_started(tmp_path: Path
         time.sleep(0.5)  # robots are moving now
         sent = time.monotonic()
         proc.send_signal(signal.SIGTERM)
-        rc = proc.wait(timeout=4.0)  # 3 s, and a second of slack
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            rc = proc.wait(timeout=4.0)  # 3 s, and a second of slack
         took = time.monotonic() - sent
+        alive_at_exit = [pid for pid in pids if is_alive(pid)]
     finally:
-        if proc.poll() is None:
+        _stop_run(proc, pids)
+    assert rc is not None, f"sweepteam run still running {took:.1f} s after SIGTERM"
+    assert rc == 130, (tmp_path / "run.log").read_text()
+    assert not alive_at_exit, f"still running after sweepteam run exited: {alive_at_exit}"
+
+
+def _stop_run(proc: subprocess.Popen[bytes], pids: list[int]) -> None:
+    """After a failure: let `sweepteam run` finish stopping its team, then kill what is left of
+    it by pid (itself, and the processes its processes.json lists), so no test leaks processes."""
+    if proc.poll() is None:
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
-    assert rc == 130, (tmp_path / "run.log").read_text()
-    assert took <= 4.0
-    alive = [pid for pid in pids if is_alive(pid)]
-    assert not alive, f"still running after sweepteam run exited: {alive}"
+    for pid in pids:
+        if is_alive(pid):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
 
 
 def _read_processes(out: Path) -> dict | None:
@@ -403,7 +433,9 @@ def test_readme_user_test_passes_with_the_plugin(tmp_path: Path) -> None:
     (project / "test_my_team.py").write_text(readme_python_block("## Testing your own team"))
     env = {k: v for k, v in os.environ.items() if not k.startswith("PYTEST_")}
     done = subprocess.run(
-        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "test_my_team.py"],
+        # pytest-timeout inside first, so a hung test still stops its team on the way out
+        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-o", "timeout=110",
+         "test_my_team.py"],
         cwd=project, env=env, stdin=subprocess.DEVNULL, capture_output=True, text=True,
         timeout=140,
     )
