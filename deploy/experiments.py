@@ -546,10 +546,11 @@ class SweepConfig:
 
 
 def known_strategies() -> tuple[str, ...]:
-    """The brain's strategies now (the lead adds to `agents.brain.STRATEGIES`)."""
-    from agents import brain
+    """The strategies the brain runs (`agents.strategies.STRATEGIES`, re-exported by
+    `agents.brain`), read when called so that a new strategy needs no change here."""
+    from agents import strategies
 
-    return tuple(brain.STRATEGIES)
+    return tuple(strategies.STRATEGIES)
 
 
 def check_sweep(config: SweepConfig) -> None:

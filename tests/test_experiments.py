@@ -119,9 +119,9 @@ def test_sweep_rejects_an_unknown_strategy_in_one_line(
 
 
 def test_sweep_strategies_default_to_the_brains() -> None:
-    from agents.brain import STRATEGIES
+    from agents import brain, strategies
 
-    assert known_strategies() == tuple(STRATEGIES)
+    assert known_strategies() == tuple(strategies.STRATEGIES) == tuple(brain.STRATEGIES)
     check_sweep(SweepConfig(maps=("fig6",), robots=(1,), seeds=1, strategies=known_strategies()))
     with pytest.raises(ExperimentError, match="--seeds"):
         check_sweep(SweepConfig(maps=("fig6",), robots=(1,), seeds=0, strategies=("paper",)))
