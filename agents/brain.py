@@ -38,6 +38,10 @@ from agents.core.priority import resolve_claims, resolve_reservations
 from agents.core.sidestep import find_sidestep
 from agents.core.theta_star import plan_to_nearest
 from agents.strategies import STRATEGIES as STRATEGIES  # re-exported
+
+# "improved": a robot leaves goals to nearer sweeping robots, but not for longer than this many
+# idle ticks: helping late beats waiting (measured on office and cave, 3 placements each)
+IDLE_HELP_TICKS = 10
 from bus.schemas import (
     BACKTRACKING,
     DONE,
@@ -150,6 +154,7 @@ class RobotBrain:
         self._avoid_goals: dict[Cell, int] = {}  # goal -> tick until which it is skipped
         self._giveups: dict[Cell, int] = {}  # goal -> how often we gave it up, blocked
         self._goal_cost = 0.0
+        self._idle_since = 0
         self._left_to_sweepers = False
         self._last_step: Cell = (-1, 0)  # greedy: keep going the way we went
         self._settled = False
@@ -614,7 +619,8 @@ class RobotBrain:
             frontier, sweeping=sweeping, claimed=claimed, occupied=occupied
         )
         self._left_to_sweepers = False
-        if self.config.strategy == "improved" and sweeping:
+        waited = self._tick - self._idle_since if self.mode == IDLE else 0
+        if self.config.strategy == "improved" and sweeping and waited < IDLE_HELP_TICKS:
             # leave a goal to a sweeping robot that is nearer to it than we are: it will most
             # likely sweep it before we get there (the paper's "goal lost" chases)
             def mine(g: Cell) -> bool:
@@ -934,6 +940,8 @@ class RobotBrain:
         if mode != self.mode:
             self._event("mode", frm=self.mode, to=mode)
             self.mode = mode
+            if mode == IDLE:
+                self._idle_since = self._tick
             if mode != IDLE:
                 self._settled = False
 
