@@ -72,7 +72,9 @@ class BrainConfig:
     patience_ticks: int = 3  # bounded wait before a blocked robot yields or re-plans
     ahead_cells: int = 24  # how much of its path a robot announces in Reserve.ahead
     status_every: int = 50  # ticks between Status messages (also sent on every mode change)
-    phase_timeout_s: float = 2.5  # lockstep: leave a silent peer out of the phase after this
+    # lockstep: leave a silent peer out of the phase after this; below the world's tick deadline
+    # (2 s), or a dead peer would make every survivor miss the tick too
+    phase_timeout_s: float = 1.0
     lockstep: bool = True  # False: free mode, each robot steps on its own clock
     step_period_s: float = 0.05  # free mode: one step per period
     window_fraction: float = 0.4  # free mode: reservations settle for this part of a period
@@ -317,12 +319,15 @@ class RobotBrain:
         for n in obstacles:
             if self.model.mark_obstacle(n):
                 self._new_obstacles.append(n)
-        # Robot bodies around us that no peer explains (a dead robot we never heard of). A peer
-        # explains its cell and the cell it reserved this tick (it may have just moved there).
+        # Robot bodies around us that no live peer explains: a dead robot (perhaps one step further
+        # than its last pose said), or one we never heard of. A live peer explains its cell and
+        # the cell it reserved this tick (it may have just moved there).
         r, c = cell
         around = {(r + dr, c + dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1)} - {cell}
-        explained = {p.cell for p in self.peers.values()}
-        explained |= {p.reserve.next for p in self.peers.values() if p.reserve and p.reserve.next}
+        live = [self.peers[p] for p in self._team if p in self.peers]
+        explained = {p.cell for p in live} | {
+            p.reserve.next for p in live if p.reserve and p.reserve.next
+        }
         self._bodies -= around
         self._bodies |= {o for o in occupied if o not in explained}
 
@@ -445,7 +450,11 @@ class RobotBrain:
             res = p.reserve
             # a reservation holds until the peer's next pose shows where it went (however slow
             # it is), or until the peer falls silent
-            live = p.pose_tick <= res.tick and now - p.reserve_at < self.config.peer_timeout_s if res else False
+            live = (
+                p.pose_tick <= res.tick and now - p.reserve_at < self.config.peer_timeout_s
+                if res
+                else False
+            )
             if res is not None and res.next == dst and live:
                 if p.reserve_at <= mine_at or r < self.robot:
                     return True
