@@ -39,9 +39,6 @@ from agents.core.sidestep import find_sidestep
 from agents.core.theta_star import plan_to_nearest
 from agents.strategies import STRATEGIES as STRATEGIES  # re-exported
 
-# "improved": a robot leaves goals to nearer sweeping robots, but not for longer than this many
-# idle ticks: helping late beats waiting (measured on office and cave, 3 placements each)
-IDLE_HELP_TICKS = 10
 from bus.schemas import (
     BACKTRACKING,
     DONE,
@@ -62,6 +59,10 @@ from bus.schemas import (
 
 
 _TRAIL = 4
+
+# "improved": a robot leaves goals to nearer sweeping robots, but not for longer than this many
+# idle ticks: helping late beats waiting (measured on office and cave, 3 placements each)
+IDLE_HELP_TICKS = 10
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
