@@ -38,7 +38,6 @@ from agents.core.priority import resolve_claims, resolve_reservations
 from agents.core.sidestep import find_sidestep
 from agents.core.theta_star import plan_to_nearest
 from agents.strategies import STRATEGIES as STRATEGIES  # re-exported
-
 from bus.schemas import (
     BACKTRACKING,
     DONE,
@@ -56,7 +55,6 @@ from bus.schemas import (
     Status,
     Tick,
 )
-
 
 _TRAIL = 4
 

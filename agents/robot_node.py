@@ -16,12 +16,19 @@ import time
 from dataclasses import dataclass
 
 from agents.brain import BrainConfig, RobotBrain
-from agents.strategies import STRATEGIES
 from agents.core.grid import Cell
 from agents.core.theta_star import warm_up_planner
+from agents.strategies import STRATEGIES
 from bus.codec import DropCounter
 from bus.keys import KeySpace
-from bus.process import EXIT_BAD_INPUT, NodeError, OneLineParser, add_bus_flags, parse_cell, run_node
+from bus.process import (
+    EXIT_BAD_INPUT,
+    NodeError,
+    OneLineParser,
+    add_bus_flags,
+    parse_cell,
+    run_node,
+)
 from bus.schemas import (
     GoalClaim,
     Message,
@@ -95,24 +102,34 @@ class RobotNode:
         for that before concluding that the id is taken."""
         for attempt in range(3):
             others = [
-                k for k in await self.transport.alive_tokens(self.keys.alive_of(self.options.robot), timeout_s=0.5)
+                k
+                for k in await self.transport.alive_tokens(
+                    self.keys.alive_of(self.options.robot), timeout_s=0.5
+                )
                 if not k.endswith("/" + self.transport.zid)
             ]
             if not others:
                 return
             if attempt < 2:
                 await asyncio.sleep(0.75)
-        raise RobotStartError(f"robot id {self.options.robot} is already taken by a live process ({others[0]})")
+        raise RobotStartError(
+            f"robot id {self.options.robot} is already taken by a live process ({others[0]})"
+        )
 
     async def join(self, stop: asyncio.Event) -> SenseReply:
         """Ask the world where we are, waiting (bounded, reported) until it answers."""
-        request = SenseRequest(robot=self.options.robot, seq=1, inc=self.incarnation, start=self.options.start)
+        request = SenseRequest(
+            robot=self.options.robot, seq=1, inc=self.incarnation, start=self.options.start
+        )
         started = time.monotonic()
         last_report = started
         while not stop.is_set():
             replies = await query_messages(
-                self.transport, self.keys.world_sense(), request,
-                timeout_s=self.options.query_timeout_s, drops=self.drops,
+                self.transport,
+                self.keys.world_sense(),
+                request,
+                timeout_s=self.options.query_timeout_s,
+                drops=self.drops,
             )
             for reply in replies:
                 if isinstance(reply, SenseReply) and reply.robot == self.options.robot:
@@ -121,7 +138,9 @@ class RobotNode:
                     return reply
             waited = time.monotonic() - started
             if waited > self.options.join_timeout_s:
-                raise RobotStartError(f"robot {self.options.robot}: no world answered in {waited:.0f} s")
+                raise RobotStartError(
+                    f"robot {self.options.robot}: no world answered in {waited:.0f} s"
+                )
             if time.monotonic() - last_report > 5.0:
                 last_report = time.monotonic()
                 log.info("robot %d: waiting for the world (%.0f s)", self.options.robot, waited)
@@ -179,8 +198,11 @@ class RobotNode:
         it). With no answer at all the robot holds its position: it never invents a move."""
         for _ in range(self.options.query_retries):
             replies = await query_messages(
-                self.transport, self.keys.world_move(), msg,
-                timeout_s=self.options.query_timeout_s, drops=self.drops,
+                self.transport,
+                self.keys.world_move(),
+                msg,
+                timeout_s=self.options.query_timeout_s,
+                drops=self.drops,
             )
             for reply in replies:
                 if isinstance(reply, MoveReply) and reply.robot == self.options.robot:
@@ -188,9 +210,13 @@ class RobotNode:
                     self.brain.handle(reply, self.now())
                     self._flush()
                     return
-        log.warning("robot %d: no answer to move of tick %d; holding position", self.options.robot, msg.tick)
+        log.warning(
+            "robot %d: no answer to move of tick %d; holding position", self.options.robot, msg.tick
+        )
         assert self.brain is not None
-        held = MoveReply(robot=msg.robot, seq=0, tick=msg.tick, granted=False, cell=msg.src, reason="no world")
+        held = MoveReply(
+            robot=msg.robot, seq=0, tick=msg.tick, granted=False, cell=msg.src, reason="no world"
+        )
         self.brain.handle(held, self.now())
         self._flush()
 
@@ -218,7 +244,11 @@ class RobotNode:
         """Our loop stalled past the bound: whatever we claimed may have been given away. Drop
         the token and the claims, then rejoin with a new incarnation."""
         self.fences += 1
-        log.warning("robot %d: loop stalled %.1f s: fencing myself and resynchronising", self.options.robot, stalled_s)
+        log.warning(
+            "robot %d: loop stalled %.1f s: fencing myself and resynchronising",
+            self.options.robot,
+            stalled_s,
+        )
         if self.token is not None:
             self.token.close()
             self.token = None
@@ -228,7 +258,9 @@ class RobotNode:
         assert self.brain is not None
         self.rejoins += 1
         self.incarnation = max(self.incarnation + 1, time.time_ns() // 1_000_000)
-        log.warning("robot %d: rejoining with incarnation %d: %s", self.options.robot, self.incarnation, why)
+        log.warning(
+            "robot %d: rejoining with incarnation %d: %s", self.options.robot, self.incarnation, why
+        )
         self.brain.rejoin(self.incarnation)
         self._flush()
         if self.token is None:
@@ -236,19 +268,33 @@ class RobotNode:
             await asyncio.sleep(0.5)
         await self._ping_world()
         if self.token is None:
-            self.token = self.transport.declare_token(self.keys.alive(self.options.robot, self.transport.zid))
+            self.token = self.transport.declare_token(
+                self.keys.alive(self.options.robot, self.transport.zid)
+            )
 
     async def _ping_world(self) -> None:
         """Tell the world where we are (it may have restarted and forgotten us)."""
         assert self.brain is not None
         request = SenseRequest(
-            robot=self.options.robot, seq=0, inc=self.incarnation, start=self.brain.cell, tick=self.brain.tick_seen
+            robot=self.options.robot,
+            seq=0,
+            inc=self.incarnation,
+            start=self.brain.cell,
+            tick=self.brain.tick_seen,
         )
         replies = await query_messages(
-            self.transport, self.keys.world_sense(), request, timeout_s=self.options.query_timeout_s, drops=self.drops
+            self.transport,
+            self.keys.world_sense(),
+            request,
+            timeout_s=self.options.query_timeout_s,
+            drops=self.drops,
         )
         for reply in replies:
-            if isinstance(reply, SenseReply) and reply.robot == self.options.robot and not reply.error:
+            if (
+                isinstance(reply, SenseReply)
+                and reply.robot == self.options.robot
+                and not reply.error
+            ):
                 self.brain.handle(reply, self.now())
                 self._flush()
 
@@ -258,24 +304,47 @@ class RobotNode:
         self.token = self.transport.declare_token(keys.alive(opts.robot, self.transport.zid))
         regs = [
             *(  # what the brain uses; peers' Status messages are for the monitor
-                subscribe_messages(self.transport, keys.all_of_kind(kind), self._on_message, drops=self.drops, keys=keys)
+                subscribe_messages(
+                    self.transport,
+                    keys.all_of_kind(kind),
+                    self._on_message,
+                    drops=self.drops,
+                    keys=keys,
+                )
                 for kind in ("pose", "claim", "reserve")
             ),
-            subscribe_messages(self.transport, keys.world_tick(), self._on_message, drops=self.drops),
-            subscribe_messages(self.transport, keys.monitor_result(), self._on_message, drops=self.drops),
+            subscribe_messages(
+                self.transport, keys.world_tick(), self._on_message, drops=self.drops
+            ),
+            subscribe_messages(
+                self.transport, keys.monitor_result(), self._on_message, drops=self.drops
+            ),
         ]
         try:
             sensed = await self.join(stop)
             config = BrainConfig(
-                shape=sensed.shape, corner_rule=opts.corner_rule, strategy=opts.strategy,
-                lockstep=opts.lockstep, step_period_s=opts.step_period_s,
+                shape=sensed.shape,
+                corner_rule=opts.corner_rule,
+                strategy=opts.strategy,
+                lockstep=opts.lockstep,
+                step_period_s=opts.step_period_s,
             )
-            self.brain = RobotBrain(opts.robot, config=config, start=sensed.cell, incarnation=self.incarnation)
-            regs.append(serve_model(
-                self.transport, keys.robot_model(opts.robot), opts.robot,
-                lambda: (self.brain.model.covered, self.brain.model.obstacle) if self.brain else None,
-                drops=self.drops,
-            ))
+            self.brain = RobotBrain(
+                opts.robot, config=config, start=sensed.cell, incarnation=self.incarnation
+            )
+            regs.append(
+                serve_model(
+                    self.transport,
+                    keys.robot_model(opts.robot),
+                    opts.robot,
+                    lambda: (
+                        (self.brain.model.covered, self.brain.model.obstacle)
+                        if self.brain
+                        else None
+                    ),
+                    drops=self.drops,
+                )
+            )
             if sensed.tick > 0:  # the run is under way (a restart, a late join): catch up
                 await self._catch_up()
             self.brain.handle(sensed, self.now())
@@ -300,14 +369,21 @@ class RobotNode:
         """Rebuild M from the monitor's snapshot, or from the peers' models if it is down."""
         assert self.brain is not None
         for key in (self.keys.monitor_model(), self.keys.all_robot_models()):
-            model = await fetch_model(self.transport, key, self.options.robot, timeout_s=1.0, drops=self.drops)
+            model = await fetch_model(
+                self.transport, key, self.options.robot, timeout_s=1.0, drops=self.drops
+            )
             if model is not None and model[0].shape == self.brain.model.shape:
                 covered, obstacle = model
                 self.brain.merge_model(
                     [(int(r), int(c)) for r, c in zip(*covered.nonzero(), strict=True)],
                     [(int(r), int(c)) for r, c in zip(*obstacle.nonzero(), strict=True)],
                 )
-                log.info("robot %d: caught up from %s (%d covered cells)", self.options.robot, key, int(covered.sum()))
+                log.info(
+                    "robot %d: caught up from %s (%d covered cells)",
+                    self.options.robot,
+                    key,
+                    int(covered.sum()),
+                )
                 return
 
 
@@ -332,9 +408,15 @@ def build_parser() -> OneLineParser:
     p.add_argument("--step-period", type=float, default=0.05, help="free mode: seconds per step")
     p.add_argument("--corner-rule", choices=("relaxed", "strict"), default="relaxed")
     p.add_argument("--strategy", choices=STRATEGIES, default="paper")
-    p.add_argument("--join-timeout", type=float, default=60.0, help="longest wait for the world (s)")
-    p.add_argument("--chaos", default=None, metavar="SPEC",
-                   help='seeded chaos on what this robot publishes, e.g. "drop=0.1,families=pose,seed=3"')
+    p.add_argument(
+        "--join-timeout", type=float, default=60.0, help="longest wait for the world (s)"
+    )
+    p.add_argument(
+        "--chaos",
+        default=None,
+        metavar="SPEC",
+        help='seeded chaos on what this robot publishes, e.g. "drop=0.1,families=pose,seed=3"',
+    )
     return p
 
 
@@ -353,8 +435,13 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_BAD_INPUT
     warm_up_planner()  # compile before joining, so that the first backtrack misses no deadline
     options = RobotOptions(
-        robot=args.id, start=start, lockstep=args.mode == "lockstep", step_period_s=args.step_period,
-        corner_rule=args.corner_rule, strategy=args.strategy, join_timeout_s=args.join_timeout,
+        robot=args.id,
+        start=start,
+        lockstep=args.mode == "lockstep",
+        step_period_s=args.step_period,
+        corner_rule=args.corner_rule,
+        strategy=args.strategy,
+        join_timeout_s=args.join_timeout,
     )
 
     async def body(transport: Transport, keys: KeySpace, stop: asyncio.Event) -> int:

@@ -42,15 +42,35 @@ class OneLineParser(argparse.ArgumentParser):
 
 
 def add_bus_flags(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                   help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                   help="Zenoh endpoint to listen on (repeatable)")
-    p.add_argument("--namespace", default="sweepteam", help="key prefix of this team (default sweepteam)")
-    p.add_argument("--zenoh-config", default=None, metavar="FILE",
-                   help="Zenoh json5 config for everything the flags don't cover")
-    p.add_argument("--zenoh-mode", choices=("client", "peer"), default=None,
-                   help="default: client when --connect is given, else peer")
+    p.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    p.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="Zenoh endpoint to listen on (repeatable)",
+    )
+    p.add_argument(
+        "--namespace", default="sweepteam", help="key prefix of this team (default sweepteam)"
+    )
+    p.add_argument(
+        "--zenoh-config",
+        default=None,
+        metavar="FILE",
+        help="Zenoh json5 config for everything the flags don't cover",
+    )
+    p.add_argument(
+        "--zenoh-mode",
+        choices=("client", "peer"),
+        default=None,
+        help="default: client when --connect is given, else peer",
+    )
     p.add_argument("--log-level", default="WARNING", help="DEBUG, INFO, WARNING (default), ERROR")
 
 
@@ -98,8 +118,11 @@ async def _main(args: argparse.Namespace, body: NodeBody, keys: KeySpace, name: 
     while True:
         try:
             transport = await open_zenoh(
-                mode=mode, connect=args.connect, listen=args.listen,
-                config_file=args.zenoh_config, name=name,
+                mode=mode,
+                connect=args.connect,
+                listen=args.listen,
+                config_file=args.zenoh_config,
+                name=name,
             )
             break
         except ValueError as err:
@@ -112,8 +135,12 @@ async def _main(args: argparse.Namespace, body: NodeBody, keys: KeySpace, name: 
                 raise NodeError(f"{err}{detail}") from None
             if not reported or waited - reported >= CONNECT_REPORT_S:
                 reported = max(waited, 1e-9)
-                log.warning("waiting for the router at %s (%.1f s so far, giving up after %.0f s)",
-                            " ".join(args.connect), waited, CONNECT_WAIT_S)
+                log.warning(
+                    "waiting for the router at %s (%.1f s so far, giving up after %.0f s)",
+                    " ".join(args.connect),
+                    waited,
+                    CONNECT_WAIT_S,
+                )
         with contextlib.suppress(TimeoutError):
             await asyncio.wait_for(stop.wait(), CONNECT_RETRY_S)
         if stop.is_set():

@@ -46,18 +46,32 @@ def band_rows(cols: int) -> int:
     return max(1, MAX_RUNS // (cols + 1))
 
 
-def snapshot(robot: int, seq: int, covered: np.ndarray, obstacle: np.ndarray, row_from: int, row_to: int) -> ModelSnapshot:
+def snapshot(
+    robot: int, seq: int, covered: np.ndarray, obstacle: np.ndarray, row_from: int, row_to: int
+) -> ModelSnapshot:
     rows, cols = covered.shape
-    row_from, row_to = max(0, row_from), min(rows, row_to if row_to > row_from else row_from + band_rows(cols))
+    row_from, row_to = (
+        max(0, row_from),
+        min(rows, row_to if row_to > row_from else row_from + band_rows(cols)),
+    )
     return ModelSnapshot(
-        robot=robot, seq=seq, shape=(rows, cols), row_from=row_from, row_to=row_to,
-        covered=rle_encode(covered[row_from:row_to]), obstacles=rle_encode(obstacle[row_from:row_to]),
+        robot=robot,
+        seq=seq,
+        shape=(rows, cols),
+        row_from=row_from,
+        row_to=row_to,
+        covered=rle_encode(covered[row_from:row_to]),
+        obstacles=rle_encode(obstacle[row_from:row_to]),
     )
 
 
 def serve_model(
-    transport: Transport, key: str, robot: int, model: Callable[[], tuple[np.ndarray, np.ndarray] | None],
-    *, drops: DropCounter,
+    transport: Transport,
+    key: str,
+    robot: int,
+    model: Callable[[], tuple[np.ndarray, np.ndarray] | None],
+    *,
+    drops: DropCounter,
 ) -> Closeable:
     """Answer ModelRequests on `key` with bands of `model()` = (covered, obstacle) or None."""
     seq = 0
@@ -81,8 +95,11 @@ async def fetch_model(
     row, rows = 0, None
     while rows is None or row < rows:
         request = ModelRequest(robot=requester, seq=row + 1, row_from=row, row_to=0)
-        replies = [r for r in await query_messages(transport, key, request, timeout_s=timeout_s, drops=drops)
-                   if isinstance(r, ModelSnapshot) and r.row_from == row and r.row_to > row]
+        replies = [
+            r
+            for r in await query_messages(transport, key, request, timeout_s=timeout_s, drops=drops)
+            if isinstance(r, ModelSnapshot) and r.row_from == row and r.row_to > row
+        ]
         if not replies:
             return None if covered is None else (covered, obstacle)  # type: ignore[return-value]
         if covered is None:
@@ -95,8 +112,12 @@ async def fetch_model(
                 continue
             size = (reply.row_to - reply.row_from) * covered.shape[1]
             try:
-                covered[reply.row_from : reply.row_to] |= rle_decode(reply.covered, size).reshape(-1, covered.shape[1])
-                obstacle[reply.row_from : reply.row_to] |= rle_decode(reply.obstacles, size).reshape(-1, covered.shape[1])  # type: ignore[index]
+                covered[reply.row_from : reply.row_to] |= rle_decode(reply.covered, size).reshape(
+                    -1, covered.shape[1]
+                )
+                obstacle[reply.row_from : reply.row_to] |= rle_decode(
+                    reply.obstacles, size
+                ).reshape(-1, covered.shape[1])  # type: ignore[index]
             except ValueError:
                 drops.count("bad_snapshot", f"from {reply.robot}")
                 continue

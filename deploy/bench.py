@@ -170,9 +170,12 @@ def run_sim_cases(
     results: list[dict[str, Any] | None] = [None] * len(cases)
     # Longest first (a rough cost model: cells x ticks), so two workers finish together.
     order = sorted(range(len(cases)), key=lambda i: -_cost_guess(cases[i]))
-    with Progress(len(cases), label=label, enabled=progress) as bar, ProcessPoolExecutor(
-        max_workers=max(workers, 1), mp_context=context, max_tasks_per_child=1
-    ) as pool:
+    with (
+        Progress(len(cases), label=label, enabled=progress) as bar,
+        ProcessPoolExecutor(
+            max_workers=max(workers, 1), mp_context=context, max_tasks_per_child=1
+        ) as pool,
+    ):
         futures = {pool.submit(run_sim_case, cases[i]): i for i in order}
         for done, future in enumerate(as_completed(futures), start=1):
             i = futures[future]
@@ -242,8 +245,9 @@ def run_sim_bench(
 ) -> dict[str, Any]:
     plan = QUICK_SIM if quick else FULL_SIM
     cases = [
-        SimCase(robots=plan.fixed_robots, size=s, seed=seed, max_ticks=plan.capped.get(s),
-                series="size")
+        SimCase(
+            robots=plan.fixed_robots, size=s, seed=seed, max_ticks=plan.capped.get(s), series="size"
+        )
         for s in plan.sizes
     ]
     cases += [
@@ -345,7 +349,10 @@ async def _sense_latency(team: Any, queries: int) -> dict[str, Any]:
         for seq in range(1, queries + 1):
             t0 = time.perf_counter()
             replies = await query_messages(
-                client, team.keys.world_sense(), SenseRequest(robot=1, seq=seq), timeout_s=2.0,
+                client,
+                team.keys.world_sense(),
+                SenseRequest(robot=1, seq=seq),
+                timeout_s=2.0,
                 drops=drops,
             )
             dt = time.perf_counter() - t0
@@ -371,13 +378,18 @@ async def _run_bus_case(case: BusCase, out_dir: Path, *, queries: int) -> dict[s
 
     t0 = time.perf_counter()
     async with launch_team(
-        map=case.map, robots=case.robots, placement="corners", mode="lockstep", out=out_dir,
+        map=case.map,
+        robots=case.robots,
+        placement="corners",
+        mode="lockstep",
+        out=out_dir,
         timeout_s=case.cap_s,
     ) as team:
         free_cells = team.config.scenario.grid_map.free_cells
         # A few moves in: the clock runs and every robot is placed.
-        await team.wait_until(coverage=min(0.5, (case.robots * 3 + 5) / free_cells),
-                              timeout_s=120.0)
+        await team.wait_until(
+            coverage=min(0.5, (case.robots * 3 + 5) / free_cells), timeout_s=120.0
+        )
         started_s = time.perf_counter() - t0
         latency = await _sense_latency(team, queries)
         latency["during_run"] = team.monitor.returncode() is None
@@ -414,15 +426,21 @@ async def _run_bus_case(case: BusCase, out_dir: Path, *, queries: int) -> dict[s
 
 
 def run_bus_bench(
-    *, quick: bool, seed: int, out_dir: Path | None = None, progress: bool | None = None,
+    *,
+    quick: bool,
+    seed: int,
+    out_dir: Path | None = None,
+    progress: bool | None = None,
     queries: int = SENSE_QUERIES,
 ) -> dict[str, Any]:
     cases = QUICK_BUS if quick else FULL_BUS
     t0 = time.perf_counter()
     rows = []
     with contextlib.ExitStack() as stack:
-        base = out_dir if out_dir is not None else Path(
-            stack.enter_context(tempfile.TemporaryDirectory(prefix="sweepteam-bench-"))
+        base = (
+            out_dir
+            if out_dir is not None
+            else Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="sweepteam-bench-")))
         )
         with Progress(len(cases) * 2, label="bench bus", enabled=progress) as bar:
             for i, case in enumerate(cases):
@@ -432,9 +450,18 @@ def run_bus_bench(
                 bar.update(2 * i + 1, case=f"{case.map}/{case.robots}")
                 # The same scenario in-process for the same number of ticks: the baseline.
                 (sim,) = run_sim_cases(
-                    [SimCase(robots=case.robots, map=case.map, seed=seed,
-                             max_ticks=max(bus["ticks"], 1), series="bus")],
-                    workers=1, label="", progress=False,
+                    [
+                        SimCase(
+                            robots=case.robots,
+                            map=case.map,
+                            seed=seed,
+                            max_ticks=max(bus["ticks"], 1),
+                            series="bus",
+                        )
+                    ],
+                    workers=1,
+                    label="",
+                    progress=False,
                 )
                 bar.update(2 * i + 2, case=f"{case.map}/{case.robots} sim")
                 rows.append(_bus_row(bus, sim))
@@ -500,8 +527,12 @@ def run_bench(
         raise ValueError(f"unknown bench {what!r}; expected one of {', '.join(SECTIONS)}, all")
     sections = SECTIONS if what == "all" else (what,)
     t0 = time.perf_counter()
-    doc: dict[str, Any] = {"seed": seed, "quick": quick, "sections": list(sections),
-                           "machine": _machine()}
+    doc: dict[str, Any] = {
+        "seed": seed,
+        "quick": quick,
+        "sections": list(sections),
+        "machine": _machine(),
+    }
     if "planner" in sections:
         from deploy.bench_planner import run_planner_bench
 
@@ -511,8 +542,10 @@ def run_bench(
             doc["planner"] = run_planner_bench(
                 sizes=(100,), quick=False, seed=seed, measure_cold_compile=False
             )
-            doc["planner"]["skipped"] = ["300x300 and 1000x1000 (--quick)",
-                                         "cold compile (--quick)"]
+            doc["planner"]["skipped"] = [
+                "300x300 and 1000x1000 (--quick)",
+                "cold compile (--quick)",
+            ]
         else:
             doc["planner"] = run_planner_bench(seed=seed)
             doc["planner"]["skipped"] = []
@@ -520,7 +553,9 @@ def run_bench(
         doc["sim"] = run_sim_bench(quick=quick, seed=seed, workers=workers, progress=progress)
     if "bus" in sections:
         doc["bus"] = run_bus_bench(
-            quick=quick, seed=seed, progress=progress,
+            quick=quick,
+            seed=seed,
+            progress=progress,
             out_dir=None if work_dir is None else work_dir / "bus-runs",
         )
     doc["machine"]["load_avg_1m_after"] = round(os.getloadavg()[0], 2)
@@ -609,8 +644,11 @@ def _format_bus(bus: dict[str, Any]) -> list[str]:
             f"{_fmt(s['p50_ms'], '.2f'):>9} {_fmt(s['p99_ms'], '.2f'):>7} "
             f"{_fmt(r['robot_rss_mb'], '.0f'):>8} {_fmt(r['team_rss_mb'], '.0f'):>8}"
             + ("" if r["verdict"] == "finished" else f"  ({r['verdict']} after {r['cap_s']:.0f} s)")
-            + ("" if r["robots_alive_at_end"] == r["robots"]
-               else f"  ({r['robots_alive_at_end']} of {r['robots']} robots alive at the end)")
+            + (
+                ""
+                if r["robots_alive_at_end"] == r["robots"]
+                else f"  ({r['robots_alive_at_end']} of {r['robots']} robots alive at the end)"
+            )
         )
     lines += [
         "bus t/s: ticks / world clock time (result.json ticks_per_s); sim t/s: the same scenario "

@@ -12,8 +12,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from agents.strategies import STRATEGIES
 from agents.core.backtracking import CORNER_RULES
+from agents.strategies import STRATEGIES
 from deploy.scenario import PLACEMENTS, ScenarioError, build_scenario
 
 EXIT_COMPLETE, EXIT_INCOMPLETE, EXIT_BAD_INPUT = 0, 1, 2
@@ -42,8 +42,12 @@ def _add_scenario_flags(p: argparse.ArgumentParser) -> None:
         default="relaxed",
         help="backtracking points: relaxed = mu(s) >= 1 (default), strict = mu(s) > 1",
     )
-    p.add_argument("--strategy", choices=STRATEGIES, default="paper",
-                   help="paper (default), greedy (baseline: nearest uncovered cell), improved (ours)")
+    p.add_argument(
+        "--strategy",
+        choices=STRATEGIES,
+        default="paper",
+        help="paper (default), greedy (baseline: nearest uncovered cell), improved (ours)",
+    )
     p.add_argument("--out", type=Path, default=None, help="output directory (default out/<map>)")
     p.add_argument("--max-ticks", type=int, default=None, help="give up after this many steps")
 
@@ -64,7 +68,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scenario_flags(p)
     p.add_argument("--mode", choices=("lockstep", "free"), default="lockstep")
     p.add_argument("--step-period", type=float, default=0.05, help="free mode: seconds per step")
-    p.add_argument("--listen", default=None, help="router endpoint (default tcp/127.0.0.1:<free port>)")
+    p.add_argument(
+        "--listen", default=None, help="router endpoint (default tcp/127.0.0.1:<free port>)"
+    )
     p.add_argument("--namespace", default=None, help="key prefix (default: a unique one)")
     p.add_argument("--zenoh-config", default=None, help="Zenoh json5 config for every process")
     p.add_argument("--timeout", type=float, default=600.0, help="give up after this many seconds")
@@ -76,14 +82,19 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("check", help="check a run directory's invariants offline (events.jsonl)")
     p.add_argument("run_dir", type=Path, help="a directory written by sim, run or faults")
     p.add_argument(
-        "--window-ticks", type=int, default=None,
+        "--window-ticks",
+        type=int,
+        default=None,
         help="longest a goal may be held by two live robots (default 3 ticks)",
     )
     p.add_argument("--json", action="store_true", help="print the report as JSON")
 
     p = sub.add_parser("faults", help="fault-injection experiments on real processes (report.md)")
     p.add_argument(
-        "--scenario", action="append", default=None, metavar="NAME",
+        "--scenario",
+        action="append",
+        default=None,
+        metavar="NAME",
         help="a scenario, 'all', or a comma-separated list (repeatable; default all)",
     )
     p.add_argument("--map", default="fig6", help="built-in map name or a map file (default fig6)")
@@ -99,11 +110,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 
     p = sub.add_parser("bench", help="measure the planner, the simulator's scale and the bus")
-    p.add_argument("what", nargs="?", choices=("planner", "sim", "bus", "all"), default="all",
-                   help="which section (default all)")
+    p.add_argument(
+        "what",
+        nargs="?",
+        choices=("planner", "sim", "bus", "all"),
+        default="all",
+        help="which section (default all)",
+    )
     p.add_argument("--quick", action="store_true", help="small sizes only (well under a minute)")
-    p.add_argument("--out", type=Path, default=None,
-                   help="write DIR/bench.json (a path ending in .json is written as is)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="write DIR/bench.json (a path ending in .json is written as is)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=2, help="simulation cases run at a time")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
@@ -115,26 +135,53 @@ def _add_experiment_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("experiment", help="reproduce the paper's section 4; compare strategies")
     exp = p.add_subparsers(dest="experiment", required=True, parser_class=_Parser)
     q = exp.add_parser("paper", help="Figs. 5, 6, 7 of the paper on fig5/fig6, and paper.md")
-    q.add_argument("--out", type=Path, default=Path("out") / "paper",
-                   help="output directory (default out/paper)")
-    q.add_argument("--seed", type=int, default=0,
-                   help="seed of the runs; Fig. 7 uses seeds SEED..SEED+9 (default 0)")
+    q.add_argument(
+        "--out",
+        type=Path,
+        default=Path("out") / "paper",
+        help="output directory (default out/paper)",
+    )
+    q.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="seed of the runs; Fig. 7 uses seeds SEED..SEED+9 (default 0)",
+    )
     q.add_argument("--runs", type=int, default=10, help="random placements in Fig. 7 (10)")
     q.add_argument("--workers", type=int, default=2, help="simulations run at a time")
     q.add_argument("--quiet", action="store_true", help="no progress and no summary line")
     q = exp.add_parser("sweep", help="every (map, team size, seed, strategy): runs.csv, plots")
-    q.add_argument("--maps", default="office,warehouse,cave",
-                   help="comma-separated map names (default office,warehouse,cave)")
-    q.add_argument("--robots", default="1,2,4,8",
-                   help="comma-separated team sizes (default 1,2,4,8)")
-    q.add_argument("--seeds", type=int, default=10,
-                   help="seeds 0..N-1: 0 = corner placement, s >= 1 = random with seed s")
-    q.add_argument("--strategies", default=None,
-                   help=f"comma-separated (default: every strategy: {','.join(STRATEGIES)})")
-    q.add_argument("--corner-rule", choices=CORNER_RULES, default="relaxed",
-                   help="relaxed = mu(s) >= 1 (default), strict = mu(s) > 1")
-    q.add_argument("--out", type=Path, default=Path("out") / "sweep",
-                   help="output directory (default out/sweep)")
+    q.add_argument(
+        "--maps",
+        default="office,warehouse,cave",
+        help="comma-separated map names (default office,warehouse,cave)",
+    )
+    q.add_argument(
+        "--robots", default="1,2,4,8", help="comma-separated team sizes (default 1,2,4,8)"
+    )
+    q.add_argument(
+        "--seeds",
+        type=int,
+        default=10,
+        help="seeds 0..N-1: 0 = corner placement, s >= 1 = random with seed s",
+    )
+    q.add_argument(
+        "--strategies",
+        default=None,
+        help=f"comma-separated (default: every strategy: {','.join(STRATEGIES)})",
+    )
+    q.add_argument(
+        "--corner-rule",
+        choices=CORNER_RULES,
+        default="relaxed",
+        help="relaxed = mu(s) >= 1 (default), strict = mu(s) > 1",
+    )
+    q.add_argument(
+        "--out",
+        type=Path,
+        default=Path("out") / "sweep",
+        help="output directory (default out/sweep)",
+    )
     q.add_argument("--workers", type=int, default=2, help="simulations run at a time")
     q.add_argument("--quiet", action="store_true", help="no progress and no summary line")
 
@@ -261,8 +308,14 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             f"sweepteam bench: error: --workers must be at least 1, got {args.workers}"
         )
     work_dir = None if args.out is None or args.out.suffix == ".json" else args.out
-    doc = run_bench(args.what, quick=args.quick, seed=args.seed, workers=args.workers,
-                    progress=False if args.quiet else None, work_dir=work_dir)
+    doc = run_bench(
+        args.what,
+        quick=args.quick,
+        seed=args.seed,
+        workers=args.workers,
+        progress=False if args.quiet else None,
+        work_dir=work_dir,
+    )
     print(format_bench_table(doc))
     if args.out is not None:
         write_bench_json(doc, args.out)
@@ -279,19 +332,27 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     progress = False if args.quiet else None
     try:
         if args.experiment == "paper":
-            report = ex.run_paper(args.out, seed=args.seed, runs=args.runs,
-                                  workers=args.workers, progress=progress)
+            report = ex.run_paper(
+                args.out, seed=args.seed, runs=args.runs, workers=args.workers, progress=progress
+            )
             runs = [report.fig5, *report.fig7, report.strict]
             if not args.quiet:
-                print(f"paper: {len(runs)} runs in {report.wall_time_s:.1f} s -> "
-                      f"{args.out / 'paper.md'}")
+                print(
+                    f"paper: {len(runs)} runs in {report.wall_time_s:.1f} s -> "
+                    f"{args.out / 'paper.md'}"
+                )
             return EXIT_COMPLETE if all(r["coverage"] >= 1.0 for r in runs) else EXIT_INCOMPLETE
-        strategies = (ex.known_strategies() if args.strategies is None
-                      else ex.parse_list(args.strategies, "--strategies"))
+        strategies = (
+            ex.known_strategies()
+            if args.strategies is None
+            else ex.parse_list(args.strategies, "--strategies")
+        )
         config = ex.SweepConfig(
             maps=ex.parse_list(args.maps, "--maps"),
             robots=ex.parse_list(args.robots, "--robots", int),
-            seeds=args.seeds, strategies=strategies, corner_rule=args.corner_rule,
+            seeds=args.seeds,
+            strategies=strategies,
+            corner_rule=args.corner_rule,
             workers=args.workers,
         )
         rows = ex.run_sweep(config, args.out, progress=progress)
@@ -316,9 +377,15 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise UsageError("sweepteam run: error: --step-period and --timeout must be positive")
     out = args.out if args.out is not None else Path("out") / f"run-{scenario.grid_map.name}"
     config = TeamConfig(
-        scenario=scenario, out_dir=out, mode=args.mode, step_period_s=args.step_period,
-        listen=args.listen, timeout_s=args.timeout, corner_rule=args.corner_rule,
-        strategy=args.strategy, zenoh_config=args.zenoh_config,
+        scenario=scenario,
+        out_dir=out,
+        mode=args.mode,
+        step_period_s=args.step_period,
+        listen=args.listen,
+        timeout_s=args.timeout,
+        corner_rule=args.corner_rule,
+        strategy=args.strategy,
+        zenoh_config=args.zenoh_config,
     )
     if args.namespace:
         config.namespace = args.namespace
@@ -336,19 +403,26 @@ async def _run_team(team, *, quiet: bool) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
     free_cells = team.config.scenario.grid_map.free_cells
-    label = f"{team.config.scenario.grid_map.name} x{team.config.scenario.robots} ({team.config.mode})"
+    label = (
+        f"{team.config.scenario.grid_map.name} x{team.config.scenario.robots} ({team.config.mode})"
+    )
     try:
         await team.start()
         with Progress(free_cells, label=label, enabled=False if quiet else None) as progress:
             deadline = loop.time() + team.config.timeout_s + 15.0
-            while team.monitor.returncode() is None and not stop.is_set() and loop.time() < deadline:
+            while (
+                team.monitor.returncode() is None and not stop.is_set() and loop.time() < deadline
+            ):
                 progress.update(int(team.coverage * free_cells))
                 await asyncio.sleep(0.1)
         if stop.is_set():
             print("sweepteam run: interrupted; stopping the team", file=sys.stderr)
             return 130
         if team.monitor.returncode() is None:
-            print("sweepteam run: the monitor gave no verdict in time; stopping the team", file=sys.stderr)
+            print(
+                "sweepteam run: the monitor gave no verdict in time; stopping the team",
+                file=sys.stderr,
+            )
             return EXIT_INCOMPLETE
         outcome = await team.wait_done(timeout_s=1.0)
     finally:
@@ -383,9 +457,15 @@ def _cmd_faults(args: argparse.Namespace) -> int:
         return EXIT_COMPLETE
     try:
         return run_faults_command(
-            scenarios=args.scenario or ["all"], map_name=args.map, robots=args.robots,
-            placement=args.placement, seeds=args.seeds, out=args.out, timeout_s=args.timeout,
-            mode=args.mode, quiet=args.quiet,
+            scenarios=args.scenario or ["all"],
+            map_name=args.map,
+            robots=args.robots,
+            placement=args.placement,
+            seeds=args.seeds,
+            out=args.out,
+            timeout_s=args.timeout,
+            mode=args.mode,
+            quiet=args.quiet,
         )
     except FaultsError as err:
         print(f"sweepteam faults: error: {err}", file=sys.stderr)
@@ -393,8 +473,13 @@ def _cmd_faults(args: argparse.Namespace) -> int:
 
 
 _COMMANDS = {
-    "maps": _cmd_maps, "sim": _cmd_sim, "run": _cmd_run, "bench": _cmd_bench,
-    "check": _cmd_check, "faults": _cmd_faults, "experiment": _cmd_experiment,
+    "maps": _cmd_maps,
+    "sim": _cmd_sim,
+    "run": _cmd_run,
+    "bench": _cmd_bench,
+    "check": _cmd_check,
+    "faults": _cmd_faults,
+    "experiment": _cmd_experiment,
 }
 
 if __name__ == "__main__":

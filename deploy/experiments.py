@@ -101,9 +101,7 @@ def run_spec(spec: RunSpec) -> dict[str, Any]:
         out.mkdir(parents=True, exist_ok=True)
         (out / "result.json").write_text(json.dumps(result, indent=2) + "\n")
     elif spec.out_dir is not None:
-        lengths = ", ".join(
-            f"R{r['id']} = {r['path_length']:.2f}" for r in result["robots"]
-        )
+        lengths = ", ".join(f"R{r['id']} = {r['path_length']:.2f}" for r in result["robots"])
         write_outputs(
             outcome,
             Path(spec.out_dir),
@@ -179,23 +177,43 @@ def paper_specs(out_dir: Path, seed: int = 0, runs: int = FIG7_RUNS) -> list[Run
     """Fig. 5, Fig. 6, the Fig. 7 random placements, and Fig. 6 with the literal rule."""
     specs = [
         RunSpec(
-            "fig5", 2, "side-by-side", seed, out_dir=str(out_dir / "fig5"),
+            "fig5",
+            2,
+            "side-by-side",
+            seed,
+            out_dir=str(out_dir / "fig5"),
             title="Fig. 5 (map fig5): two robots side by side; path lengths {lengths}",
         ),
         RunSpec(
-            "fig6", 4, "corners", seed, out_dir=str(out_dir / "fig6"),
+            "fig6",
+            4,
+            "corners",
+            seed,
+            out_dir=str(out_dir / "fig6"),
             title="Fig. 6 (map fig6): four robots in the corners; path lengths {lengths}",
         ),
     ]
     specs += [
-        RunSpec("fig6", 4, "random", seed + i, out_dir=str(out_dir / "fig7" / f"seed{seed + i}"),
-                render=False)
+        RunSpec(
+            "fig6",
+            4,
+            "random",
+            seed + i,
+            out_dir=str(out_dir / "fig7" / f"seed{seed + i}"),
+            render=False,
+        )
         for i in range(runs)
     ]
     specs.append(
-        RunSpec("fig6", 4, "corners", seed, corner_rule="strict",
-                out_dir=str(out_dir / "fig6-strict"),
-                title="Fig. 6 with the literal corner rule mu(s) > 1; path lengths {lengths}")
+        RunSpec(
+            "fig6",
+            4,
+            "corners",
+            seed,
+            corner_rule="strict",
+            out_dir=str(out_dir / "fig6-strict"),
+            title="Fig. 6 with the literal corner rule mu(s) > 1; path lengths {lengths}",
+        )
     )
     return specs
 
@@ -214,8 +232,13 @@ def run_paper(
     t0 = time.perf_counter()
     out_dir.mkdir(parents=True, exist_ok=True)
     specs = paper_specs(out_dir, seed, runs)
-    results = run_specs(specs, workers=workers, label="paper", progress=progress,
-                        describe=lambda s: f"{s.map}/{s.placement}/{s.seed}")
+    results = run_specs(
+        specs,
+        workers=workers,
+        label="paper",
+        progress=progress,
+        describe=lambda s: f"{s.map}/{s.placement}/{s.seed}",
+    )
     fig5, fig6, strict = results[0], results[1], results[-1]
     randoms = results[2:-1]
     report = PaperReport(
@@ -230,9 +253,17 @@ def run_paper(
     shutil.copyfile(out_dir / "fig6" / "coverage.png", out_dir / "fig6.png")
     render_fig7(out_dir / "fig7.png", report)
     report.wall_time_s = round(time.perf_counter() - t0, 2)
-    report.files = ["paper.md", "paper.json", "fig5.png", "fig6.png", "fig7.png",
-                    "fig5/result.json", "fig6/result.json", "fig6-strict/result.json",
-                    *(f"fig7/seed{s}/result.json" for s in report.fig7_seeds)]
+    report.files = [
+        "paper.md",
+        "paper.json",
+        "fig5.png",
+        "fig6.png",
+        "fig7.png",
+        "fig5/result.json",
+        "fig6/result.json",
+        "fig6-strict/result.json",
+        *(f"fig7/seed{s}/result.json" for s in report.fig7_seeds),
+    ]
     (out_dir / "paper.md").write_text(format_paper_md(report))
     (out_dir / "paper.json").write_text(json.dumps(paper_json(report), indent=2) + "\n")
     return report
@@ -325,8 +356,10 @@ def paper_json(report: PaperReport) -> dict[str, Any]:
         "seed": report.seed,
         "fig7_seeds": report.fig7_seeds,
         "paper": {
-            "fig5": list(PAPER_FIG5), "fig6": list(PAPER_FIG6),
-            "fig5_total": round(sum(PAPER_FIG5), 2), "fig6_total": round(sum(PAPER_FIG6), 2),
+            "fig5": list(PAPER_FIG5),
+            "fig6": list(PAPER_FIG6),
+            "fig5_total": round(sum(PAPER_FIG5), 2),
+            "fig6_total": round(sum(PAPER_FIG6), 2),
             "fig5_balance": round(balance_of(PAPER_FIG5), 4),
             "fig6_balance": round(balance_of(PAPER_FIG6), 4),
         },  # fmt: skip
@@ -436,7 +469,7 @@ def format_paper_md(report: PaperReport) -> str:
         f"{c_complete['complete_runs']} of {c_complete['runs']} runs (Fig. 5 and the "
         f"{len(report.fig7)} runs on `fig6`) at 100%; lowest coverage "
         f"{100 * c_complete['min_coverage']:.1f}% | {_yes(c_complete['holds'])} |",
-        f"| balanced path lengths (\"approximate in each simulation\") | balance "
+        f'| balanced path lengths ("approximate in each simulation") | balance '
         f"{balance_of(PAPER_FIG5):.3f} (Fig. 5), {balance_of(PAPER_FIG6):.3f} (Fig. 6) | "
         f"{c_bal['fig5']:.3f} (Fig. 5), {c_bal['fig6']:.3f} (Fig. 6); Fig. 7: "
         f"{c_bal['fig7_min']:.3f} to {_f(c_bal['fig7_max'], 3)}, median "
@@ -464,8 +497,10 @@ def format_paper_md(report: PaperReport) -> str:
         "balance | makespan |",
         "|---|---:|---:|---:|---:|---:|---:|",
     ]
-    for name, r in (("relaxed, mu(s) >= 1 (default)", report.fig6),
-                    ("strict, mu(s) > 1 (the paper's text)", report.strict)):
+    for name, r in (
+        ("relaxed, mu(s) >= 1 (default)", report.fig6),
+        ("strict, mu(s) > 1 (the paper's text)", report.strict),
+    ):
         lines.append(
             f"| {name} | {100 * r['coverage']:.1f}% | {fallbacks_of(r)} | "
             f"{r['total_path_length']:.2f} | {r['overlap']:.3f} | "
@@ -499,7 +534,7 @@ def _balance_verdict(c: dict[str, Any]) -> str:
 
 def _balance_sentence(c: dict[str, Any]) -> str:
     return (
-        "Balance: the paper calls its lengths \"approximate\"; its own figures put the longest "
+        'Balance: the paper calls its lengths "approximate"; its own figures put the longest '
         f"path {100 * (c['paper_worst_balance'] - 1):.1f}% above the shortest (balance "
         f"{c['paper_worst_balance']:.3f}), so the yardstick is a balance of at most "
         f"{c['yardstick']:.2f}. Ours: {100 * (c['fig5'] - 1):.1f}% side by side (Fig. 5), "
@@ -618,15 +653,22 @@ def run_sweep(
     specs = sweep_specs(config)
     t0 = time.perf_counter()
     results = run_specs(
-        specs, workers=config.workers, label="sweep", progress=progress,
+        specs,
+        workers=config.workers,
+        label="sweep",
+        progress=progress,
         describe=lambda s: f"{s.map}x{s.robots}/s{s.seed}/{s.strategy}",
     )
     rows = [sweep_row(s, r) for s, r in zip(specs, results, strict=True)]
     wall_s = time.perf_counter() - t0
     write_runs_csv(out_dir / "runs.csv", rows)
-    doc = {**asdict(config), "seed_rule": "seed 0 = corner placement; seed s >= 1 = "
-           "random_starts with numpy.random.default_rng(s)", "runs": len(rows),
-           "wall_time_s": round(wall_s, 2)}
+    doc = {
+        **asdict(config),
+        "seed_rule": "seed 0 = corner placement; seed s >= 1 = "
+        "random_starts with numpy.random.default_rng(s)",
+        "runs": len(rows),
+        "wall_time_s": round(wall_s, 2),
+    }
     (out_dir / "sweep.json").write_text(json.dumps(doc, indent=2) + "\n")
     plots = {m: f"sweep_{m}.png" for m in config.maps}
     for m, name in plots.items():
@@ -673,11 +715,22 @@ def render_sweep_plot(
                 mean.append(float(np.mean(values)))
                 lo.append(min(values))
                 hi.append(max(values))
-            series.append(LineSeries(label=strategy, x=xs, y=mean, lo=lo, hi=hi,
-                                     color=strategy_color(strategy, k)))
-        panels.append(LinePanel(title=title, xlabel="team size n (robots)", ylabel=ylabel,
-                                series=series, reference=1.0, reference_label="lower bound (= 1)",
-                                log2_x=True))
+            series.append(
+                LineSeries(
+                    label=strategy, x=xs, y=mean, lo=lo, hi=hi, color=strategy_color(strategy, k)
+                )
+            )
+        panels.append(
+            LinePanel(
+                title=title,
+                xlabel="team size n (robots)",
+                ylabel=ylabel,
+                series=series,
+                reference=1.0,
+                reference_label="lower bound (= 1)",
+                log2_x=True,
+            )
+        )
     render_line_panels(
         path,
         panels,
@@ -743,8 +796,9 @@ def format_summary_md(
             "|---:|---|---:|---:|---:|---:|---:|---:|---:|",
         ]
         for n in config.robots:
-            stats = {s: _cell_stats(_by(rows, map=m, robots=n, strategy=s))
-                     for s in config.strategies}
+            stats = {
+                s: _cell_stats(_by(rows, map=m, robots=n, strategy=s)) for s in config.strategies
+            }
             best_o = min(float(np.mean(st["overlap"])) for st in stats.values())
             best_m = min(float(np.mean(st["makespan_ratio"])) for st in stats.values())
             for s, st in stats.items():
@@ -769,8 +823,10 @@ def _four_robot_table(rows: Sequence[dict[str, Any]], config: SweepConfig) -> li
     if has_paper:
         head += " overlap vs paper | makespan vs paper |"
         rule += "---:|---:|"
-    head += (f" target (overlap <= {TARGET_OVERLAP:.2f}, makespan <= "
-             f"{TARGET_MAKESPAN_RATIO:.2f} x ideal) |")
+    head += (
+        f" target (overlap <= {TARGET_OVERLAP:.2f}, makespan <= "
+        f"{TARGET_MAKESPAN_RATIO:.2f} x ideal) |"
+    )
     rule += "---|"
     lines = [head, rule]
     for m in config.maps:
@@ -778,9 +834,14 @@ def _four_robot_table(rows: Sequence[dict[str, Any]], config: SweepConfig) -> li
         paper = stats.get("paper")
         for s, st in stats.items():
             o, mk = float(np.mean(st["overlap"])), float(np.mean(st["makespan_ratio"]))
-            cells = [m, s, f"{100 * st['coverage_min']:.1f}%",
-                     _mean_std(st["overlap"]), _mean_std(st["makespan_ratio"]),
-                     _mean_std(st["balance"], 2)]
+            cells = [
+                m,
+                s,
+                f"{100 * st['coverage_min']:.1f}%",
+                _mean_std(st["overlap"]),
+                _mean_std(st["makespan_ratio"]),
+                _mean_std(st["balance"], 2),
+            ]
             if paper is not None:
                 po, pm = float(np.mean(paper["overlap"])), float(np.mean(paper["makespan_ratio"]))
                 cells += [f"{100 * (o / po - 1):+.1f}%", f"{100 * (mk / pm - 1):+.1f}%"]

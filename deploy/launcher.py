@@ -123,17 +123,36 @@ class Team:
     # -- starting ---------------------------------------------------------------------------
 
     def _bus_args(self, connect: str | None = None) -> list[str]:
-        args = ["--connect", connect or self.listen, "--namespace", self.config.namespace,
-                "--log-level", self.config.log_level]
+        args = [
+            "--connect",
+            connect or self.listen,
+            "--namespace",
+            self.config.namespace,
+            "--log-level",
+            self.config.log_level,
+        ]
         if self.config.zenoh_config:
             args += ["--zenoh-config", self.config.zenoh_config]
         return args
 
     def _robot_argv(self, robot: int, start: tuple[int, int] | None) -> list[str]:
         c = self.config
-        argv = [c.python, "-m", "agents.robot_node", *self._bus_args(c.robot_connect.get(robot)), "--id", str(robot),
-                "--mode", c.mode, "--step-period", str(c.step_period_s), "--corner-rule", c.corner_rule,
-                "--strategy", c.strategy]
+        argv = [
+            c.python,
+            "-m",
+            "agents.robot_node",
+            *self._bus_args(c.robot_connect.get(robot)),
+            "--id",
+            str(robot),
+            "--mode",
+            c.mode,
+            "--step-period",
+            str(c.step_period_s),
+            "--corner-rule",
+            c.corner_rule,
+            "--strategy",
+            c.strategy,
+        ]
         if start is not None:
             argv += ["--start", f"{start[0]},{start[1]}"]
         return argv + list(c.robot_args.get(robot, []))
@@ -149,11 +168,39 @@ class Team:
         router = [c.python, "-m", "bus.router", "--listen", self.listen]
         if c.zenoh_config:
             router += ["--config", c.zenoh_config]
-        world = [c.python, "-m", "sim_world.world_node", *self._bus_args(), "--map", map_spec(s.grid_map),
-                 "--mode", c.mode, "--robots", str(s.robots), "--tick-timeout", str(c.tick_timeout_s)]
-        monitor = [c.python, "-m", "sim_world.monitor_node", *self._bus_args(), "--out", str(self.out_dir),
-                   "--map", map_spec(s.grid_map), "--robots", str(s.robots), "--seed", str(s.seed),
-                   "--placement", s.placement, "--strategy", c.strategy, "--quiet"]
+        world = [
+            c.python,
+            "-m",
+            "sim_world.world_node",
+            *self._bus_args(),
+            "--map",
+            map_spec(s.grid_map),
+            "--mode",
+            c.mode,
+            "--robots",
+            str(s.robots),
+            "--tick-timeout",
+            str(c.tick_timeout_s),
+        ]
+        monitor = [
+            c.python,
+            "-m",
+            "sim_world.monitor_node",
+            *self._bus_args(),
+            "--out",
+            str(self.out_dir),
+            "--map",
+            map_spec(s.grid_map),
+            "--robots",
+            str(s.robots),
+            "--seed",
+            str(s.seed),
+            "--placement",
+            s.placement,
+            "--strategy",
+            c.strategy,
+            "--quiet",
+        ]
         if c.timeout_s:
             monitor += ["--timeout", str(c.timeout_s)]
         plan = [
@@ -171,8 +218,12 @@ class Team:
         env.setdefault("PYTHONUNBUFFERED", "1")
         with info.log_path.open("ab") as log:
             info.popen = subprocess.Popen(
-                info.argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
-                start_new_session=True,  # our signals (Ctrl-C on a terminal) reach the launcher only
+                info.argv,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                env=env,
+                start_new_session=True,  # Ctrl-C on a terminal reaches the launcher only
             )
         info.started_at = time.time()
         if info not in self.processes:
@@ -183,8 +234,14 @@ class Team:
     def write_processes(self) -> None:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         rows = [
-            {"role": p.role, "robot": p.robot, "pid": p.pid, "argv": p.argv, "log": str(p.log_path),
-             "started_at": round(p.started_at, 3)}
+            {
+                "role": p.role,
+                "robot": p.robot,
+                "pid": p.pid,
+                "argv": p.argv,
+                "log": str(p.log_path),
+                "started_at": round(p.started_at, 3),
+            }
             for p in self.processes
         ]
         doc = {"namespace": self.config.namespace, "router": self.listen, "processes": rows}
@@ -212,9 +269,13 @@ class Team:
         while time.monotonic() < deadline:
             router = next(p for p in self.processes if p.role == "router")
             if router.returncode() is not None:
-                raise LaunchError(f"the router exited with {router.returncode()}; see {router.log_path}")
+                raise LaunchError(
+                    f"the router exited with {router.returncode()}; see {router.log_path}"
+                )
             with contextlib.suppress(OSError):
-                _, writer = await asyncio.open_connection(host if host != "0.0.0.0" else "127.0.0.1", int(port))
+                _, writer = await asyncio.open_connection(
+                    host if host != "0.0.0.0" else "127.0.0.1", int(port)
+                )
                 writer.close()
                 return
             await asyncio.sleep(0.05)
@@ -227,17 +288,24 @@ class Team:
         self._model = TeamMonitor(s.grid_map.free, dict(enumerate(s.starts, start=1)))
         for _ in range(100):
             try:
-                self._observer = await open_zenoh(mode="client", connect=[self.listen], name="launcher")
+                self._observer = await open_zenoh(
+                    mode="client", connect=[self.listen], name="launcher"
+                )
                 break
             except Exception:  # the router may still be coming up (scrambled order)
                 await asyncio.sleep(0.1)
         if self._observer is None:
             raise LaunchError(f"cannot connect to the router at {self.listen}")
         model = self._model
-        self._regs.append(subscribe_messages(
-            self._observer, self.keys.all_poses(), lambda _k, m: model.handle(m),
-            drops=self.drops, keys=self.keys,
-        ))
+        self._regs.append(
+            subscribe_messages(
+                self._observer,
+                self.keys.all_poses(),
+                lambda _k, m: model.handle(m),
+                drops=self.drops,
+                keys=self.keys,
+            )
+        )
 
     # -- watching ---------------------------------------------------------------------------
 
@@ -252,7 +320,9 @@ class Team:
             if time.monotonic() > deadline:
                 raise TimeoutError(f"coverage {self.coverage:.3f} < {coverage} after {timeout_s} s")
             if self.monitor.returncode() is not None:
-                raise LaunchError(f"the monitor exited ({self.monitor.returncode()}) before coverage {coverage}")
+                raise LaunchError(
+                    f"the monitor exited ({self.monitor.returncode()}) before coverage {coverage}"
+                )
             await asyncio.sleep(0.02)
         return self.coverage
 
@@ -273,11 +343,15 @@ class Team:
         deadline = time.monotonic() + timeout_s
         while monitor.returncode() is None:
             if time.monotonic() > deadline:
-                raise TimeoutError(f"the team did not finish within {timeout_s} s (coverage {self.coverage:.3f})")
+                raise TimeoutError(
+                    f"the team did not finish within {timeout_s} s (coverage {self.coverage:.3f})"
+                )
             await asyncio.sleep(0.05)
         path = self.out_dir / "result.json"
         result = json.loads(path.read_text()) if path.exists() else {}
-        return RunOutcome(exit_code=int(monitor.returncode() or 0), result=result, out_dir=self.out_dir)
+        return RunOutcome(
+            exit_code=int(monitor.returncode() or 0), result=result, out_dir=self.out_dir
+        )
 
     # -- faults, by pid -----------------------------------------------------------------------
 
@@ -321,7 +395,7 @@ class Team:
         await asyncio.to_thread(self.stop_all)
 
     def stop_all(self, grace_s: float = STOP_GRACE_S) -> None:
-        """SIGCONT + SIGTERM to every process we started, SIGKILL to what is left after `grace_s`."""
+        """SIGCONT + SIGTERM to every process we started; SIGKILL to what is left after grace_s."""
         live = [p for p in self.processes if p.popen is not None and p.returncode() is None]
         for p in reversed(live):  # robots first, router last
             with contextlib.suppress(ProcessLookupError):
@@ -359,8 +433,13 @@ async def launch_team(
     scenario = build_scenario(map, robots=robots, placement=placement, starts=starts, seed=seed)
     out_dir = Path(out) if out is not None else Path("out") / f"run-{uuid.uuid4().hex[:6]}"
     config = TeamConfig(
-        scenario=scenario, out_dir=out_dir, mode=mode, step_period_s=step_period_s,
-        listen=listen, timeout_s=timeout_s, **options,  # type: ignore[arg-type]
+        scenario=scenario,
+        out_dir=out_dir,
+        mode=mode,
+        step_period_s=step_period_s,
+        listen=listen,
+        timeout_s=timeout_s,
+        **options,  # type: ignore[arg-type]
     )
     if namespace is not None:
         config.namespace = namespace

@@ -115,7 +115,9 @@ def start_router(
         with log_path.open("ab") as log:
             popen = subprocess.Popen(
                 [sys.executable, "-m", "bus.router", "--listen", endpoint],
-                stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                stdout=log,
+                stderr=subprocess.STDOUT,
                 start_new_session=True,  # a Ctrl-C on the terminal reaches pytest, not the router
             )
         deadline = time.monotonic() + ready_timeout_s
@@ -136,7 +138,10 @@ def zenoh_router(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RouterPro
     namespace = unique_namespace()
     try:
         yield RouterProcess(
-            endpoint=endpoint, namespace=namespace, keys=KeySpace(namespace), pid=popen.pid,
+            endpoint=endpoint,
+            namespace=namespace,
+            keys=KeySpace(namespace),
+            pid=popen.pid,
             log_path=log_path,
         )
     finally:

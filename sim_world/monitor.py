@@ -171,7 +171,9 @@ class TeamMonitor:
         n = len(self.robots)
         total = sum(rec.path_length for rec in self.robots.values())
         lower_bound = max(reachable_cells - n, 1)
-        if not reachable_cells and self.robots:  # nobody left to cover anything: report what was done
+        if (
+            not reachable_cells and self.robots
+        ):  # nobody left to cover anything: report what was done
             everything = reachable_mask(self.free, [rec.start for rec in self.robots.values()])
             reachable_cells = int(everything.sum())
             covered_cells = int((self.covered & everything).sum())

@@ -92,10 +92,13 @@ class MonitorServer:
         started = time.monotonic()
         while not stop.is_set():
             replies = await query_messages(
-                self.transport, self.keys.world_info(), WorldInfo(
+                self.transport,
+                self.keys.world_info(),
+                WorldInfo(
                     seq=0, map_name="", map_source="", shape=(0, 0), mode="", tick=0, robots=()
                 ),
-                timeout_s=1.0, drops=self.drops,
+                timeout_s=1.0,
+                drops=self.drops,
             )
             for reply in replies:
                 if isinstance(reply, WorldInfo):
@@ -113,14 +116,22 @@ class MonitorServer:
         if isinstance(msg, Pose):
             if self._modes.get(msg.robot) != msg.mode:
                 self._modes[msg.robot] = msg.mode
-                self.events.append({"tick": msg.tick, "robot": msg.robot, "event": "mode", "to": msg.mode})
+                self.events.append(
+                    {"tick": msg.tick, "robot": msg.robot, "event": "mode", "to": msg.mode}
+                )
         elif isinstance(msg, GoalClaim):
-            self.events.append({
-                "tick": msg.tick, "robot": msg.robot, "event": "claim" if msg.goal else "release",
-                "goal": list(msg.goal) if msg.goal else None,
-                "waypoints": [list(w) for w in msg.path],
-                "seq": msg.seq, "inc": msg.inc, "t_s": self._t(),
-            })
+            self.events.append(
+                {
+                    "tick": msg.tick,
+                    "robot": msg.robot,
+                    "event": "claim" if msg.goal else "release",
+                    "goal": list(msg.goal) if msg.goal else None,
+                    "waypoints": [list(w) for w in msg.path],
+                    "seq": msg.seq,
+                    "inc": msg.inc,
+                    "t_s": self._t(),
+                }
+            )
         elif isinstance(msg, Status) and msg.robot not in self.alive:
             self.alive[msg.robot] = True
 
@@ -133,10 +144,15 @@ class MonitorServer:
             return
         if self._world_inc is not None and msg.inc != self._world_inc and msg.inc > 0:
             # a restarted world: where it found the robots (the old world's last tick is lost)
-            self.events.append({
-                "tick": msg.tick, "robot": 0, "event": "world_restarted", "t_s": self._t(),
-                "positions": [[r, row, col] for r, row, col in msg.positions],
-            })
+            self.events.append(
+                {
+                    "tick": msg.tick,
+                    "robot": 0,
+                    "event": "world_restarted",
+                    "t_s": self._t(),
+                    "positions": [[r, row, col] for r, row, col in msg.positions],
+                }
+            )
         if msg.inc > 0:
             self._world_inc = msg.inc
         if msg.tick >= self.last_tick:
@@ -144,16 +160,30 @@ class MonitorServer:
         self.last_tick = max(self.last_tick, msg.tick)
         self.collisions = max(self.collisions, msg.refusals)
         for robot, sr, sc, dr, dc in msg.moves:
-            self.events.append({
-                "tick": msg.tick, "robot": robot, "event": "move", "src": [sr, sc], "dst": [dr, dc],
-                "granted": True, "reason": "",
-            })
+            self.events.append(
+                {
+                    "tick": msg.tick,
+                    "robot": robot,
+                    "event": "move",
+                    "src": [sr, sc],
+                    "dst": [dr, dc],
+                    "granted": True,
+                    "reason": "",
+                }
+            )
         for (robot, sr, sc, dr, dc), reason in zip(msg.refused, msg.reasons, strict=False):
             self.refusals[reason] = self.refusals.get(reason, 0) + 1
-            self.events.append({
-                "tick": msg.tick, "robot": robot, "event": "move", "src": [sr, sc], "dst": [dr, dc],
-                "granted": False, "reason": reason,
-            })
+            self.events.append(
+                {
+                    "tick": msg.tick,
+                    "robot": robot,
+                    "event": "move",
+                    "src": [sr, sc],
+                    "dst": [dr, dc],
+                    "granted": False,
+                    "reason": reason,
+                }
+            )
 
     def _on_alive(self, key: str, alive: bool) -> None:
         parsed = self.keys.parse_alive_key(key)
@@ -165,10 +195,15 @@ class MonitorServer:
         self.alive[robot] = alive
         if self.model is not None and robot in self.model.robots:
             self.model.robots[robot].alive = alive
-        self.events.append({
-            "tick": self.last_tick, "robot": robot, "event": "alive" if alive else "lost", "zid": zid,
-            "t_s": self._t(),
-        })
+        self.events.append(
+            {
+                "tick": self.last_tick,
+                "robot": robot,
+                "event": "alive" if alive else "lost",
+                "zid": zid,
+                "t_s": self._t(),
+            }
+        )
 
     # -- the verdict ------------------------------------------------------------------------
 
@@ -197,7 +232,10 @@ class MonitorServer:
         return None
 
     def _timed_out(self) -> bool:
-        return bool(self.options.timeout_s) and time.monotonic() - self._started > self.options.timeout_s
+        return (
+            bool(self.options.timeout_s)
+            and time.monotonic() - self._started > self.options.timeout_s
+        )
 
     def result(self, reason: str) -> dict:
         assert self.model is not None and self.info is not None
@@ -212,7 +250,9 @@ class MonitorServer:
             mode=self.info.mode,
             wall_time_s=round(time.monotonic() - self._started, 3),
             world_elapsed_s=round(self.world_elapsed_s, 3),
-            ticks_per_s=round(self.last_tick / self.world_elapsed_s, 1) if self.world_elapsed_s else None,
+            ticks_per_s=round(self.last_tick / self.world_elapsed_s, 1)
+            if self.world_elapsed_s
+            else None,
             dropped=self.drops.as_dict(),
             **self.options.extra,
         )
@@ -227,7 +267,10 @@ class MonitorServer:
                 fh.write(json.dumps(event, separators=(",", ":")) + "\n")
         lengths = ", ".join(f"{r['path_length']:.1f}" for r in result["robots"])
         render_coverage(
-            out / "coverage.png", grid_map.free, self.model.traces(), covered=self.model.covered,
+            out / "coverage.png",
+            grid_map.free,
+            self.model.traces(),
+            covered=self.model.covered,
             reachable=self.model.reachable(),
             title=f"{result['map']}: {len(result['robots'])} robots, coverage "
             f"{100 * result['coverage']:.1f}%, path lengths {lengths}",
@@ -240,34 +283,61 @@ class MonitorServer:
         self.info = await self.fetch_info(stop)
         grid_map = map_of(self.info, self.options.map_spec)
         if grid_map.free.shape != tuple(self.info.shape):
-            raise MonitorStartError(f"map {grid_map.name} is {grid_map.free.shape}, the world's is {self.info.shape}")
+            raise MonitorStartError(
+                f"map {grid_map.name} is {grid_map.free.shape}, the world's is {self.info.shape}"
+            )
         starts = {r: (row, col) for r, row, col in self.info.starts}
         self.model = TeamMonitor(grid_map.free, starts)
         if self.info.tick > 0:  # a restarted monitor: rebuild the global model from the robots
-            model = await fetch_model(self.transport, keys.all_robot_models(), 0, timeout_s=1.0, drops=drops)
+            model = await fetch_model(
+                self.transport, keys.all_robot_models(), 0, timeout_s=1.0, drops=drops
+            )
             if model is not None and model[0].shape == grid_map.free.shape:
                 self.model.merge_model(*model)
-                self.events.append({"tick": self.info.tick, "robot": 0, "event": "monitor_rebuilt",
-                                    "covered": int(self.model.covered.sum())})
+                self.events.append(
+                    {
+                        "tick": self.info.tick,
+                        "robot": 0,
+                        "event": "monitor_rebuilt",
+                        "covered": int(self.model.covered.sum()),
+                    }
+                )
         regs = [
             *(  # reservations are the robots' business
-                subscribe_messages(self.transport, keys.all_of_kind(kind), self._on_robot, drops=drops, keys=keys)
+                subscribe_messages(
+                    self.transport, keys.all_of_kind(kind), self._on_robot, drops=drops, keys=keys
+                )
                 for kind in ("pose", "claim", "status")
             ),
             subscribe_messages(self.transport, keys.world_log(), self._on_world, drops=drops),
             self.transport.watch_liveliness(keys.all_alive(), self._on_alive),
-            serve_model(self.transport, keys.monitor_model(), 0,
-                        lambda: (self.model.covered, self.model.obstacle) if self.model else None, drops=drops),
+            serve_model(
+                self.transport,
+                keys.monitor_model(),
+                0,
+                lambda: (self.model.covered, self.model.obstacle) if self.model else None,
+                drops=drops,
+            ),
         ]
         # Declared after the subscriptions: the world places robots once it sees this token.
         regs.append(self.transport.declare_token(keys.alive(WORLD_ID, self.transport.zid)))
         reason: str | None = None
         try:
-            with Progress(grid_map.free_cells, label=f"{grid_map.name}", enabled=self.options.progress) as bar:
+            with Progress(
+                grid_map.free_cells, label=f"{grid_map.name}", enabled=self.options.progress
+            ) as bar:
                 while not stop.is_set():
                     await asyncio.sleep(0.05)
-                    bar.update(int(self.model.covered.sum()), tick=self.last_tick, robots=len(self.model.robots))
-                    if len(self.model.robots) < len(self.info.robots) or not starts or self._all_dead_since:
+                    bar.update(
+                        int(self.model.covered.sum()),
+                        tick=self.last_tick,
+                        robots=len(self.model.robots),
+                    )
+                    if (
+                        len(self.model.robots) < len(self.info.robots)
+                        or not starts
+                        or self._all_dead_since
+                    ):
                         self._world_answers = await self._refresh_starts()
                     reason = self.verdict()
                     if reason is not None:
@@ -278,10 +348,18 @@ class MonitorServer:
             self.write(result, grid_map)
             complete = result["coverage"] >= 1.0
             self._seq += 1
-            await publish_message(self.transport, keys.monitor_result(), RunResult(
-                seq=self._seq, coverage=result["coverage"], complete=complete,
-                finished=reason == "finished", reason=reason, out=str(self.options.out_dir),
-            ))
+            await publish_message(
+                self.transport,
+                keys.monitor_result(),
+                RunResult(
+                    seq=self._seq,
+                    coverage=result["coverage"],
+                    complete=complete,
+                    finished=reason == "finished",
+                    reason=reason,
+                    out=str(self.options.out_dir),
+                ),
+            )
             log.info("run over (%s): coverage %.4f", reason, result["coverage"])
             return 0 if complete else 1
         finally:
@@ -292,9 +370,11 @@ class MonitorServer:
         """Ask the world who joined where; False when it does not answer (our link is down)."""
         assert self.model is not None
         replies = await query_messages(
-            self.transport, self.keys.world_info(),
+            self.transport,
+            self.keys.world_info(),
             WorldInfo(seq=0, map_name="", map_source="", shape=(0, 0), mode="", tick=0, robots=()),
-            timeout_s=0.5, drops=self.drops,
+            timeout_s=0.5,
+            drops=self.drops,
         )
         for reply in replies:
             if isinstance(reply, WorldInfo):
@@ -306,13 +386,19 @@ class MonitorServer:
 
 
 def build_parser() -> OneLineParser:
-    p = OneLineParser(prog="sweepteam monitor", description="the monitor process (model, metrics, verdict)")
+    p = OneLineParser(
+        prog="sweepteam monitor", description="the monitor process (model, metrics, verdict)"
+    )
     add_bus_flags(p)
     p.add_argument("--out", type=Path, default=Path("out/run"), help="where the result files go")
     p.add_argument("--map", default=None, help="the map (default: the one the world names)")
-    p.add_argument("--timeout", type=float, default=0.0, help="give up after this many seconds (0: never)")
+    p.add_argument(
+        "--timeout", type=float, default=0.0, help="give up after this many seconds (0: never)"
+    )
     p.add_argument("--robots", type=int, default=0, help="wait until this many robots have joined")
-    p.add_argument("--join-timeout", type=float, default=60.0, help="longest wait for the world (s)")
+    p.add_argument(
+        "--join-timeout", type=float, default=60.0, help="longest wait for the world (s)"
+    )
     p.add_argument("--seed", type=int, default=None, help="recorded in result.json")
     p.add_argument("--placement", default=None, help="recorded in result.json")
     p.add_argument("--strategy", default="paper", help="recorded in result.json")
@@ -323,12 +409,19 @@ def build_parser() -> OneLineParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.timeout < 0 or args.robots < 0:
-        print("sweepteam monitor: error: --timeout and --robots must not be negative", file=sys.stderr)
+        print(
+            "sweepteam monitor: error: --timeout and --robots must not be negative", file=sys.stderr
+        )
         return EXIT_BAD_INPUT
     extra = {"seed": args.seed, "placement": args.placement, "strategy": args.strategy}
     options = MonitorOptions(
-        out_dir=args.out, map_spec=args.map, timeout_s=args.timeout, expected_robots=args.robots,
-        join_timeout_s=args.join_timeout, progress=False if args.quiet else None, extra=extra,
+        out_dir=args.out,
+        map_spec=args.map,
+        timeout_s=args.timeout,
+        expected_robots=args.robots,
+        join_timeout_s=args.join_timeout,
+        progress=False if args.quiet else None,
+        extra=extra,
     )
 
     async def body(transport: Transport, keys: KeySpace, stop: asyncio.Event) -> int:

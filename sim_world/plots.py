@@ -78,9 +78,7 @@ def render_line_panels(
     handles: dict[str, Line2D | Patch] = {}
     for i, panel in enumerate(panels):
         left_in = 0.7 + i * (panel_w + 0.65)
-        ax = fig.add_axes(
-            (left_in / fig_w, bottom_in / fig_h, panel_w / fig_w, panel_h / fig_h)
-        )
+        ax = fig.add_axes((left_in / fig_w, bottom_in / fig_h, panel_w / fig_w, panel_h / fig_h))
         _style_axes(ax)
         _draw_panel(ax, panel, handles)
     if title:
@@ -96,8 +94,15 @@ def render_line_panels(
         columnspacing=1.6,
     )
     if note:
-        fig.text(0.5, 0.06 / fig_h, note, ha="center", va="bottom", fontsize=FONT_PT - 1,
-                 color=REFERENCE_RGB)
+        fig.text(
+            0.5,
+            0.06 / fig_h,
+            note,
+            ha="center",
+            va="bottom",
+            fontsize=FONT_PT - 1,
+            color=REFERENCE_RGB,
+        )
     _save(fig, path, dpi)
 
 
@@ -116,21 +121,34 @@ def _draw_panel(ax: Axes, panel: LinePanel, handles: dict[str, Line2D | Patch]) 
             ax.fill_between(x, lo, hi, color=color, alpha=0.16, lw=0, zorder=1)
             ax.plot(x, lo, color=color, lw=0.5, alpha=0.5, zorder=1.5)
             ax.plot(x, hi, color=color, lw=0.5, alpha=0.5, zorder=1.5)
-        ax.plot(x, y, color=color, lw=1.5, marker=marker, ms=4.5, mec="white", mew=0.6,
-                zorder=3)
+        ax.plot(x, y, color=color, lw=1.5, marker=marker, ms=4.5, mec="white", mew=0.6, zorder=3)
         if s.label not in handles:
-            handles[s.label] = Line2D([], [], color=color, lw=1.5, marker=marker, ms=4.5,
-                                      mec="white", mew=0.6, label=s.label)
+            handles[s.label] = Line2D(
+                [],
+                [],
+                color=color,
+                lw=1.5,
+                marker=marker,
+                ms=4.5,
+                mec="white",
+                mew=0.6,
+                label=s.label,
+            )
     if panel.reference is not None:
         ax.axhline(panel.reference, color=REFERENCE_RGB, lw=0.9, ls=(0, (4, 2.5)), zorder=2)
         if panel.reference_label and panel.reference_label not in handles:
             handles[panel.reference_label] = Line2D(
-                [], [], color=REFERENCE_RGB, lw=0.9, ls=(0, (4, 2.5)),
+                [],
+                [],
+                color=REFERENCE_RGB,
+                lw=0.9,
+                ls=(0, (4, 2.5)),
                 label=panel.reference_label,
             )
     if any(s.lo is not None for s in panel.series) and "_band" not in handles:
-        handles["_band"] = Patch(facecolor=REFERENCE_RGB, alpha=0.25, lw=0,
-                                 label="min-max over seeds")
+        handles["_band"] = Patch(
+            facecolor=REFERENCE_RGB, alpha=0.25, lw=0, label="min-max over seeds"
+        )
     ticks = sorted(set(xs_all))
     if panel.log2_x and ticks and min(ticks) > 0:
         ax.set_xscale("log", base=2)
@@ -210,8 +228,7 @@ def render_grouped_bars(
         ax.axhline(reference, color=REFERENCE_RGB, lw=0.9, ls=(0, (4, 2.5)), zorder=3)
         if reference_label:
             handles.append(
-                Line2D([], [], color=REFERENCE_RGB, lw=0.9, ls=(0, (4, 2.5)),
-                       label=reference_label)
+                Line2D([], [], color=REFERENCE_RGB, lw=0.9, ls=(0, (4, 2.5)), label=reference_label)
             )
     ax.set_xticks(centres)
     ax.set_xticklabels(list(groups))
@@ -219,8 +236,16 @@ def render_grouped_bars(
     top = float(np.nanmax(data)) if data.size else 1.0
     ax.set_ylim(0, top * 1.12)
     for g, note in enumerate(group_notes):
-        ax.text(g, float(np.nanmax(data[g])) + top * 0.015, note, ha="center", va="bottom",
-                fontsize=FONT_PT - 1.5, color=REFERENCE_RGB, zorder=4)
+        ax.text(
+            g,
+            float(np.nanmax(data[g])) + top * 0.015,
+            note,
+            ha="center",
+            va="bottom",
+            fontsize=FONT_PT - 1.5,
+            color=REFERENCE_RGB,
+            zorder=4,
+        )
     ax.set_xlabel(xlabel, fontsize=FONT_PT)
     ax.set_ylabel(ylabel, fontsize=FONT_PT)
     if title:

@@ -121,8 +121,13 @@ class WorldServer:
                     self._joined.set()
         if error:
             return SenseReply(
-                robot=msg.robot, seq=self._next_seq(), cell=msg.start or (0, 0), obstacles=(),
-                shape=self.world.shape, tick=self.tick, error=error,
+                robot=msg.robot,
+                seq=self._next_seq(),
+                cell=msg.start or (0, 0),
+                obstacles=(),
+                shape=self.world.shape,
+                tick=self.tick,
+                error=error,
             )
         if msg.robot in self.dead:
             log.info("robot %d is back", msg.robot)
@@ -130,8 +135,13 @@ class WorldServer:
         self._missed.pop(msg.robot, None)
         cell, obstacles, occupied = self.world.sense(msg.robot)
         return SenseReply(
-            robot=msg.robot, seq=self._next_seq(), cell=cell, obstacles=obstacles,
-            occupied=occupied, shape=self.world.shape, tick=self.tick,
+            robot=msg.robot,
+            seq=self._next_seq(),
+            cell=cell,
+            obstacles=obstacles,
+            occupied=occupied,
+            shape=self.world.shape,
+            tick=self.tick,
         )
 
     async def on_move(self, _key: str, msg: Message) -> Message | None:
@@ -148,7 +158,9 @@ class WorldServer:
             except ValueError as err:
                 return self._reply(msg, granted=False, reason=f"unknown robot: {err}")
         if self.options.mode == LOCKSTEP and msg.tick != self.tick:
-            return self._reply(msg, granted=False, reason=f"stale tick {msg.tick} (now {self.tick})")
+            return self._reply(
+                msg, granted=False, reason=f"stale tick {msg.tick} (now {self.tick})"
+            )
         if self.options.mode == LOCKSTEP and msg.robot in self.dead:
             return self._reply(msg, granted=False, reason="presumed dead: rejoin first")
         self._missed.pop(msg.robot, None)
@@ -161,7 +173,9 @@ class WorldServer:
             else:
                 self._refused.append(entry)
                 self._reasons.append(outcome.reason)
-                log.warning("refused move of robot %d %s -> %s: %s", msg.robot, src, msg.dst, outcome.reason)
+                log.warning(
+                    "refused move of robot %d %s -> %s: %s", msg.robot, src, msg.dst, outcome.reason
+                )
         reply = self._reply(msg, granted=outcome.granted, reason=outcome.reason)
         if self.options.mode == LOCKSTEP:
             self._waiting.discard(msg.robot)
@@ -174,8 +188,14 @@ class WorldServer:
             self.world.sense(msg.robot) if msg.robot in self.world.positions else (msg.src, (), ())
         )
         reply = MoveReply(
-            robot=msg.robot, seq=self._next_seq(), tick=msg.tick, granted=granted, cell=cell,
-            reason=reason, obstacles=obstacles, occupied=occupied,
+            robot=msg.robot,
+            seq=self._next_seq(),
+            tick=msg.tick,
+            granted=granted,
+            cell=cell,
+            reason=reason,
+            obstacles=obstacles,
+            occupied=occupied,
         )
         self._last_reply[msg.robot] = (msg.inc, msg.seq, reply)
         return reply
@@ -249,13 +269,26 @@ class WorldServer:
             expected = self.options.expected_robots
             if expected and joined >= expected:
                 return
-            if expected and joined and time.monotonic() - self._last_join > self.options.quiet_start_s:
-                log.warning("starting with %d of %d robots (no one joined for %.0f s)", joined, expected, self.options.quiet_start_s)
+            if (
+                expected
+                and joined
+                and time.monotonic() - self._last_join > self.options.quiet_start_s
+            ):
+                log.warning(
+                    "starting with %d of %d robots (no one joined for %.0f s)",
+                    joined,
+                    expected,
+                    self.options.quiet_start_s,
+                )
                 return
             if not expected and joined and time.monotonic() - started > 1.0:
                 return
             if time.monotonic() - started > self.options.join_timeout_s:
-                log.warning("starting with %d robots: join wait of %.0f s is over", joined, self.options.join_timeout_s)
+                log.warning(
+                    "starting with %d robots: join wait of %.0f s is over",
+                    joined,
+                    self.options.join_timeout_s,
+                )
                 if joined:
                     return
                 started = time.monotonic()
@@ -278,21 +311,31 @@ class WorldServer:
                 continue
             self._waiting = set(robots)
             self._tick_done.clear()
-            tick_msg = Tick(robot=WORLD_ID, seq=self._next_seq(), inc=self.inc, tick=self.tick, robots=robots)
+            tick_msg = Tick(
+                robot=WORLD_ID, seq=self._next_seq(), inc=self.inc, tick=self.tick, robots=robots
+            )
             await publish_message(self.transport, self.keys.world_tick(), tick_msg)
             deadline = time.monotonic() + self.options.tick_timeout_s
             while self._waiting and not stop.is_set():
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
-                    log.warning("tick %d: skipping silent robots %s", self.tick, sorted(self._waiting))
+                    log.warning(
+                        "tick %d: skipping silent robots %s", self.tick, sorted(self._waiting)
+                    )
                     for robot in self._waiting:  # an application heartbeat: moves are expected
                         self._missed[robot] = self._missed.get(robot, 0) + 1
                         if self._missed[robot] >= self.options.presume_dead_after:
-                            log.warning("robot %d missed %d ticks: presumed dead", robot, self._missed[robot])
+                            log.warning(
+                                "robot %d missed %d ticks: presumed dead",
+                                robot,
+                                self._missed[robot],
+                            )
                             self.dead.add(robot)
                     break
                 try:
-                    await asyncio.wait_for(self._tick_done.wait(), min(remaining, self.options.tick_resend_s))
+                    await asyncio.wait_for(
+                        self._tick_done.wait(), min(remaining, self.options.tick_resend_s)
+                    )
                 except TimeoutError:
                     await publish_message(self.transport, self.keys.world_tick(), tick_msg)
             await self._publish_log()
@@ -348,13 +391,28 @@ def build_parser() -> OneLineParser:
     add_bus_flags(p)
     p.add_argument("--map", default="fig6", help="built-in map name or a map file (default fig6)")
     p.add_argument("--mode", choices=(LOCKSTEP, FREE), default=LOCKSTEP)
-    p.add_argument("--robots", type=int, default=0,
-                   help="lockstep: wait for this many robots before tick 0 (default: start 1 s after the first)")
+    p.add_argument(
+        "--robots",
+        type=int,
+        default=0,
+        help="lockstep: wait for this many robots before tick 0 (default: 1 s after the first)",
+    )
     p.add_argument("--join-timeout", type=float, default=60.0, help="longest wait for the team (s)")
-    p.add_argument("--tick-timeout", type=float, default=2.0, help="skip a robot silent this long in a tick (s)")
-    p.add_argument("--max-ticks", type=int, default=0, help="stop the clock after this many ticks (0: never)")
-    p.add_argument("--monitor-wait", type=float, default=60.0,
-                   help="place robots once a monitor watches; wait at most this long (s; 0: never)")
+    p.add_argument(
+        "--tick-timeout",
+        type=float,
+        default=2.0,
+        help="skip a robot silent this long in a tick (s)",
+    )
+    p.add_argument(
+        "--max-ticks", type=int, default=0, help="stop the clock after this many ticks (0: never)"
+    )
+    p.add_argument(
+        "--monitor-wait",
+        type=float,
+        default=60.0,
+        help="place robots once a monitor watches; wait at most this long (s; 0: never)",
+    )
     return p
 
 
@@ -366,11 +424,17 @@ def main(argv: list[str] | None = None) -> int:
         print(f"sweepteam world: error: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
     if args.robots < 0 or args.tick_timeout <= 0 or args.join_timeout <= 0:
-        print("sweepteam world: error: --robots, --tick-timeout and --join-timeout must be positive", file=sys.stderr)
+        print(
+            "sweepteam world: error: --robots, --tick-timeout and --join-timeout must be positive",
+            file=sys.stderr,
+        )
         return EXIT_BAD_INPUT
     options = WorldOptions(
-        mode=args.mode, expected_robots=args.robots, join_timeout_s=args.join_timeout,
-        tick_timeout_s=args.tick_timeout, max_ticks=args.max_ticks,
+        mode=args.mode,
+        expected_robots=args.robots,
+        join_timeout_s=args.join_timeout,
+        tick_timeout_s=args.tick_timeout,
+        max_ticks=args.max_ticks,
         monitor_wait_s=max(args.monitor_wait, 0.0),
     )
 

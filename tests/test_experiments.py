@@ -64,8 +64,9 @@ def test_paper_writes_the_side_by_side_table_and_three_figures(tmp_path: Path) -
     for key in ("fig5", "fig6"):
         fig = doc[key]
         assert fig["total_path_length"] == pytest.approx(sum(fig["path_lengths"]), abs=1e-3)
-        assert fig["overlap"] == pytest.approx(fig["total_path_length"] / fig["lower_bound"],
-                                               abs=1e-3)
+        assert fig["overlap"] == pytest.approx(
+            fig["total_path_length"] / fig["lower_bound"], abs=1e-3
+        )
         assert fig["balance"] >= 1.0
     assert len(doc["fig5"]["path_lengths"]) == 2 and len(doc["fig6"]["path_lengths"]) == 4
 
@@ -80,16 +81,34 @@ def test_paper_writes_the_side_by_side_table_and_three_figures(tmp_path: Path) -
 
 def test_sweep_writes_one_row_per_run_and_the_plots(tmp_path: Path) -> None:
     out = tmp_path / "sweep"
-    argv = ["experiment", "sweep", "--maps", "fig6", "--robots", "1,2", "--seeds", "2",
-            "--strategies", "paper", "--out", str(out), "--quiet",
-            "--workers", "1"]  # in-process: four tiny runs; the paper test covers the pool
+    argv = [
+        "experiment",
+        "sweep",
+        "--maps",
+        "fig6",
+        "--robots",
+        "1,2",
+        "--seeds",
+        "2",
+        "--strategies",
+        "paper",
+        "--out",
+        str(out),
+        "--quiet",
+        "--workers",
+        "1",
+    ]  # in-process: four tiny runs; the paper test covers the pool
     assert main(argv) == 0
 
     with (out / "runs.csv").open() as fh:
         rows = list(csv.DictReader(fh))
     assert len(rows) == 4
-    assert [(r["robots"], r["seed"]) for r in rows] == [("1", "0"), ("1", "1"), ("2", "0"),
-                                                        ("2", "1")]
+    assert [(r["robots"], r["seed"]) for r in rows] == [
+        ("1", "0"),
+        ("1", "1"),
+        ("2", "0"),
+        ("2", "1"),
+    ]
     assert [r["placement"] for r in rows] == ["corners", "random"] * 2
     for r in rows:
         assert r["map"] == "fig6" and r["strategy"] == "paper"
@@ -98,8 +117,9 @@ def test_sweep_writes_one_row_per_run_and_the_plots(tmp_path: Path) -> None:
         assert float(r["makespan_ratio"]) == pytest.approx(int(r["makespan"]) / ideal, rel=1e-3)
         assert float(r["overlap"]) >= 1.0 and float(r["makespan_ratio"]) >= 1.0
         assert float(r["balance"]) >= 1.0 and int(r["fallbacks"]) >= 0
-    assert float(rows[0]["ideal_makespan"]) == pytest.approx(2 * float(rows[2]["ideal_makespan"]),
-                                                             rel=0.01)
+    assert float(rows[0]["ideal_makespan"]) == pytest.approx(
+        2 * float(rows[2]["ideal_makespan"]), rel=0.01
+    )
     width, _ = _png_size(out / "sweep_fig6.png")
     assert width > 600
     summary = (out / "summary.md").read_text()
@@ -110,8 +130,16 @@ def test_sweep_writes_one_row_per_run_and_the_plots(tmp_path: Path) -> None:
 def test_sweep_rejects_an_unknown_strategy_in_one_line(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    argv = ["experiment", "sweep", "--maps", "fig6", "--strategies", "paper,bogus",
-            "--out", str(tmp_path / "x")]
+    argv = [
+        "experiment",
+        "sweep",
+        "--maps",
+        "fig6",
+        "--strategies",
+        "paper,bogus",
+        "--out",
+        str(tmp_path / "x"),
+    ]
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert "bogus" in err and "\n" not in err and "Traceback" not in err
@@ -142,23 +170,45 @@ def test_balance_is_max_over_min() -> None:
 
 def test_plots_draw_bars_and_line_panels(tmp_path: Path) -> None:
     render_grouped_bars(
-        tmp_path / "bars.png", ["1", "2", "corners"], [[1, 2], [2, 3], [3, 1]],
-        bar_labels=["R1", "R2"], colors=[(0.1, 0.2, 0.7), (0.9, 0.5, 0.1)], title="t",
-        reference=1.5, reference_label="bound", highlight=[2], group_notes=["3", "5", "4"],
+        tmp_path / "bars.png",
+        ["1", "2", "corners"],
+        [[1, 2], [2, 3], [3, 1]],
+        bar_labels=["R1", "R2"],
+        colors=[(0.1, 0.2, 0.7), (0.9, 0.5, 0.1)],
+        title="t",
+        reference=1.5,
+        reference_label="bound",
+        highlight=[2],
+        group_notes=["3", "5", "4"],
     )
-    series = [LineSeries(label="a", x=[1, 2, 4], y=[1.1, 1.2, 1.3], lo=[1.0, 1.1, 1.2],
-                         hi=[1.2, 1.3, 1.4])]
+    series = [
+        LineSeries(
+            label="a", x=[1, 2, 4], y=[1.1, 1.2, 1.3], lo=[1.0, 1.1, 1.2], hi=[1.2, 1.3, 1.4]
+        )
+    ]
     render_line_panels(
         tmp_path / "lines.png",
-        [LinePanel(title="p", xlabel="n", ylabel="y", series=series, reference=1.0,
-                   reference_label="bound", log2_x=True)] * 2,
-        title="two panels", note="a note",
+        [
+            LinePanel(
+                title="p",
+                xlabel="n",
+                ylabel="y",
+                series=series,
+                reference=1.0,
+                reference_label="bound",
+                log2_x=True,
+            )
+        ]
+        * 2,
+        title="two panels",
+        note="a note",
     )
     assert _png_size(tmp_path / "bars.png")[0] > 300
     assert _png_size(tmp_path / "lines.png")[0] > 600
     with pytest.raises(ValueError):
-        render_grouped_bars(tmp_path / "bad.png", ["1"], [[1, 2, 3]], bar_labels=["R1"],
-                            colors=[(0, 0, 0)])
+        render_grouped_bars(
+            tmp_path / "bad.png", ["1"], [[1, 2, 3]], bar_labels=["R1"], colors=[(0, 0, 0)]
+        )
 
 
 # --- bench --------------------------------------------------------------------------------------

@@ -13,17 +13,33 @@ from deploy.cli import main
 from deploy.faults import FAULT_WINDOW, SCENARIOS, garbage_payloads
 
 ROW_FIELDS = (
-    "scenario", "seed", "coverage", "makespan_ratio", "collisions", "refusals", "double_goals",
-    "detect_s", "recover_s", "injector", "passed", "checker_ok", "failed", "out_dir",
+    "scenario",
+    "seed",
+    "coverage",
+    "makespan_ratio",
+    "collisions",
+    "refusals",
+    "double_goals",
+    "detect_s",
+    "recover_s",
+    "injector",
+    "passed",
+    "checker_ok",
+    "failed",
+    "out_dir",
 )
 
 
 def test_every_garbage_payload_is_dropped_for_the_reason_it_is_made_for() -> None:
     payloads = garbage_payloads(np.random.default_rng(1), robot=2, impostor=3)
     expected = {
-        "random": "malformed", "truncated": "malformed", "oversize": "oversize",
-        "unknown_tag": "unknown_tag", "bad_version": "bad_version",
-        "missing_field": "missing_field", "wrong_type": "wrong_type",
+        "random": "malformed",
+        "truncated": "malformed",
+        "oversize": "oversize",
+        "unknown_tag": "unknown_tag",
+        "bad_version": "bad_version",
+        "missing_field": "missing_field",
+        "wrong_type": "wrong_type",
     }
     for name, reason in expected.items():
         with pytest.raises(DecodeError) as info:
@@ -39,10 +55,25 @@ def test_every_scenario_states_what_it_injects_and_its_criterion(
 ) -> None:
     assert main(["faults", "--list"]) == 0
     text = capsys.readouterr().out
-    for name in ("baseline", "kill-one", "kill-all-but-one", "kill-all", "pause-short",
-                 "pause-long", "restart-robot", "late-join", "duplicate-id", "restart-world",
-                 "restart-monitor", "restart-router", "partition-robot", "latency", "drop-10",
-                 "dup-reorder", "garbage-fuzz"):
+    for name in (
+        "baseline",
+        "kill-one",
+        "kill-all-but-one",
+        "kill-all",
+        "pause-short",
+        "pause-long",
+        "restart-robot",
+        "late-join",
+        "duplicate-id",
+        "restart-world",
+        "restart-monitor",
+        "restart-router",
+        "partition-robot",
+        "latency",
+        "drop-10",
+        "dup-reorder",
+        "garbage-fuzz",
+    ):
         assert name in SCENARIOS and SCENARIOS[name].criterion
         assert f"{name} " in text
     assert "no live robot" in SCENARIOS["kill-all"].criterion
@@ -69,8 +100,24 @@ def test_bad_input_is_one_line_and_exit_2(
 @pytest.mark.timeout(120)
 def test_baseline_and_garbage_fuzz_rows(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "faults"
-    code = main(["faults", "--scenario", "garbage-fuzz", "--map", "fig6", "--robots", "2",
-                 "--seeds", "1", "--out", str(out), "--quiet", "--timeout", "60"])
+    code = main(
+        [
+            "faults",
+            "--scenario",
+            "garbage-fuzz",
+            "--map",
+            "fig6",
+            "--robots",
+            "2",
+            "--seeds",
+            "1",
+            "--out",
+            str(out),
+            "--quiet",
+            "--timeout",
+            "60",
+        ]
+    )
     capsys.readouterr()
     doc = json.loads((out / "report.json").read_text())
     rows = {row["scenario"]: row for row in doc["rows"]}

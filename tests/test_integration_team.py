@@ -94,8 +94,13 @@ def is_alive(pid: int) -> bool:
 )
 async def test_four_robots_cover_fig6(tmp_path: Path, mode: str, step_period_s: float) -> None:
     async with launch_team(
-        map="fig6", robots=FIG6_ROBOTS, mode=mode, step_period_s=step_period_s, out=tmp_path,
-        namespace=unique_namespace(), timeout_s=75,
+        map="fig6",
+        robots=FIG6_ROBOTS,
+        mode=mode,
+        step_period_s=step_period_s,
+        out=tmp_path,
+        namespace=unique_namespace(),
+        timeout_s=75,
     ) as team:
         outcome = await team.wait_done(timeout_s=80)
     assert_team_done(outcome)
@@ -107,10 +112,16 @@ def deadline_misses(team: Team) -> list[str]:
     lines = []
     for p in team.processes:
         if p.role == "robot":
-            lines += [line for line in p.log_path.read_text().splitlines()
-                      if "phase_timeout" in line or "tick_overrun" in line]
-    lines += [line for line in team.process("world").log_path.read_text().splitlines()
-              if "skipping silent robots" in line]
+            lines += [
+                line
+                for line in p.log_path.read_text().splitlines()
+                if "phase_timeout" in line or "tick_overrun" in line
+            ]
+    lines += [
+        line
+        for line in team.process("world").log_path.read_text().splitlines()
+        if "skipping silent robots" in line
+    ]
     return lines
 
 
@@ -118,13 +129,20 @@ def deadline_misses(team: Team) -> list[str]:
 async def test_lockstep_over_zenoh_gives_the_simulation_paths(tmp_path: Path) -> None:
     scenario = build_scenario("fig6", robots=FIG6_ROBOTS, placement="corners", seed=0)
     sim = simulate(
-        scenario.grid_map, list(scenario.starts),
+        scenario.grid_map,
+        list(scenario.starts),
         SimOptions(seed=0, placement=scenario.placement),
     )
     write_outputs(sim, tmp_path / "sim", free=scenario.grid_map.free, title="fig6 (sim)")
     async with launch_team(
-        map="fig6", robots=FIG6_ROBOTS, placement="corners", seed=0, mode="lockstep",
-        out=tmp_path / "zenoh", namespace=unique_namespace(), timeout_s=75,
+        map="fig6",
+        robots=FIG6_ROBOTS,
+        placement="corners",
+        seed=0,
+        mode="lockstep",
+        out=tmp_path / "zenoh",
+        namespace=unique_namespace(),
+        timeout_s=75,
     ) as team:
         outcome = await team.wait_done(timeout_s=80)
     assert_team_done(outcome)
@@ -136,11 +154,13 @@ async def test_lockstep_over_zenoh_gives_the_simulation_paths(tmp_path: Path) ->
     assert sorted(zenoh_moves) == sorted(sim_moves) == list(range(1, FIG6_ROBOTS + 1))
     for robot, trace in sim_moves.items():
         got = zenoh_moves[robot]
-        first = next((i for i, (a, b) in enumerate(zip(got, trace, strict=False)) if a != b),
-                     min(len(got), len(trace)))
+        first = next(
+            (i for i, (a, b) in enumerate(zip(got, trace, strict=False)) if a != b),
+            min(len(got), len(trace)),
+        )
         assert got == trace, (
             f"robot {robot}: {len(got)} moves over Zenoh, {len(trace)} in the simulation; first "
-            f"difference at move {first}: {got[first:first + 3]} vs {trace[first:first + 3]}"
+            f"difference at move {first}: {got[first : first + 3]} vs {trace[first : first + 3]}"
         )
     sim_robots = {r["id"]: r for r in sim.result["robots"]}
     for robot in outcome.result["robots"]:
@@ -158,11 +178,22 @@ async def test_scrambled_start_order_still_covers(tmp_path: Path) -> None:
     the router (bounded, and said in its log), robots wait for the world, the world for the
     monitor; the team still finishes."""
     async with launch_team(
-        map="fig6", robots=FIG6_ROBOTS, out=tmp_path, namespace=unique_namespace(), timeout_s=100,
-        order=["robot", "monitor", "world", "router"], start_gap_s=1.5,
+        map="fig6",
+        robots=FIG6_ROBOTS,
+        out=tmp_path,
+        namespace=unique_namespace(),
+        timeout_s=100,
+        order=["robot", "monitor", "world", "router"],
+        start_gap_s=1.5,
     ) as team:
         assert [p.role for p in team.processes] == [
-            "robot", "robot", "robot", "robot", "monitor", "world", "router"
+            "robot",
+            "robot",
+            "robot",
+            "robot",
+            "monitor",
+            "world",
+            "router",
         ]
         outcome = await team.wait_done(timeout_s=100)
     assert_team_done(outcome)
@@ -187,14 +218,25 @@ def garbage_payloads(rng: random.Random, robot: int) -> dict[str, bytes]:
         "truncated": valid[: len(valid) // 2],
         "oversize": b"\x00" * (MAX_PAYLOAD_BYTES + 1024),
         "unknown_tag": msgpack.packb({"t": "teleport", "v": 1, "robot": robot, "seq": 1}),
-        "bad_version": msgpack.packb({"t": "pose", "v": 0, "robot": robot, "seq": 1, "tick": 0,
-                                      "cell": [1, 1]}),
+        "bad_version": msgpack.packb(
+            {"t": "pose", "v": 0, "robot": robot, "seq": 1, "tick": 0, "cell": [1, 1]}
+        ),
         "missing_field": msgpack.packb({"t": "pose", "v": 1, "robot": robot}),
-        "wrong_type": msgpack.packb({"t": "pose", "v": 1, "robot": robot, "seq": 1, "tick": 0,
-                                     "cell": [1, 1, 1]}),
+        "wrong_type": msgpack.packb(
+            {"t": "pose", "v": 1, "robot": robot, "seq": 1, "tick": 0, "cell": [1, 1, 1]}
+        ),
         "sender_mismatch": encode(
-            Status(robot=impostor, seq=10**9, tick=0, mode="done", cell=(1, 1), path_length=0.0,
-                   regions=0, backtracks=0, finished=True)
+            Status(
+                robot=impostor,
+                seq=10**9,
+                tick=0,
+                mode="done",
+                cell=(1, 1),
+                path_length=0.0,
+                regions=0,
+                backtracks=0,
+                finished=True,
+            )
         ),
     }
 
@@ -212,8 +254,13 @@ async def publish_garbage(team: Team, stop: asyncio.Event) -> int:
         while not stop.is_set():
             robot = round_ % FIG6_ROBOTS + 1
             round_ += 1
-            targets = [keys.pose(robot), keys.claim(robot), keys.reserve(robot),
-                       keys.status(robot), keys.world_tick()]
+            targets = [
+                keys.pose(robot),
+                keys.claim(robot),
+                keys.reserve(robot),
+                keys.status(robot),
+                keys.world_tick(),
+            ]
             for name, payload in garbage_payloads(rng, robot).items():
                 for key in targets:
                     if name == "oversize" and key != keys.pose(robot):
@@ -234,7 +281,11 @@ async def test_garbage_published_into_a_running_team_is_counted_and_survived(
     tmp_path: Path,
 ) -> None:
     async with launch_team(
-        map="fig6", robots=FIG6_ROBOTS, out=tmp_path, namespace=unique_namespace(), timeout_s=100,
+        map="fig6",
+        robots=FIG6_ROBOTS,
+        out=tmp_path,
+        namespace=unique_namespace(),
+        timeout_s=100,
     ) as team:
         stop = asyncio.Event()
         flood = asyncio.create_task(publish_garbage(team, stop))
@@ -247,8 +298,15 @@ async def test_garbage_published_into_a_running_team_is_counted_and_survived(
     assert sent > 0
     assert_team_done(outcome)
     dropped = outcome.result["dropped"]
-    for reason in ("malformed", "oversize", "unknown_tag", "bad_version", "missing_field",
-                   "wrong_type", "sender_mismatch"):
+    for reason in (
+        "malformed",
+        "oversize",
+        "unknown_tag",
+        "bad_version",
+        "missing_field",
+        "wrong_type",
+        "sender_mismatch",
+    ):
         assert dropped.get(reason, 0) > 0, f"monitor counted no {reason}: {dropped}"
     # the launcher's own observer (poses only, in this process) counted them as well
     assert launcher_drops.get("malformed", 0) > 0, launcher_drops
@@ -269,8 +327,23 @@ def sweepteam_command() -> list[str]:
 def test_sigterm_stops_sweepteam_run_and_every_process_it_started(tmp_path: Path) -> None:
     out = tmp_path / "run"
     # free mode at 10 steps/s: a run of half a minute, so the signal lands while robots move
-    argv = [*sweepteam_command(), "run", "--map", "fig6", "--robots", "4", "--mode", "free",
-            "--step-period", "0.1", "--out", str(out), "--quiet", "--timeout", "60"]
+    argv = [
+        *sweepteam_command(),
+        "run",
+        "--map",
+        "fig6",
+        "--robots",
+        "4",
+        "--mode",
+        "free",
+        "--step-period",
+        "0.1",
+        "--out",
+        str(out),
+        "--quiet",
+        "--timeout",
+        "60",
+    ]
     with (tmp_path / "run.log").open("wb") as log:
         proc = subprocess.Popen(
             argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT
@@ -336,11 +409,19 @@ async def test_watch_positions_example_prints_a_running_teams_positions(tmp_path
     grid = build_scenario("fig6", robots=FIG6_ROBOTS).grid_map.free
     lines: list[str] = []
     async with launch_team(
-        map="fig6", robots=FIG6_ROBOTS, out=tmp_path, namespace=unique_namespace(), timeout_s=75,
+        map="fig6",
+        robots=FIG6_ROBOTS,
+        out=tmp_path,
+        namespace=unique_namespace(),
+        timeout_s=75,
     ) as team:
         watcher = await asyncio.create_subprocess_exec(
-            sys.executable, str(WATCH_POSITIONS), team.listen, team.config.namespace,
-            stdin=asyncio.subprocess.DEVNULL, stdout=asyncio.subprocess.PIPE,
+            sys.executable,
+            str(WATCH_POSITIONS),
+            team.listen,
+            team.config.namespace,
+            stdin=asyncio.subprocess.DEVNULL,
+            stdout=asyncio.subprocess.PIPE,
             stderr=asyncio.subprocess.PIPE,
         )
         try:
@@ -424,19 +505,34 @@ def test_readme_user_test_passes_with_the_plugin(tmp_path: Path) -> None:
     asyncio_mode is auto and warnings are errors."""
     project = tmp_path / "user_project"
     project.mkdir()
-    (project / "pyproject.toml").write_text(textwrap.dedent("""\
+    (project / "pyproject.toml").write_text(
+        textwrap.dedent("""\
         [tool.pytest.ini_options]
         asyncio_mode = "auto"
         asyncio_default_fixture_loop_scope = "function"
         filterwarnings = ["error"]
-    """))
+    """)
+    )
     (project / "test_my_team.py").write_text(readme_python_block("## Testing your own team"))
     env = {k: v for k, v in os.environ.items() if not k.startswith("PYTEST_")}
     done = subprocess.run(
         # pytest-timeout inside first, so a hung test still stops its team on the way out
-        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-o", "timeout=110",
-         "test_my_team.py"],
-        cwd=project, env=env, stdin=subprocess.DEVNULL, capture_output=True, text=True,
+        [
+            sys.executable,
+            "-m",
+            "pytest",
+            "-q",
+            "-p",
+            "no:cacheprovider",
+            "-o",
+            "timeout=110",
+            "test_my_team.py",
+        ],
+        cwd=project,
+        env=env,
+        stdin=subprocess.DEVNULL,
+        capture_output=True,
+        text=True,
         timeout=140,
     )
     report = done.stdout + done.stderr

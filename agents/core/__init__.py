@@ -1,1 +1,1 @@
-"""Pure, deterministic planning: no I/O, no clock, no randomness of its own (DESIGN.md section 8)."""
+"""Pure, deterministic planning: no I/O, no clock, no randomness of its own (DESIGN.md 8)."""
