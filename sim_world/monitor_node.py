@@ -143,14 +143,18 @@ class MonitorServer:
         if not isinstance(msg, WorldLog):
             return
         if self._world_inc is not None and msg.inc != self._world_inc and msg.inc > 0:
-            # a restarted world: where it found the robots (the old world's last tick is lost)
+            # a restarted world: where it found the robots, before this tick's moves (the old
+            # world's last tick is lost)
+            before = {r: (row, col) for r, row, col in msg.positions}
+            for robot, sr, sc, _dr, _dc in msg.moves:
+                before[robot] = (sr, sc)
             self.events.append(
                 {
                     "tick": msg.tick,
                     "robot": 0,
                     "event": "world_restarted",
                     "t_s": self._t(),
-                    "positions": [[r, row, col] for r, row, col in msg.positions],
+                    "positions": [[r, *cell] for r, cell in sorted(before.items())],
                 }
             )
         if msg.inc > 0:
