@@ -140,7 +140,7 @@ class RobotBrain:
         self._world_inc = -1
         self.excluded_ticks = 0  # consecutive ticks the world left us out of (presumed dead)
         self._bodies: set[Cell] = set()  # robot bodies we sensed that no live peer explains
-        self._phase_msg: Message | None = None
+        self._resend: list[Message] = []  # lockstep: this tick's pose and reservation
         self._phase_sent_at = 0.0
         self._waiting: set[RobotId] = set()  # robots whose message of the current phase is due
         self._pending_tick: Tick | None = None
@@ -205,13 +205,12 @@ class RobotBrain:
         if not self.config.lockstep:
             self._free_tick(now)
             return
-        if (
-            self._phase in ("poses", "reserves")
-            and self._phase_msg is not None
-            and now - self._phase_sent_at >= self.config.resend_s
-        ):  # a lost message must not stall the tick: the same message again (same seq)
+        if self._resend and now - self._phase_sent_at >= self.config.resend_s:
+            # a lost message must not stall a tick: our pose and reservation of this tick again
+            # (same seq: whoever has them drops the copies), until the next tick starts
             self._phase_sent_at = now
-            self._send(self._phase_msg)
+            for msg in self._resend:
+                self._send(msg)
         if (
             self._phase in ("poses", "reserves")
             and now - self._phase_since > self.config.phase_timeout_s
@@ -247,7 +246,7 @@ class RobotBrain:
         self._yield_from = None
         self._set_mode(IDLE)
         self._checked_version = (-1, ())
-        self._phase, self._phase_msg = "wait_tick", None
+        self._phase, self._resend = "wait_tick", []
         self._pending_tick = None
         self.excluded_ticks = 0
 
@@ -366,7 +365,7 @@ class RobotBrain:
             if early is not None and early.tick == self._tick
             else self._publish_pose(self._tick)
         )
-        self._phase_msg, self._phase_sent_at = pose, now
+        self._resend, self._phase_sent_at = [pose], now
         self._try_decide(now)
 
     def _publish_pose(self, tick: int) -> Pose:
@@ -477,6 +476,7 @@ class RobotBrain:
         self._phase = "wait_tick"
         if self.config.lockstep:
             self._early_pose = self._publish_pose(self._tick + 1)
+            self._resend.append(self._early_pose)
         if self._pending_tick is not None:
             pending, self._pending_tick = self._pending_tick, None
             self._on_tick(pending, now)
@@ -594,7 +594,8 @@ class RobotBrain:
             goal_cost=round(self._goal_cost, 6) if self.goal is not None else 0.0,
         )
         self._send(self._my_reserve)
-        self._phase_msg = self._my_reserve
+        if self.config.lockstep:
+            self._resend.append(self._my_reserve)
         self._maybe_status()
 
     def _needs_check(self, others: dict[RobotId, PeerState]) -> bool:
