@@ -61,6 +61,7 @@ class RobotOptions:
     start: Cell | None
     lockstep: bool = True
     step_period_s: float = 0.05  # free mode
+    phase_timeout_s: float = 1.0  # lockstep: see BrainConfig.phase_timeout_s
     corner_rule: str = "relaxed"
     strategy: str = "paper"
     join_timeout_s: float = 60.0  # how long to wait for the world to answer before giving up
@@ -328,6 +329,7 @@ class RobotNode:
                 strategy=opts.strategy,
                 lockstep=opts.lockstep,
                 step_period_s=opts.step_period_s,
+                phase_timeout_s=opts.phase_timeout_s,
             )
             self.brain = RobotBrain(
                 opts.robot, config=config, start=sensed.cell, incarnation=self.incarnation
@@ -412,6 +414,12 @@ def build_parser() -> OneLineParser:
         "--join-timeout", type=float, default=60.0, help="longest wait for the world (s)"
     )
     p.add_argument(
+        "--phase-timeout",
+        type=float,
+        default=1.0,
+        help="lockstep: leave a silent peer out of a phase after this (s); below --tick-timeout",
+    )
+    p.add_argument(
         "--chaos",
         default=None,
         metavar="SPEC",
@@ -425,8 +433,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.id < 1:
         print(f"sweepteam robot: error: --id must be at least 1, got {args.id}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    if args.step_period <= 0:
-        print("sweepteam robot: error: --step-period must be positive", file=sys.stderr)
+    if args.step_period <= 0 or args.phase_timeout <= 0:
+        print(
+            "sweepteam robot: error: --step-period and --phase-timeout must be positive",
+            file=sys.stderr,
+        )
         return EXIT_BAD_INPUT
     try:
         start = parse_cell(args.start, "--start") if args.start is not None else None
@@ -442,6 +453,7 @@ def main(argv: list[str] | None = None) -> int:
         corner_rule=args.corner_rule,
         strategy=args.strategy,
         join_timeout_s=args.join_timeout,
+        phase_timeout_s=args.phase_timeout,
     )
 
     async def body(transport: Transport, keys: KeySpace, stop: asyncio.Event) -> int:

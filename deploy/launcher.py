@@ -97,6 +97,7 @@ class TeamConfig:
     strategy: str = "paper"
     zenoh_config: str | None = None
     tick_timeout_s: float = 2.0
+    phase_timeout_s: float = 1.0  # robots: leave a silent peer out of a phase after this
     log_level: str = "INFO"
     python: str = sys.executable
     # per robot: extra flags (e.g. ["--chaos", "drop=0.1,families=pose,seed=3"]) and another
@@ -152,6 +153,8 @@ class Team:
             c.corner_rule,
             "--strategy",
             c.strategy,
+            "--phase-timeout",
+            str(c.phase_timeout_s),
         ]
         if start is not None:
             argv += ["--start", f"{start[0]},{start[1]}"]

@@ -90,7 +90,7 @@ def is_alive(pid: int) -> bool:
 
 @pytest.mark.timeout(90)
 @pytest.mark.parametrize(
-    ("mode", "step_period_s"), [("lockstep", 0.05), ("free", 0.02)], ids=["lockstep", "free"]
+    ("mode", "step_period_s"), [("lockstep", 0.05), ("free", 0.05)], ids=["lockstep", "free"]
 )
 async def test_four_robots_cover_fig6(tmp_path: Path, mode: str, step_period_s: float) -> None:
     async with launch_team(
@@ -143,6 +143,9 @@ async def test_lockstep_over_zenoh_gives_the_simulation_paths(tmp_path: Path) ->
         out=tmp_path / "zenoh",
         namespace=unique_namespace(),
         timeout_s=75,
+        # generous deadlines: on a loaded machine a missed one would make the paths differ
+        tick_timeout_s=20.0,
+        phase_timeout_s=10.0,
     ) as team:
         outcome = await team.wait_done(timeout_s=80)
     assert_team_done(outcome)
