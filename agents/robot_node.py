@@ -125,18 +125,11 @@ class RobotNode:
         started = time.monotonic()
         last_report = started
         while not stop.is_set():
-            replies = await query_messages(
-                self.transport,
-                self.keys.world_sense(),
-                request,
-                timeout_s=self.options.query_timeout_s,
-                drops=self.drops,
-            )
-            for reply in replies:
-                if isinstance(reply, SenseReply) and reply.robot == self.options.robot:
-                    if reply.error:
-                        raise RobotStartError(reply.error)
-                    return reply
+            reply = await self._sense(request)
+            if reply is not None:
+                if reply.error:
+                    raise RobotStartError(reply.error)
+                return reply
             waited = time.monotonic() - started
             if waited > self.options.join_timeout_s:
                 raise RobotStartError(
@@ -147,6 +140,18 @@ class RobotNode:
                 log.info("robot %d: waiting for the world (%.0f s)", self.options.robot, waited)
             await asyncio.sleep(0.2)
         raise RobotStartError("stopped before the world answered")
+
+    async def _sense(self, request: SenseRequest) -> SenseReply | None:
+        """One sense query; the world's answer about us, or None when it did not answer."""
+        replies = await query_messages(
+            self.transport,
+            self.keys.world_sense(),
+            request,
+            timeout_s=self.options.query_timeout_s,
+            drops=self.drops,
+        )
+        mine = (r for r in replies if isinstance(r, SenseReply) and r.robot == self.options.robot)
+        return next(mine, None)
 
     # -- running ----------------------------------------------------------------------------
 
@@ -283,21 +288,10 @@ class RobotNode:
             start=self.brain.cell,
             tick=self.brain.tick_seen,
         )
-        replies = await query_messages(
-            self.transport,
-            self.keys.world_sense(),
-            request,
-            timeout_s=self.options.query_timeout_s,
-            drops=self.drops,
-        )
-        for reply in replies:
-            if (
-                isinstance(reply, SenseReply)
-                and reply.robot == self.options.robot
-                and not reply.error
-            ):
-                self.brain.handle(reply, self.now())
-                self._flush()
+        reply = await self._sense(request)
+        if reply is not None and not reply.error:
+            self.brain.handle(reply, self.now())
+            self._flush()
 
     async def run(self, stop: asyncio.Event) -> int:
         keys, opts = self.keys, self.options
