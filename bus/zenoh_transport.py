@@ -202,7 +202,7 @@ class ZenohTransport:
         def on_sample(sample: zenoh.Sample) -> None:  # a Zenoh thread: copy, hand over, return
             bridge.post(bridge.call, reg, handler, str(sample.key_expr), sample.payload.to_bytes())
 
-        sub = self._declare(reg, lambda: self._session.declare_subscriber(keyexpr, on_sample))
+        sub = self._declare(reg, lambda: self._session.declare_subscriber(keyexpr, _direct(on_sample)))
         reg.set_undeclare(sub.undeclare)
         return reg
 
@@ -234,7 +234,7 @@ class ZenohTransport:
         try:
             self._session.get(
                 key,
-                zenoh.handlers.Callback(on_reply, on_done),
+                _direct(on_reply, on_done),
                 payload=payload,
                 timeout=timeout_s,
                 target=zenoh.QueryTarget.ALL,
@@ -260,7 +260,7 @@ class ZenohTransport:
             # there finalizes the query. If the loop is gone, it is finalized when freed here.
             bridge.post(self._on_query, reg, keyexpr, handler, query, str(query.key_expr), data)
 
-        queryable = self._declare(reg, lambda: self._session.declare_queryable(keyexpr, on_query))
+        queryable = self._declare(reg, lambda: self._session.declare_queryable(keyexpr, _direct(on_query)))
         reg.set_undeclare(queryable.undeclare)
         return reg
 
@@ -325,7 +325,9 @@ class ZenohTransport:
 
         sub = self._declare(
             reg,
-            lambda: self._session.liveliness().declare_subscriber(keyexpr, on_sample, history=True),
+            lambda: self._session.liveliness().declare_subscriber(
+                keyexpr, _direct(on_sample), history=True
+            ),
         )
         reg.set_undeclare(sub.undeclare)
         return reg
@@ -355,7 +357,7 @@ class ZenohTransport:
 
         try:
             self._session.liveliness().get(
-                keyexpr, zenoh.handlers.Callback(on_reply, on_done), timeout=timeout_s
+                keyexpr, _direct(on_reply, on_done), timeout=timeout_s
             )
         except zenoh.ZError as exc:
             raise TransportError(f"{self.name}: cannot query tokens {keyexpr!r}: {exc}") from None
@@ -391,6 +393,17 @@ class ZenohTransport:
             await asyncio.to_thread(self._session.close)
         except zenoh.ZError as exc:
             _log.warning("%s: closing the zenoh session failed: %s", self.name, exc)
+
+
+def _direct(callback: Any, drop: Any = None) -> zenoh.handlers.Callback:
+    """A callback run on the Zenoh thread that received the data.
+
+    zenoh-python's default (``indirect=True``) runs each callback handler in a Python thread of
+    its own, fed through a channel: one more thread hop (and GIL hand-over) per message, and a
+    new thread for every ``get``. Our callbacks only copy bytes and hand them to the loop, so
+    they are safe to run where the data arrives.
+    """
+    return zenoh.handlers.Callback(callback, drop, indirect=False)
 
 
 def _drop_query(query: zenoh.Query) -> None:

@@ -73,6 +73,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--namespace", default=None, help="key prefix (default: a unique one)")
     p.add_argument("--zenoh-config", default=None, help="Zenoh json5 config for every process")
+    p.add_argument(
+        "--zenoh-mode",
+        choices=("client", "peer"),
+        default=None,
+        help="how world, monitor and robots join the router (default client: all traffic via it)",
+    )
     p.add_argument("--timeout", type=float, default=600.0, help="give up after this many seconds")
     p.add_argument("--quiet", action="store_true", help="no progress and no summary line")
 
@@ -386,6 +392,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         corner_rule=args.corner_rule,
         strategy=args.strategy,
         zenoh_config=args.zenoh_config,
+        zenoh_mode=args.zenoh_mode,
     )
     if args.namespace:
         config.namespace = args.namespace

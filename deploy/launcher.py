@@ -96,6 +96,7 @@ class TeamConfig:
     corner_rule: str = "relaxed"
     strategy: str = "paper"
     zenoh_config: str | None = None
+    zenoh_mode: str | None = None  # world, monitor and robots: client (default) or peer
     tick_timeout_s: float = 2.0
     phase_timeout_s: float = 1.0  # robots: leave a silent peer out of a phase after this
     log_level: str = "INFO"
@@ -134,6 +135,8 @@ class Team:
         ]
         if self.config.zenoh_config:
             args += ["--zenoh-config", self.config.zenoh_config]
+        if self.config.zenoh_mode:
+            args += ["--zenoh-mode", self.config.zenoh_mode]
         return args
 
     def _robot_argv(self, robot: int, start: tuple[int, int] | None) -> list[str]:
