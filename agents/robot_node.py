@@ -305,6 +305,7 @@ class RobotNode:
                     self._on_message,
                     drops=self.drops,
                     keys=keys,
+                    remote_only=True,  # the brain ignores its own publications anyway
                 )
                 for kind in ("pose", "claim", "reserve")
             ),

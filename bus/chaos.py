@@ -481,8 +481,10 @@ class ChaosTransport:
         assert self._error is not None
         raise self._error
 
-    def subscribe(self, keyexpr: str, handler: SampleHandler) -> Closeable:
-        return self._inner.subscribe(keyexpr, handler)
+    def subscribe(
+        self, keyexpr: str, handler: SampleHandler, *, remote_only: bool = False
+    ) -> Closeable:
+        return self._inner.subscribe(keyexpr, handler, remote_only=remote_only)
 
     async def query(self, key: str, payload: bytes, *, timeout_s: float) -> list[tuple[str, bytes]]:
         return await self._inner.query(key, payload, timeout_s=timeout_s)

@@ -134,6 +134,7 @@ class _Entry:
     reg: Registration
     keyexpr: str
     handler: object
+    remote_only: bool = False
 
 
 @dataclass(slots=True)
@@ -189,11 +190,13 @@ class InProcBus:
         table[id(entry.reg)] = entry
         entry.reg.set_undeclare(lambda: table.pop(id(entry.reg), None))
 
-    def _publish(self, key: str, payload: bytes) -> None:
+    def _publish(self, key: str, payload: bytes, *, origin: object = None) -> None:
         self.stats["published"] += 1
         chaos = self._chaos
         for entry in list(self._hub.subs.values()):
             if not intersects(entry.keyexpr, key):
+                continue
+            if entry.remote_only and entry.transport is origin:
                 continue
             if chaos.is_noop or not chaos.applies_to(key):
                 self._deliver(entry, key, payload, 0.0)
@@ -305,12 +308,14 @@ class InProcTransport:
     async def publish(self, key: str, payload: bytes) -> None:
         self._bridge.check_open()
         validate_keyexpr(key)
-        self._bus._publish(key, bytes(payload))
+        self._bus._publish(key, bytes(payload), origin=self)
 
-    def subscribe(self, keyexpr: str, handler: SampleHandler) -> Closeable:
+    def subscribe(
+        self, keyexpr: str, handler: SampleHandler, *, remote_only: bool = False
+    ) -> Closeable:
         validate_keyexpr(keyexpr)
         reg = self._bridge.register(f"subscription {keyexpr}")
-        self._bus._add(self._bus._hub.subs, _Entry(self, reg, keyexpr, handler))
+        self._bus._add(self._bus._hub.subs, _Entry(self, reg, keyexpr, handler, remote_only))
         return reg
 
     async def query(self, key: str, payload: bytes, *, timeout_s: float) -> list[tuple[str, bytes]]:

@@ -9,7 +9,8 @@ Interface (all handlers run on the event loop thread, never on a Zenoh thread)::
     class Transport(Protocol):
         zid: str                                           # property; alphanumeric session id
         async def publish(key, payload: bytes) -> None     # never blocks on congestion (DROP)
-        def subscribe(keyexpr, handler: (key, payload) -> None) -> Closeable
+        def subscribe(keyexpr, handler: (key, payload) -> None, *, remote_only=False) -> Closeable
+            # remote_only: not what this same transport publishes (a robot's own messages)
         async def query(key, payload, *, timeout_s) -> list[(key, payload)]
             # every matching server is asked; [] when nobody answers within timeout_s
         def serve(keyexpr, handler: async (key, payload) -> bytes | None) -> Closeable
@@ -56,6 +57,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+from collections import deque
 from collections.abc import Awaitable, Callable, Coroutine
 from typing import Any, NoReturn, Protocol, TypeVar, runtime_checkable
 
@@ -108,7 +110,9 @@ class Transport(Protocol):
 
     async def publish(self, key: str, payload: bytes) -> None: ...
 
-    def subscribe(self, keyexpr: str, handler: SampleHandler) -> Closeable: ...
+    def subscribe(
+        self, keyexpr: str, handler: SampleHandler, *, remote_only: bool = False
+    ) -> Closeable: ...
 
     async def query(
         self, key: str, payload: bytes, *, timeout_s: float
@@ -193,15 +197,36 @@ class LoopBridge:
         self._tasks: set[asyncio.Task[Any]] = set()
         self._error: BaseException | None = None
         self._error_event = asyncio.Event()
+        self._inbox: deque[tuple[Callable[..., None], tuple[Any, ...]]] = deque()
+        self._wake_pending = False
 
     # --- thread side ---
     def post(self, fn: Callable[..., None], *args: Any) -> bool:
-        """Schedule fn(*args) on the loop from any thread; False if the loop is gone."""
+        """Schedule fn(*args) on the loop from any thread, in order; False if the loop is gone.
+
+        Posts that arrive while the loop has not yet woken up for an earlier one ride along with
+        it: one wake-up (a write to the loop's self-pipe) per burst, not per message.
+        """
+        self._inbox.append((fn, args))
+        if self._wake_pending:
+            return True
+        self._wake_pending = True
         try:
-            self.loop.call_soon_threadsafe(fn, *args)
+            self.loop.call_soon_threadsafe(self._drain_inbox)
         except RuntimeError:  # loop closed: the process is shutting down, nothing to deliver to
             return False
         return True
+
+    def _drain_inbox(self) -> None:
+        # Reset first: a post racing with this drain schedules another one (at worst empty).
+        self._wake_pending = False
+        inbox = self._inbox
+        while inbox:
+            fn, args = inbox.popleft()
+            try:
+                fn(*args)
+            except Exception as exc:  # one bad callback must not strand the ones behind it
+                self.record(exc, "a callback from a Zenoh thread")
 
     # --- loop side ---
     def check_open(self) -> None:
@@ -277,8 +302,10 @@ def subscribe_messages(
     *,
     drops: DropCounter,
     keys: KeySpace | None = None,
+    remote_only: bool = False,
 ) -> Closeable:
-    """Subscribe and decode. With `keys`, a payload on a robot's key must come from that robot."""
+    """Subscribe and decode. With `keys`, a payload on a robot's key must come from that robot;
+    with `remote_only`, what this transport publishes itself is not delivered back to it."""
 
     def on_sample(key: str, payload: bytes) -> None:
         parsed = keys.parse_robot_key(key) if keys is not None else None
@@ -286,7 +313,7 @@ def subscribe_messages(
         if msg is not None:
             handler(key, msg)
 
-    return transport.subscribe(keyexpr, on_sample)
+    return transport.subscribe(keyexpr, on_sample, remote_only=remote_only)
 
 
 def serve_messages(

@@ -195,14 +195,22 @@ class ZenohTransport:
         except zenoh.ZError as exc:
             raise TransportError(f"{self.name}: cannot publish on {key!r}: {exc}") from None
 
-    def subscribe(self, keyexpr: str, handler: SampleHandler) -> Closeable:
+    def subscribe(
+        self, keyexpr: str, handler: SampleHandler, *, remote_only: bool = False
+    ) -> Closeable:
         bridge = self._bridge
         reg = bridge.register(f"subscription {keyexpr}")
 
         def on_sample(sample: zenoh.Sample) -> None:  # a Zenoh thread: copy, hand over, return
             bridge.post(bridge.call, reg, handler, str(sample.key_expr), sample.payload.to_bytes())
 
-        sub = self._declare(reg, lambda: self._session.declare_subscriber(keyexpr, _direct(on_sample)))
+        origin = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
+        sub = self._declare(
+            reg,
+            lambda: self._session.declare_subscriber(
+                keyexpr, _direct(on_sample), allowed_origin=origin
+            ),
+        )
         reg.set_undeclare(sub.undeclare)
         return reg
 
@@ -260,7 +268,9 @@ class ZenohTransport:
             # there finalizes the query. If the loop is gone, it is finalized when freed here.
             bridge.post(self._on_query, reg, keyexpr, handler, query, str(query.key_expr), data)
 
-        queryable = self._declare(reg, lambda: self._session.declare_queryable(keyexpr, _direct(on_query)))
+        queryable = self._declare(
+            reg, lambda: self._session.declare_queryable(keyexpr, _direct(on_query))
+        )
         reg.set_undeclare(queryable.undeclare)
         return reg
 
@@ -356,9 +366,7 @@ class ZenohTransport:
             bridge.post(finish)
 
         try:
-            self._session.liveliness().get(
-                keyexpr, _direct(on_reply, on_done), timeout=timeout_s
-            )
+            self._session.liveliness().get(keyexpr, _direct(on_reply, on_done), timeout=timeout_s)
         except zenoh.ZError as exc:
             raise TransportError(f"{self.name}: cannot query tokens {keyexpr!r}: {exc}") from None
         try:

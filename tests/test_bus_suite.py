@@ -113,6 +113,24 @@ async def test_pubsub_delivers_by_wildcard(transports: TransportFactory, keys: K
     assert got["robots"] == {keys.pose(1), keys.claim(2)}
 
 
+async def test_remote_only_skips_own_publications(
+    transports: TransportFactory, keys: KeySpace
+) -> None:
+    me = await transports.make("me")
+    other = await transports.make("other")
+    heard: list[tuple[str, bytes]] = []
+    me.subscribe(
+        keys.all_poses(), lambda key, payload: heard.append((key, payload)), remote_only=True
+    )
+
+    async def publish_both() -> None:
+        await me.publish(keys.pose(1), b"mine")
+        await other.publish(keys.pose(2), b"theirs")
+
+    await eventually(lambda: (keys.pose(2), b"theirs") in heard, poke=publish_both, what="peer")
+    assert all(payload == b"theirs" for _, payload in heard)
+
+
 async def test_payload_bytes_arrive_intact(transports: TransportFactory, keys: KeySpace) -> None:
     a = await transports.make()
     b = await transports.make()
