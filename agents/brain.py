@@ -88,7 +88,7 @@ class PeerState:
     goal: Cell | None = None
     settled: bool = False
     pose_tick: int = -1
-    reserve: Reserve | None = None
+    reserve: Reserve | None = None  # the latest one taken into account
     reserve_at: float = -1e9  # local receive time (free mode)
     pose_at: float = -1e9
     inc: int = 0
@@ -149,6 +149,8 @@ class RobotBrain:
         self._step_started = 0.0
         self._intent: Step | None = None
         self._my_reserve: Reserve | None = None
+        # lockstep: the peers' latest reservations, taken into account when we commit their tick
+        self._proposals: dict[RobotId, Reserve] = {}
         self._blocked_ticks = 0
         self._yield_from: RobotId | None = None
         self._hold_ticks = 0
@@ -166,6 +168,7 @@ class RobotBrain:
         self._claim_path: tuple[Cell, ...] = ()
         self._waypoints: tuple[Cell, ...] = ()
         self._new_obstacles: list[Cell] = []
+        self._tick_obstacles: tuple[Cell, ...] = ()  # what the last pose told (and Reserve does)
         self._last_status_tick = -(10**9)
         self._last_mode = self.mode
         self._outbox: list[Message] = []
@@ -175,21 +178,24 @@ class RobotBrain:
     # -- the sans-I/O interface -----------------------------------------------------------
 
     def handle(self, msg: Message, now: float) -> None:
-        """Feed one received message (the brain's own publications are ignored)."""
+        """Feed one received message (the brain's own publications are ignored).
+
+        In lockstep a peer's Reserve of tick t is all the brain needs of it: it carries the
+        peer's state at t (cell, sensed obstacles, mode, claim, settledness) with its proposal,
+        and is taken into account at our commit of tick t, so that every decision of tick t+1
+        rests on the same messages in every process. Poses and goal claims are then for the
+        monitor and other observers; the brain ignores them.
+        """
         if isinstance(msg, Tick):
             self._on_tick(msg, now)
         elif isinstance(msg, Pose):
-            if msg.robot != self.robot and self._is_fresh(msg):
+            if not self.config.lockstep and msg.robot != self.robot and self._is_fresh(msg):
                 self._on_pose(msg, now)
         elif isinstance(msg, Reserve):
             if msg.robot != self.robot and self._is_fresh(msg):
-                peer = self._peer(msg.robot, msg.cell)
-                peer.reserve, peer.reserve_at = msg, now
-                if self._phase == "reserves" and msg.tick == self._tick:
-                    self._waiting.discard(msg.robot)
-                    self._try_commit(now)
+                self._on_reserve(msg, now)
         elif isinstance(msg, GoalClaim):
-            if msg.robot != self.robot and self._is_fresh(msg):
+            if not self.config.lockstep and msg.robot != self.robot and self._is_fresh(msg):
                 peer = self._peer(msg.robot, msg.path[0] if msg.path else None)
                 peer.goal = msg.goal
         elif isinstance(msg, SenseReply):
@@ -311,6 +317,34 @@ class RobotBrain:
             self._waiting.discard(msg.robot)
             self._try_decide(now)
 
+    def _on_reserve(self, msg: Reserve, now: float) -> None:
+        if not self.config.lockstep:
+            peer = self._peer(msg.robot, msg.cell)
+            peer.reserve, peer.reserve_at = msg, now
+            return
+        self._proposals[msg.robot] = msg
+        if msg.tick == self._tick and self._phase == "reserves":
+            self._waiting.discard(msg.robot)
+            self._try_commit(now)
+        elif msg.tick < self._tick or (msg.tick == self._tick and self._phase != "poses"):
+            # late: we settled that tick without it; what it says of the peer still holds
+            self._take_reserve(self._peer(msg.robot, msg.cell), msg, None)
+
+    def _take_reserve(self, peer: PeerState, res: Reserve, dst: Cell | None) -> None:
+        """Lockstep: a peer's Reserve of tick t, once that tick is settled. What it sensed and
+        covered joins M; it stands where the tick's resolution sent it (`dst`, or stays); its
+        claim, mode and settledness are those it proposed with."""
+        peer.reserve = res
+        if res.tick > peer.pose_tick + 1:  # we missed some of its reservations: its trail
+            for cell in res.trail:
+                self.model.mark_covered(cell)
+        peer.pose_tick = max(peer.pose_tick, res.tick)
+        self.model.mark_covered(res.cell)
+        self._bodies.discard(res.cell)  # a body we sensed there was this peer
+        self.model.merge_obstacles(res.obstacles)
+        peer.cell = dst if dst is not None else res.cell
+        peer.mode, peer.goal, peer.settled = res.mode, res.goal, res.settled
+
     def _on_sensed(
         self, cell: Cell, obstacles: tuple[Cell, ...], occupied: tuple[Cell, ...] = ()
     ) -> None:
@@ -323,9 +357,10 @@ class RobotBrain:
         r, c = cell
         around = {(r + dr, c + dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1)} - {cell}
         live = [self.peers[p] for p in self._team if p in self.peers]
-        explained = {p.cell for p in live} | {
-            p.reserve.next for p in live if p.reserve and p.reserve.next
-        }
+        explained = {p.cell for p in live}
+        for p in live:  # the world may answer us before or after it moves that peer
+            if p.reserve is not None:
+                explained |= {p.reserve.cell, p.reserve.next} - {None}
         self._bodies -= around
         self._bodies |= {o for o in occupied if o not in explained}
 
@@ -355,9 +390,8 @@ class RobotBrain:
         self._expected = {r for r in msg.robots if r != self.robot}
         self._team = set(self._expected)
         self._phase, self._phase_since = "poses", now
-        self._waiting = {
-            r for r in self._expected if r not in self.peers or self.peers[r].pose_tick < self._tick
-        }
+        # lockstep: the peers' states of this tick came with their reservations of the last one
+        self._waiting = set()
         early = self._early_pose
         self._early_pose = None
         pose = (
@@ -392,6 +426,7 @@ class RobotBrain:
         self._send(pose)
         self._was_settled = self._settled
         self._settled_steps = self._settled_steps + 1 if self._settled else 0
+        self._tick_obstacles = pose.obstacles
         self._new_obstacles = []
         return pose
 
@@ -405,9 +440,7 @@ class RobotBrain:
         self._waiting = {
             r
             for r in self._expected
-            if (peer := self.peers.get(r)) is None
-            or peer.reserve is None
-            or peer.reserve.tick != self._tick
+            if (res := self._proposals.get(r)) is None or res.tick != self._tick
         }
         self._try_commit(now)
 
@@ -592,6 +625,9 @@ class RobotBrain:
             mode=self.mode,
             ahead=ahead if self.mode in (BACKTRACKING, YIELDING) else (),
             goal_cost=round(self._goal_cost, 6) if self.goal is not None else 0.0,
+            obstacles=self._tick_obstacles,
+            trail=tuple(self.trail[-_TRAIL:]),
+            settled=self._settled,
         )
         self._send(self._my_reserve)
         if self.config.lockstep:
@@ -874,9 +910,9 @@ class RobotBrain:
             self._commit_free(now)
             return
         reserves = {
-            r: p.reserve
-            for r, p in self._others().items()
-            if p.reserve is not None and p.reserve.tick == self._tick
+            r: res
+            for r in sorted(self._team)
+            if (res := self._proposals.get(r)) is not None and res.tick == self._tick
         }
         reserves[self.robot] = self._my_reserve
         goal_winners = resolve_claims(
@@ -890,8 +926,14 @@ class RobotBrain:
             for r, res in reserves.items()
         }
         positions = {r: p.cell for r, p in self.peers.items()}
-        positions[self.robot] = self.cell
+        positions.update((r, res.cell) for r, res in reserves.items())
         granted = resolve_reservations(positions, proposals)
+        for r, res in reserves.items():
+            if r != self.robot:
+                peer = self._peer(r, res.cell)
+                self._take_reserve(peer, res, granted.get(r))
+                if res.goal is not None and goal_winners.get(res.goal) != r:
+                    peer.goal, peer.mode = None, IDLE  # it lost its claim: it re-plans
         if self.goal is not None and goal_winners.get(self.goal) != self.robot:
             self._event("claim_lost", goal=self.goal, to=goal_winners.get(self.goal))
             self._release_goal()

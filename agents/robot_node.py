@@ -298,7 +298,7 @@ class RobotNode:
         await self.check_unique_id()
         self.token = self.transport.declare_token(keys.alive(opts.robot, self.transport.zid))
         regs = [
-            *(  # what the brain uses; peers' Status messages are for the monitor
+            *(  # what the brain uses (in lockstep, reservations only); Status is for the monitor
                 subscribe_messages(
                     self.transport,
                     keys.all_of_kind(kind),
@@ -307,7 +307,7 @@ class RobotNode:
                     keys=keys,
                     remote_only=True,  # the brain ignores its own publications anyway
                 )
-                for kind in ("pose", "claim", "reserve")
+                for kind in (("reserve",) if opts.lockstep else ("pose", "claim", "reserve"))
             ),
             subscribe_messages(
                 self.transport, keys.world_tick(), self._on_message, drops=self.drops

@@ -72,7 +72,9 @@ class Reserve:
     """Robot `robot`, now at `cell`, proposes to enter `next` at tick `tick` (None: it stays).
 
     `goal` repeats its current claim and `ahead` the next cells of its path, so that one message
-    per robot and tick is enough to resolve every conflict of that tick.
+    per robot and tick is enough to resolve every conflict of that tick. It also repeats what its
+    Pose of the tick says to the other robots (`obstacles`, `trail`, `settled`): in lockstep a
+    robot decides on its peers' reservations alone.
     """
 
     TAG: ClassVar[str] = "reserve"
@@ -86,6 +88,9 @@ class Reserve:
     mode: str = SWEEPING
     ahead: tuple[Cell, ...] = ()
     goal_cost: float = 0.0  # planned path length to `goal` (the "improved" strategy bids with it)
+    obstacles: tuple[Cell, ...] = ()  # as in its Pose of this tick
+    trail: tuple[Cell, ...] = ()
+    settled: bool = False
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
