@@ -26,6 +26,7 @@ from __future__ import annotations
 import asyncio
 import functools
 import heapq
+import inspect
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import NoReturn
@@ -343,7 +344,9 @@ class InProcTransport:
         if not entry.reg.active or bridge.closed:
             return None
         try:
-            reply = await entry.handler(key, payload)  # type: ignore[operator]
+            reply = entry.handler(key, payload)  # type: ignore[operator]
+            if inspect.isawaitable(reply):
+                reply = await reply
         except Exception as exc:
             bridge.record(exc, entry.reg.description)
             return None

@@ -13,8 +13,9 @@ Interface (all handlers run on the event loop thread, never on a Zenoh thread)::
             # remote_only: not what this same transport publishes (a robot's own messages)
         async def query(key, payload, *, timeout_s) -> list[(key, payload)]
             # every matching server is asked; [] when nobody answers within timeout_s
-        def serve(keyexpr, handler: async (key, payload) -> bytes | None) -> Closeable
-            # a queryable; the handler's bytes go back to the querier, None means no reply
+        def serve(keyexpr, handler: (key, payload) -> bytes | None | Awaitable[...]) -> Closeable
+            # a queryable; the handler's bytes go back to the querier, None means no reply;
+            # a handler that answers at once is called without a task of its own
         def declare_token(key) -> Closeable                # liveliness token
         def watch_liveliness(keyexpr, handler: (key, alive: bool) -> None) -> Closeable
             # reports tokens that already exist (history) then every appearance/disappearance
@@ -56,6 +57,7 @@ Semantics common to both implementations:
 from __future__ import annotations
 
 import asyncio
+import inspect
 import logging
 from collections import deque
 from collections.abc import Awaitable, Callable, Coroutine
@@ -83,7 +85,8 @@ _log = logging.getLogger(__name__)
 _T = TypeVar("_T")
 
 SampleHandler = Callable[[str, bytes], None]
-QueryHandler = Callable[[str, bytes], Awaitable[bytes | None]]
+# A query handler answers at once (bytes, or None: no reply) or later (an awaitable of that).
+QueryHandler = Callable[[str, bytes], Awaitable[bytes | None] | bytes | None]
 LivelinessHandler = Callable[[str, bool], None]
 
 
@@ -319,17 +322,26 @@ def subscribe_messages(
 def serve_messages(
     transport: Transport,
     keyexpr: str,
-    handler: Callable[[str, Message], Awaitable[Message | None]],
+    handler: Callable[[str, Message], Awaitable[Message | None] | Message | None],
     *,
     drops: DropCounter,
 ) -> Closeable:
-    """Serve decoded requests; a request that does not decode is counted and not answered."""
+    """Serve decoded requests; a request that does not decode is counted and not answered.
 
-    async def on_query(key: str, payload: bytes) -> bytes | None:
+    `handler` answers at once (a message, or None for no reply) or returns an awaitable.
+    """
+
+    async def answer_later(reply: Awaitable[Message | None]) -> bytes | None:
+        msg = await reply
+        return None if msg is None else encode(msg)
+
+    def on_query(key: str, payload: bytes) -> Awaitable[bytes | None] | bytes | None:
         request = drops.decode(payload)
         if request is None:
             return None
-        reply = await handler(key, request)
+        reply = handler(key, request)
+        if inspect.isawaitable(reply):
+            return answer_later(reply)
         return None if reply is None else encode(reply)
 
     return transport.serve(keyexpr, on_query)

@@ -32,9 +32,10 @@ otherwise; clients need no listener, the router relays for them.
 from __future__ import annotations
 
 import asyncio
+import inspect
 import json
 import logging
-from collections.abc import Sequence
+from collections.abc import Awaitable, Sequence
 from pathlib import Path
 from typing import Any, Literal, NoReturn
 
@@ -286,23 +287,40 @@ class ZenohTransport:
         if not reg.active or self._bridge.closed:
             _drop_query(query)
             return
-        self._bridge.spawn(self._answer(reg, keyexpr, handler, query, key, data))
+        try:
+            reply = handler(key, data)
+        except Exception as exc:
+            self._bridge.record(exc, reg.description)
+            _drop_query(query)
+            return
+        if inspect.isawaitable(reply):
+            self._bridge.spawn(self._answer_later(reg, keyexpr, reply, query, key))
+        else:
+            self._answer(reg, keyexpr, reply, query, key)
 
-    async def _answer(
+    async def _answer_later(
         self,
         reg: Registration,
         keyexpr: str,
-        handler: QueryHandler,
+        pending: Awaitable[bytes | None],
         query: zenoh.Query,
         key: str,
-        data: bytes,
     ) -> None:
         try:
-            try:
-                reply = await handler(key, data)
-            except Exception as exc:
-                self._bridge.record(exc, reg.description)
-                return
+            reply = await pending
+        except Exception as exc:
+            self._bridge.record(exc, reg.description)
+            _drop_query(query)
+            return
+        except BaseException:  # cancelled (the transport is closing): the querier times out
+            _drop_query(query)
+            raise
+        self._answer(reg, keyexpr, reply, query, key)
+
+    def _answer(
+        self, reg: Registration, keyexpr: str, reply: object, query: zenoh.Query, key: str
+    ) -> None:
+        try:
             if reply is None or not reg.active or self._bridge.closed:
                 return
             if not isinstance(reply, bytes | bytearray | memoryview):

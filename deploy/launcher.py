@@ -35,7 +35,8 @@ from pathlib import Path
 from bus.codec import DropCounter
 from bus.keys import KeySpace
 from bus.router import free_tcp_port
-from bus.transport import Transport, subscribe_messages
+from bus.snapshot import fetch_model
+from bus.transport import Transport
 from deploy.scenario import Scenario, build_scenario, map_spec
 from sim_world.monitor import TeamMonitor
 
@@ -118,7 +119,8 @@ class Team:
         self.keys = KeySpace(config.namespace)
         self.processes: list[ProcessInfo] = []
         self._observer: Transport | None = None
-        self._model: TeamMonitor | None = None
+        self._coverage = 0.0
+        self._poller: asyncio.Task | None = None
         self._regs: list = []
         self.drops = DropCounter("launcher")
 
@@ -290,8 +292,6 @@ class Team:
     async def _open_observer(self) -> None:
         from bus.zenoh_transport import open_zenoh
 
-        s = self.config.scenario
-        self._model = TeamMonitor(s.grid_map.free, dict(enumerate(s.starts, start=1)))
         for _ in range(100):
             try:
                 self._observer = await open_zenoh(
@@ -302,23 +302,28 @@ class Team:
                 await asyncio.sleep(0.1)
         if self._observer is None:
             raise LaunchError(f"cannot connect to the router at {self.listen}")
-        model = self._model
-        self._regs.append(
-            subscribe_messages(
-                self._observer,
-                self.keys.all_poses(),
-                lambda _k, m: model.handle(m),
-                drops=self.drops,
-                keys=self.keys,
+        self._poller = asyncio.ensure_future(self._poll_coverage(self._observer))
+
+    async def _poll_coverage(self, observer: Transport, period_s: float = 0.2) -> None:
+        """Follow the coverage from the monitor's model snapshot, a few times a second (rather
+        than decoding every robot's every pose here too, on the cores the team runs on)."""
+        s = self.config.scenario
+        reachable = TeamMonitor(s.grid_map.free, dict(enumerate(s.starts, start=1))).reachable()
+        total = int(reachable.sum()) or 1
+        while True:
+            model = await fetch_model(
+                observer, self.keys.monitor_model(), 0, timeout_s=1.0, drops=self.drops
             )
-        )
+            if model is not None and model[0].shape == reachable.shape:
+                self._coverage = max(self._coverage, int((model[0] & reachable).sum()) / total)
+            await asyncio.sleep(period_s)
 
     # -- watching ---------------------------------------------------------------------------
 
     @property
     def coverage(self) -> float:
-        """Coverage so far, as the robots report it."""
-        return self._model.coverage() if self._model is not None else 0.0
+        """Coverage so far, as the monitor knows it (updated five times a second)."""
+        return self._coverage
 
     async def wait_until(self, *, coverage: float, timeout_s: float = 120.0) -> float:
         deadline = time.monotonic() + timeout_s
@@ -393,6 +398,9 @@ class Team:
     # -- stopping -----------------------------------------------------------------------------
 
     async def close(self) -> None:
+        if self._poller is not None:
+            self._poller.cancel()
+            await asyncio.wait({self._poller}, timeout=1.0)  # bounded, whatever it was doing
         for reg in self._regs:
             reg.close()
         if self._observer is not None:

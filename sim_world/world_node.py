@@ -97,7 +97,7 @@ class WorldServer:
 
     # -- queries --------------------------------------------------------------------------
 
-    async def on_sense(self, _key: str, msg: Message) -> Message | None:
+    def on_sense(self, _key: str, msg: Message) -> Message | None:
         if not isinstance(msg, SenseRequest):
             self.drops.count("wrong_message", f"{msg.TAG} on world/sense")
             return None
@@ -144,7 +144,7 @@ class WorldServer:
             tick=self.tick,
         )
 
-    async def on_move(self, _key: str, msg: Message) -> Message | None:
+    def on_move(self, _key: str, msg: Message) -> Message | None:
         if not isinstance(msg, MoveRequest):
             self.drops.count("wrong_message", f"{msg.TAG} on world/move")
             return None
@@ -200,7 +200,7 @@ class WorldServer:
         self._last_reply[msg.robot] = (msg.inc, msg.seq, reply)
         return reply
 
-    async def on_info(self, _key: str, _msg: Message) -> Message | None:
+    def on_info(self, _key: str, _msg: Message) -> Message | None:
         return self.info()
 
     def info(self) -> WorldInfo:

@@ -222,6 +222,21 @@ async def test_query_gets_the_reply(transports: TransportFactory, keys: KeySpace
     assert seen[-1] == (keys.world_sense(), b"where")
 
 
+async def test_a_handler_may_answer_at_once(transports: TransportFactory, keys: KeySpace) -> None:
+    server = await transports.make("server")
+    client = await transports.make("client")
+    server.serve(keys.world_move(), lambda key, payload: b"now:" + payload)
+    server.serve(keys.world_sense(), lambda key, payload: None)  # no reply
+    replies: list[tuple[str, bytes]] = []
+
+    async def ask() -> None:
+        replies[:] = await client.query(keys.world_move(), b"go", timeout_s=1.0)
+
+    await eventually(lambda: bool(replies), poke=ask, what="a reply")
+    assert replies == [(keys.world_move(), b"now:go")]
+    assert await client.query(keys.world_sense(), b"?", timeout_s=0.3) == []
+
+
 async def test_query_asks_every_server(transports: TransportFactory, keys: KeySpace) -> None:
     """Two servers, same key: both replies come back (Zenoh's default would merge them)."""
     client = await transports.make()

@@ -297,7 +297,6 @@ async def test_garbage_published_into_a_running_team_is_counted_and_survived(
         finally:
             stop.set()
             sent = await flood
-        launcher_drops = team.drops.as_dict()
     assert sent > 0
     assert_team_done(outcome)
     dropped = outcome.result["dropped"]
@@ -311,9 +310,6 @@ async def test_garbage_published_into_a_running_team_is_counted_and_survived(
         "sender_mismatch",
     ):
         assert dropped.get(reason, 0) > 0, f"monitor counted no {reason}: {dropped}"
-    # the launcher's own observer (poses only, in this process) counted them as well
-    assert launcher_drops.get("malformed", 0) > 0, launcher_drops
-    assert launcher_drops.get("sender_mismatch", 0) > 0, launcher_drops
     for robot in range(1, FIG6_ROBOTS + 1):  # every robot kept running until the verdict
         assert "Traceback" not in (tmp_path / "logs" / f"robot{robot}.log").read_text()
 
