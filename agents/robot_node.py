@@ -46,6 +46,12 @@ from bus.snapshot import fetch_model, serve_model
 from bus.transport import Transport, publish_message, query_messages, subscribe_messages
 
 log = logging.getLogger("sweepteam.robot")
+
+
+def _urgency(msg: Message) -> int:
+    return 0 if isinstance(msg, Reserve | MoveRequest) else 1
+
+
 # Brain events that mean a deadline was missed or the clock jumped: why a lockstep run over Zenoh
 # can leave the paths of `sweepteam sim` for the same seed. Logged, so a divergence is explained.
 _LOGGED_EVENTS = frozenset({"phase_timeout", "tick_overrun", "world_restarted", "rejoin"})
@@ -168,7 +174,8 @@ class RobotNode:
 
     def _flush(self) -> None:
         assert self.brain is not None
-        for msg in self.brain.drain_outbox():
+        # what the peers and the world wait for goes first; poses and claims are for observers
+        for msg in sorted(self.brain.drain_outbox(), key=_urgency):
             self._out.put_nowait(msg)
         for event in self.brain.drain_events():  # the monitor rebuilds events from the wire
             if event.get("event") in _LOGGED_EVENTS:
@@ -243,7 +250,9 @@ class RobotNode:
             self.brain.tick(now)
             self._flush()
             last = self.now()
-            await asyncio.sleep(opts.tick_period_s)
+            # lockstep: the clock only re-sends and times phases out (0.1 s, 1 s), the world's
+            # messages drive the rest; free mode steps on it
+            await asyncio.sleep(opts.tick_period_s if not opts.lockstep else 0.05)
         stop.set()
 
     async def _fence(self, stalled_s: float) -> None:

@@ -36,7 +36,7 @@ from bus.codec import DropCounter
 from bus.keys import KeySpace
 from bus.router import free_tcp_port
 from bus.snapshot import fetch_model
-from bus.transport import Transport
+from bus.transport import Transport, TransportError
 from deploy.scenario import Scenario, build_scenario, map_spec
 from sim_world.monitor import TeamMonitor
 
@@ -310,10 +310,13 @@ class Team:
         s = self.config.scenario
         reachable = TeamMonitor(s.grid_map.free, dict(enumerate(s.starts, start=1))).reachable()
         total = int(reachable.sum()) or 1
-        while True:
-            model = await fetch_model(
-                observer, self.keys.monitor_model(), 0, timeout_s=1.0, drops=self.drops
-            )
+        while self._poller is not None:  # (Python 3.11's wait_for may swallow a cancel)
+            try:
+                model = await fetch_model(
+                    observer, self.keys.monitor_model(), 0, timeout_s=1.0, drops=self.drops
+                )
+            except TransportError:  # closing
+                return
             if model is not None and model[0].shape == reachable.shape:
                 self._coverage = max(self._coverage, int((model[0] & reachable).sum()) / total)
             await asyncio.sleep(period_s)
@@ -399,8 +402,9 @@ class Team:
 
     async def close(self) -> None:
         if self._poller is not None:
-            self._poller.cancel()
-            await asyncio.wait({self._poller}, timeout=1.0)  # bounded, whatever it was doing
+            poller, self._poller = self._poller, None
+            poller.cancel()
+            await asyncio.wait({poller}, timeout=1.5)  # bounded, whatever it was doing
         for reg in self._regs:
             reg.close()
         if self._observer is not None:

@@ -4,8 +4,9 @@ Serves `world/sense` (the 8 neighbours of the asking robot's cell; the first que
 places its body at its start) and `world/move` (validated moves, every refusal counted), and
 `world/info` (what the world is, never the map itself). In lockstep mode it is the clock: it
 publishes `Tick(t)` for the robots taking part, waits until each has sent its move of tick t (or
-the tick deadline passes: a silent robot is skipped, not waited for forever), publishes the
-tick's `WorldLog`, then starts tick t+1. In free mode moves are applied as they come.
+the tick deadline passes: a silent robot is skipped, not waited for forever), then starts tick
+t+1 and only then publishes tick t's `WorldLog` (the monitor's, off the robots' critical path).
+In free mode moves are applied as they come.
 """
 
 from __future__ import annotations
@@ -302,11 +303,15 @@ class WorldServer:
         self._clock_running = True
         t0 = self._clock_start = time.monotonic()
         first_tick = self.tick
+        done_log: WorldLog | None = None  # the last tick's log goes out after the next tick
         while not stop.is_set() and not self.finished.is_set():
             if self.options.max_ticks and self.tick >= self.options.max_ticks:
                 break
             robots = self.participants()
             if not robots:  # nobody to tick for (all dead, or our link is down): do not spin
+                if done_log is not None:
+                    await publish_message(self.transport, self.keys.world_log(), done_log)
+                    done_log = None
                 await asyncio.sleep(0.05)
                 continue
             self._waiting = set(robots)
@@ -315,6 +320,9 @@ class WorldServer:
                 robot=WORLD_ID, seq=self._next_seq(), inc=self.inc, tick=self.tick, robots=robots
             )
             await publish_message(self.transport, self.keys.world_tick(), tick_msg)
+            if done_log is not None:  # the robots are on their way: now the monitor's log
+                await publish_message(self.transport, self.keys.world_log(), done_log)
+                done_log = None
             deadline = time.monotonic() + self.options.tick_timeout_s
             while self._waiting and not stop.is_set():
                 remaining = deadline - time.monotonic()
@@ -338,11 +346,13 @@ class WorldServer:
                     )
                 except TimeoutError:
                     await publish_message(self.transport, self.keys.world_tick(), tick_msg)
-            await self._publish_log()
+            done_log = self._log_entry()
             self.world.end_tick()
             self.tick += 1
             elapsed = time.monotonic() - t0
             self.ticks_per_s = (self.tick - first_tick) / elapsed if elapsed > 0 else 0.0
+        if done_log is not None:
+            await publish_message(self.transport, self.keys.world_log(), done_log)
 
     async def run_free(self, stop: asyncio.Event) -> None:
         while not stop.is_set() and not self.finished.is_set():
@@ -351,6 +361,10 @@ class WorldServer:
             await self._publish_log()
 
     async def _publish_log(self) -> None:
+        await publish_message(self.transport, self.keys.world_log(), self._log_entry())
+
+    def _log_entry(self) -> WorldLog:
+        """This tick's moves (applied and refused) and the positions after them."""
         entry = WorldLog(
             seq=self._next_seq(),
             inc=self.inc,
@@ -363,7 +377,7 @@ class WorldServer:
             elapsed_s=round(time.monotonic() - self._clock_start, 6),
         )
         self._moves, self._refused, self._reasons = [], [], []
-        await publish_message(self.transport, self.keys.world_log(), entry)
+        return entry
 
     async def run(self, stop: asyncio.Event) -> None:
         keys, drops = self.keys, self.drops
