@@ -330,6 +330,7 @@ class MonitorServer:
             with Progress(
                 grid_map.free_cells, label=f"{grid_map.name}", enabled=self.options.progress
             ) as bar:
+                refreshed_at = 0.0
                 while not stop.is_set():
                     await asyncio.sleep(0.05)
                     bar.update(
@@ -337,11 +338,13 @@ class MonitorServer:
                         tick=self.last_tick,
                         robots=len(self.model.robots),
                     )
-                    if (
+                    now = time.monotonic()
+                    if now - refreshed_at >= 0.25 and (
                         len(self.model.robots) < len(self.info.robots)
-                        or not starts
+                        or not self.model.robots
                         or self._all_dead_since
                     ):
+                        refreshed_at = now  # who joined where (a few times a second at most)
                         self._world_answers = await self._refresh_starts()
                     reason = self.verdict()
                     if reason is not None:
