@@ -4,8 +4,9 @@ command line can list them without loading the planner.
 - paper: the algorithm as published, with DESIGN.md's decisions;
 - greedy: the baseline every reviewer asks for: nearest uncovered cell, no boustrophedon order,
   no corner detection;
-- improved: ours: Warnsdorff sweep steps, goals to the closest bidder, and goals left to a
-  sweeping robot that is nearer to them.
+- improved: ours: Warnsdorff sweep steps on the known model (an unsensed neighbour counts half a
+  way on; a small enclosed side of a split is swept first), goals to the closest bidder, and
+  goals left to a sweeping robot that is nearer to them.
 """
 
 STRATEGIES = ("paper", "greedy", "improved")

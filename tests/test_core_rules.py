@@ -27,7 +27,15 @@ from agents.core.backtracking import (
     is_backtracking_point,
     sweeping_exclusion,
 )
-from agents.core.boustrophedon import next_boustrophedon_cell
+from agents.core.boustrophedon import (
+    enclosed_size,
+    expected_ways,
+    is_sensed,
+    next_boustrophedon_cell,
+    next_tidy_cell,
+    small_side_first,
+    uncovered_sides,
+)
 from agents.core.following import (
     route_steps,
     segment_distance,
@@ -400,6 +408,147 @@ def test_boustrophedon_sweeps_a_room_in_columns() -> None:
         model.mark_covered(nxt)
         cells.append(nxt)
     assert cells == [(3, 1), (2, 1), (1, 1), (1, 2), (2, 2), (3, 2), (3, 3), (2, 3), (1, 3)]
+
+
+# -- the "improved" sweep step ---------------------------------------------------------------
+
+# S stands where the uncovered cells fall apart: a small side of 6 cells to the west (2 wide,
+# 3 high) and a larger one of 14 to the east.
+SPLIT_ROOM = """
+############
+#..c.......#
+#..S.......#
+#..#########
+############
+"""
+
+
+def test_is_sensed_means_next_to_a_covered_cell() -> None:
+    model, _, _ = draw(SPLIT_ROOM)
+    assert is_sensed(model, (1, 4))  # beside c
+    assert is_sensed(model, (3, 2))  # diagonal to S
+    assert not is_sensed(model, (2, 5))  # two cells from anything covered
+
+
+def test_expected_ways_counts_an_unsensed_neighbour_as_half() -> None:
+    model, _, _ = draw(SPLIT_ROOM)
+    # east of S: (1,4) sensed, (2,5) not, (3,4) a wall
+    assert expected_ways(model, (2, 4)) == 1.5
+    # west of S: (1,2) and (3,2) sensed, (2,1) not
+    assert expected_ways(model, (2, 2)) == 2.5
+
+
+@pytest.mark.parametrize(
+    ("drawing", "expected"),
+    [
+        pytest.param(SPLIT_ROOM, 2, id="split_room"),
+        pytest.param(
+            """
+            ...
+            .S.
+            ...
+            """,
+            1,
+            id="open_floor",
+        ),
+        pytest.param(
+            """
+            ...
+            .S#
+            .#.
+            """,
+            1,
+            id="north_and_west_joined_by_their_corner",
+        ),
+        pytest.param(
+            """
+            #..
+            .S#
+            .#.
+            """,
+            2,
+            id="north_and_west_apart",
+        ),
+        pytest.param(
+            """
+            #c#
+            #S#
+            #c#
+            """,
+            0,
+            id="nothing_uncovered",
+        ),
+    ],
+)
+def test_uncovered_sides(drawing: str, expected: int) -> None:
+    model, s, _ = draw(drawing)
+    assert s is not None
+    assert uncovered_sides(model, s) == expected
+
+
+def test_enclosed_size_stops_at_the_limit() -> None:
+    model, _, _ = draw(SPLIT_ROOM)
+    assert enclosed_size(model, (2, 2), limit=30) == 6
+    assert enclosed_size(model, (2, 4), limit=30) == 14
+    assert enclosed_size(model, (2, 4), limit=14) is None
+    assert enclosed_size(model, (2, 4), limit=15) == 14
+
+
+def test_small_side_first_takes_the_smaller_enclosed_side() -> None:
+    model, s, _ = draw(SPLIT_ROOM)
+    assert s is not None
+    east, west = (2, 4), (2, 2)
+    assert small_side_first(model, s, [east, west]) == west
+    assert small_side_first(model, s, [east, west], limit=10) == west  # east is not enclosed
+    assert small_side_first(model, s, [east, west], limit=5) is None
+
+
+def test_small_side_first_needs_a_split() -> None:
+    model, s, _ = draw(
+        """
+        #####
+        #...#
+        #.S.#
+        #####
+        """
+    )
+    assert s is not None
+    assert small_side_first(model, s, [(1, 2), (2, 3), (2, 1)]) is None
+
+
+def test_tidy_step_sweeps_the_small_side_before_warnsdorff() -> None:
+    model, s, _ = draw(SPLIT_ROOM)
+    assert s is not None
+    # Warnsdorff alone would go east (1.5 ways on against 2.5), Alg. 2 east too.
+    assert next_boustrophedon_cell(model, s) == (2, 4)
+    assert next_tidy_cell(model, s) == (2, 2)
+
+
+def test_tidy_step_prefers_the_fewest_ways_on_and_skips_occupied_cells() -> None:
+    model, s, _ = draw(
+        """
+        #####
+        ###.#
+        #.S.#
+        #####
+        """
+    )
+    assert s is not None
+    # both sides are enclosed: the west one (1 cell) first; with it occupied, the east one
+    assert next_tidy_cell(model, s) == (2, 1)
+    assert next_tidy_cell(model, s, {(2, 1)}) == (2, 3)
+    assert next_tidy_cell(model, s, {(2, 1), (2, 3)}) is None
+    model, s, _ = draw(
+        """
+        ......
+        ..S...
+        ......
+        """
+    )
+    assert s is not None
+    # open floor, no split: north and south have 2 sensed ways on, east and west 2 sensed and
+    # one unsensed (2.5); the order N, S, E, W breaks the tie
+    assert next_tidy_cell(model, s) == (0, 2)
 
 
 # -- Eq. 4 exclusions ------------------------------------------------------------------------

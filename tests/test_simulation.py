@@ -307,6 +307,20 @@ def test_random_one_cell_maze_is_covered_safely(seed: int) -> None:
     check_mission(outcome, probe, np.asarray(grid_map.free))
 
 
+@pytest.mark.parametrize("seed", range(0, 30, 3))
+def test_improved_strategy_covers_random_maps_safely(seed: int) -> None:
+    grid_map, starts = random_case(seed)
+    outcome, probe = run(grid_map, starts, SimOptions(strategy="improved"))
+    check_mission(outcome, probe, np.asarray(grid_map.free))
+
+
+@pytest.mark.parametrize("seed", range(0, 12, 3))
+def test_improved_strategy_covers_one_cell_mazes_safely(seed: int) -> None:
+    grid_map, starts = maze_case(seed)
+    outcome, probe = run(grid_map, starts, SimOptions(strategy="improved"))
+    check_mission(outcome, probe, np.asarray(grid_map.free))
+
+
 def test_random_cases_span_team_sizes_and_need_backtracking() -> None:
     sizes = {len(random_case(seed)[1]) for seed in range(30)}
     assert sizes == set(range(1, 9))
@@ -547,3 +561,16 @@ def test_builtin_figures(name: str, robots: int, placement: str) -> None:
     )
     # The paper's own Fig. 5 lengths (383.91 + 416.63 on a 30x30 room) are an overlap near 1.36.
     assert result["overlap"] <= 1.35, f"{name}: overlap {result['overlap']}"
+
+
+def test_improved_strategy_meets_the_issue_target_on_the_warehouse() -> None:
+    # Issue 5: overlap <= 1.10 and makespan <= 1.15 x ideal with 4 robots (corners: 1.073, 1.089;
+    # the paper's strategy 1.167, 1.191). The sweep experiment reports every map and placement.
+    scenario = build_scenario("warehouse", robots=4, placement="corners")
+    result = simulate(
+        scenario.grid_map, list(scenario.starts), SimOptions(strategy="improved")
+    ).result
+    assert result["coverage"] == 1.0
+    assert result["collisions"] == 0
+    assert result["overlap"] <= 1.10
+    assert result["makespan"] <= 1.15 * result["lower_bound"] / 4

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Collection
+import math
+from collections.abc import Collection, Sequence
 
 from agents.core.grid import BOUSTROPHEDON_PRIORITY, Cell, CoverageModel
 
@@ -23,30 +24,114 @@ def next_boustrophedon_cell(
     return None
 
 
+# "improved" sweep steps (next_tidy_cell). An uncovered cell nobody has sensed yet may still turn
+# out to be a wall, so Warnsdorff's degree counts it as this much of a way on; a sensed one
+# certainly has to be covered. Any weight in (0, 1) gives the same steps on the built-in maps
+# (office 1.166 -> 1.147 overlap, cave 1.166 -> 1.157, 4 robots, 20 placements).
+UNSENSED_WAY_WEIGHT = 0.5
+# A side of a split smaller than this is swept first (cave 1.157 -> 1.146; 100 or 300 no better).
+SMALL_SIDE_CELLS = 30
+
+# The 8-ring around a cell, clockwise from north: the 4-neighbours at the even indices.
+_RING = ((-1, 0), (-1, 1), (0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1))
+
+
 def next_tidy_cell(
     model: CoverageModel, cell: Cell, occupied: Collection[Cell] = ()
 ) -> Cell | None:
-    """The "improved" strategy's step: among the unblocked 4-neighbours, the one with the fewest
-    uncovered 4-neighbours of its own (Warnsdorff's rule), ties in Alg. 2's order N, S, E, W.
+    """The "improved" strategy's step: Warnsdorff's rule on the known model.
 
-    A cell with few ways on is a pocket that the sweep would otherwise leave behind as a
-    fragment, to be fetched later by a backtracking trip; taking it now costs nothing.
+    Where the uncovered cells around `cell` fall apart into separate sides and one side is a
+    small enclosed part, step into it (`small_side_first`): swept now it costs a step or two back,
+    left behind it costs a backtracking trip later. Otherwise take the unblocked 4-neighbour with
+    the fewest ways on (`expected_ways`), ties in Alg. 2's order N, S, E, W: a cell with few ways
+    on is a pocket that the sweep would otherwise leave behind as a fragment.
     """
     r, c = cell
+    candidates = [
+        n
+        for n in ((r + dr, c + dc) for dr, dc in BOUSTROPHEDON_PRIORITY)
+        if model.is_uncovered(n) and n not in occupied
+    ]
+    if len(candidates) > 1:
+        small = small_side_first(model, cell, candidates, SMALL_SIDE_CELLS)
+        if small is not None:
+            return small
     best: Cell | None = None
-    best_degree = 5
+    best_ways = math.inf
+    for n in candidates:
+        ways = expected_ways(model, n)
+        if ways < best_ways:
+            best, best_ways = n, ways
+    return best
+
+
+def expected_ways(model: CoverageModel, cell: Cell) -> float:
+    """Warnsdorff's degree of `cell`: its uncovered 4-neighbours, a sensed one counting 1 and an
+    unsensed one UNSENSED_WAY_WEIGHT (it may be a wall nobody has seen yet)."""
+    r, c = cell
+    ways = 0.0
     for dr, dc in BOUSTROPHEDON_PRIORITY:
         n = (r + dr, c + dc)
-        if not model.is_uncovered(n) or n in occupied:
-            continue
-        degree = sum(
-            1
-            for er, ec in BOUSTROPHEDON_PRIORITY
-            if (n[0] + er, n[1] + ec) != cell and model.is_uncovered((n[0] + er, n[1] + ec))
-        )
-        if degree < best_degree:
-            best, best_degree = n, degree
-    return best
+        if model.is_uncovered(n):
+            ways += 1.0 if is_sensed(model, n) else UNSENSED_WAY_WEIGHT
+    return ways
+
+
+def is_sensed(model: CoverageModel, cell: Cell) -> bool:
+    """Some robot has stood next to `cell` (8-neighbour sensing), so whether it is free is known:
+    every covered cell was stood on, and what its robot sensed there is in the model."""
+    r, c = cell
+    return any(model.is_covered((r + dr, c + dc)) for dr, dc in _RING)
+
+
+def uncovered_sides(model: CoverageModel, cell: Cell) -> int:
+    """How many separate groups the uncovered 4-neighbours of `cell` form, two of them joined
+    when the corner cell between them is uncovered too. More than one: `cell` splits the
+    uncovered cells around it (they may still meet further away)."""
+    r, c = cell
+    ring = [model.is_uncovered((r + dr, c + dc)) for dr, dc in _RING]
+    sides = ring[0::2]
+    count = sum(sides)
+    if count <= 1:
+        return count
+    joins = sum(1 for i in range(4) if sides[i] and sides[(i + 1) % 4] and ring[2 * i + 1])
+    return 1 if joins == 4 else count - joins
+
+
+def small_side_first(
+    model: CoverageModel, cell: Cell, candidates: Sequence[Cell], limit: int = SMALL_SIDE_CELLS
+) -> Cell | None:
+    """The candidate whose uncovered part is the smallest enclosed one (fewer than `limit`
+    cells, cut off from the others), when `cell` splits the cells around it; else None.
+
+    Going into the small side first, the robot comes back out a few cells from where it went
+    in and sweeps on; going the other way leaves the small side for a backtracking trip.
+    """
+    if uncovered_sides(model, cell) < 2:
+        return None
+    best: tuple[int, int] | None = None
+    for i, n in enumerate(candidates):
+        size = enclosed_size(model, n, limit)
+        if size is not None and (best is None or (size, i) < best):
+            best = (size, i)
+    return candidates[best[1]] if best is not None else None
+
+
+def enclosed_size(model: CoverageModel, start: Cell, limit: int) -> int | None:
+    """The number of uncovered cells 4-connected to `start` when it is below `limit`, else None
+    (the search stops after `limit` cells, so it costs at most that much)."""
+    seen = {start}
+    stack = [start]
+    while stack:
+        r, c = stack.pop()
+        for n in ((r - 1, c), (r + 1, c), (r, c + 1), (r, c - 1)):
+            if n not in seen and model.is_uncovered(n):
+                if len(seen) + 1 >= limit:
+                    return None
+                seen.add(n)
+                stack.append(n)
+    return len(seen)
 
 
 def next_greedy_cell(
