@@ -391,8 +391,10 @@ async def _run_bus_case(case: BusCase, out_dir: Path, *, queries: int) -> dict[s
             coverage=min(0.5, (case.robots * 3 + 5) / free_cells), timeout_s=120.0
         )
         started_s = time.perf_counter() - t0
-        latency = await _sense_latency(team, queries)
-        latency["during_run"] = team.monitor.returncode() is None
+        latency: dict[str, Any] | None = None
+        if queries:
+            latency = await _sense_latency(team, queries)
+            latency["during_run"] = team.monitor.returncode() is None
         robot_pid = team.process("robot", 1).pid
         robot_rss = _vm_rss_mb(robot_pid)
         team_rss = [_vm_rss_mb(p.pid) for p in team.processes if p.returncode() is None]
@@ -442,10 +444,17 @@ def run_bus_bench(
             if out_dir is not None
             else Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="sweepteam-bench-")))
         )
-        with Progress(len(cases) * 2, label="bench bus", enabled=progress) as bar:
+        # The sense probe loads the team it measures: in the full bench it gets a run of its
+        # own (the first case again), so that the tick rates are those of undisturbed runs.
+        probe_apart = not quick
+        with Progress(len(cases) * 2 + probe_apart, label="bench bus", enabled=progress) as bar:
             for i, case in enumerate(cases):
                 bus = asyncio.run(
-                    _run_bus_case(case, base / f"bus-{case.map}-{case.robots}", queries=queries)
+                    _run_bus_case(
+                        case,
+                        base / f"bus-{case.map}-{case.robots}",
+                        queries=0 if probe_apart else queries,
+                    )
                 )
                 bar.update(2 * i + 1, case=f"{case.map}/{case.robots}")
                 # The same scenario in-process for the same number of ticks: the baseline.
@@ -465,6 +474,13 @@ def run_bus_bench(
                 )
                 bar.update(2 * i + 2, case=f"{case.map}/{case.robots} sim")
                 rows.append(_bus_row(bus, sim))
+            if probe_apart:
+                probe = asyncio.run(
+                    _run_bus_case(cases[0], base / "bus-sense-probe", queries=queries)
+                )
+                rows[0]["sense"] = probe["sense"]
+                rows[0]["ticks_per_s_while_probed"] = probe["ticks_per_s"]
+                bar.update(len(cases) * 2 + 1, case="sense probe")
     return {
         "mode": "lockstep",
         "placement": "corners",
@@ -633,7 +649,7 @@ def _format_bus(bus: dict[str, Any]) -> list[str]:
         f"{'robot MB':>8} {'team MB':>8}",
     ]
     for r in bus["cases"]:
-        s = r["sense"]
+        s = r["sense"] or {}
         lines.append(
             f"{r['map']:>5} {r['robots']:>3} {r['ticks']:>6} "
             f"{100 * (r['coverage'] or 0):>5.1f}% {_fmt(r['ticks_per_s'], '.1f'):>8} "
@@ -641,7 +657,7 @@ def _format_bus(bus: dict[str, Any]) -> list[str]:
             f"{_fmt(r['messages_per_s'], '.0f'):>8} "
             f"{_fmt(r['messages_per_tick_per_robot'], '.2f'):>8} "
             f"{_fmt(r['sim_messages_per_tick_per_robot'], '.2f'):>6} "
-            f"{_fmt(s['p50_ms'], '.2f'):>9} {_fmt(s['p99_ms'], '.2f'):>7} "
+            f"{_fmt(s.get('p50_ms'), '.2f'):>9} {_fmt(s.get('p99_ms'), '.2f'):>7} "
             f"{_fmt(r['robot_rss_mb'], '.0f'):>8} {_fmt(r['team_rss_mb'], '.0f'):>8}"
             + ("" if r["verdict"] == "finished" else f"  ({r['verdict']} after {r['cap_s']:.0f} s)")
             + (
@@ -655,8 +671,8 @@ def _format_bus(bus: dict[str, Any]) -> list[str]:
         "in one process for the same ticks; msg/t/r: robot broadcasts per tick per robot (sim: "
         "the same tags in the simulator)",
         f"sense: {bus['sense_queries']} world/sense queries for robot 1 from our own Zenoh "
-        "client while the team runs; robot MB: VmRSS of robot 1 mid-run; team MB: every "
-        "process of the team",
+        "client while a team runs (the full bench: in a run of the first case of its own); "
+        "robot MB: VmRSS of robot 1 mid-run; team MB: every process of the team",
     ]
     return lines
 
