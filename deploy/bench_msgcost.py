@@ -1,0 +1,132 @@
+"""What one received Zenoh message costs a Python process, in CPU: `python -m deploy.bench_msgcost`.
+
+A publisher process sends Reserve-sized messages (bursts of 4, as four robots do in a tick) through
+a router; a subscriber process measures its own CPU time (all threads, zenoh's included) per
+message received, three ways: a bare zenoh-python callback; the same callback handing every
+message to an asyncio loop (`call_soon_threadsafe`); and our whole receiving path
+(`bus.zenoh_transport` + `subscribe_messages`: copy, hand-over, strict decode, handler).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import subprocess
+import sys
+import time
+
+from bus.router import free_tcp_port
+
+KEYEXPR = "msgcost/v1/robot/*/reserve"
+SECONDS = 4.0
+
+
+def _session(endpoint: str):
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", f'["{endpoint}"]')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return zenoh.open(conf)
+
+
+def subscribe(endpoint: str, way: str) -> None:
+    """Count messages for SECONDS after a warm-up; print CPU microseconds per message."""
+    import zenoh
+
+    async def main() -> None:
+        loop = asyncio.get_running_loop()
+        count = [0]
+
+        def bump() -> None:
+            count[0] += 1
+
+        if way == "stack":
+            from bus.codec import DropCounter
+            from bus.keys import KeySpace
+            from bus.transport import subscribe_messages
+            from bus.zenoh_transport import open_zenoh
+
+            keys = KeySpace("msgcost")
+            transport = await open_zenoh(mode="client", connect=[endpoint], name="msgcost")
+            subscribe_messages(
+                transport,
+                keys.all_of_kind("reserve"),
+                lambda _k, _m: bump(),
+                drops=DropCounter("msgcost"),
+                keys=keys,
+            )
+        else:
+            session = _session(endpoint)
+
+            def on_sample(sample: zenoh.Sample) -> None:
+                sample.payload.to_bytes()
+                str(sample.key_expr)
+                if way == "raw":
+                    count[0] += 1
+                else:
+                    loop.call_soon_threadsafe(bump)
+
+            session.declare_subscriber(KEYEXPR, zenoh.handlers.Callback(on_sample, indirect=False))
+        await asyncio.sleep(1.5)
+        cpu0, n0 = time.process_time(), count[0]
+        await asyncio.sleep(SECONDS)
+        n = count[0] - n0
+        us = (time.process_time() - cpu0) / n * 1e6 if n else float("nan")
+        print(f"{way:>6}: {n} messages, {us:.0f} us CPU per message received", flush=True)
+
+    asyncio.run(main())
+
+
+def publish(endpoint: str) -> None:
+    from bus.codec import encode
+    from bus.schemas import Reserve
+
+    session = _session(endpoint)
+    publisher = session.declare_publisher("msgcost/v1/robot/1/reserve")
+    end, seq = time.monotonic() + SECONDS + 2.5, 0
+    while time.monotonic() < end:
+        for _ in range(4):
+            seq += 1
+            publisher.put(
+                encode(
+                    Reserve(
+                        robot=1,
+                        seq=seq,
+                        tick=seq,
+                        cell=(3, 4),
+                        next=(3, 5),
+                        obstacles=((1, 2),),
+                        trail=((3, 1), (3, 2), (3, 3), (3, 4)),
+                    )
+                )
+            )
+        time.sleep(0.002)
+
+
+def main() -> int:
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    me = [sys.executable, "-m", "deploy.bench_msgcost"]
+    router = subprocess.Popen(
+        [sys.executable, "-m", "bus.router", "--listen", endpoint], stdout=subprocess.DEVNULL
+    )
+    try:
+        time.sleep(1.5)
+        for way in ("raw", "loop", "stack"):
+            sub = subprocess.Popen([*me, "--subscribe", endpoint, way])
+            time.sleep(0.5)
+            subprocess.run([*me, "--publish", endpoint], check=True)
+            sub.wait(timeout=30)
+    finally:
+        router.terminate()
+        router.wait(timeout=10)
+    return 0
+
+
+if __name__ == "__main__":
+    if len(sys.argv) >= 3 and sys.argv[1] == "--subscribe":
+        subscribe(sys.argv[2], sys.argv[3])
+    elif len(sys.argv) >= 3 and sys.argv[1] == "--publish":
+        publish(sys.argv[2])
+    else:
+        sys.exit(main())
