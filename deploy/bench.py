@@ -391,13 +391,13 @@ async def _run_bus_case(case: BusCase, out_dir: Path, *, queries: int) -> dict[s
             coverage=min(0.5, (case.robots * 3 + 5) / free_cells), timeout_s=120.0
         )
         started_s = time.perf_counter() - t0
+        # memory first: a short run may be over by the time the sense probe is done
+        robot_rss = _vm_rss_mb(team.process("robot", 1).pid)
+        team_rss = [_vm_rss_mb(p.pid) for p in team.processes if p.returncode() is None]
         latency: dict[str, Any] | None = None
         if queries:
             latency = await _sense_latency(team, queries)
             latency["during_run"] = team.monitor.returncode() is None
-        robot_pid = team.process("robot", 1).pid
-        robot_rss = _vm_rss_mb(robot_pid)
-        team_rss = [_vm_rss_mb(p.pid) for p in team.processes if p.returncode() is None]
         outcome = await team.wait_done(timeout_s=case.cap_s + 60.0)
     r = outcome.result
     ticks = int(r.get("ticks") or 0)
