@@ -306,13 +306,7 @@ class RobotBrain:
         peer.goal = msg.goal
         peer.settled = msg.settled
         peer.pose_at = now
-        if msg.tick > peer.pose_tick + 1:  # we missed some of its poses: its trail fills in
-            for cell in msg.trail:
-                self.model.mark_covered(cell)
-        peer.pose_tick = max(peer.pose_tick, msg.tick)
-        self.model.mark_covered(msg.cell)
-        self._bodies.discard(msg.cell)  # a body we sensed there was this peer
-        self.model.merge_obstacles(msg.obstacles)
+        self._learn_from(peer, msg.tick, msg.cell, msg.trail, msg.obstacles)
         if self._phase == "poses" and msg.tick >= self._tick:
             self._waiting.discard(msg.robot)
             self._try_decide(now)
@@ -335,15 +329,27 @@ class RobotBrain:
         covered joins M; it stands where the tick's resolution sent it (`dst`, or stays); its
         claim, mode and settledness are those it proposed with."""
         peer.reserve = res
-        if res.tick > peer.pose_tick + 1:  # we missed some of its reservations: its trail
-            for cell in res.trail:
-                self.model.mark_covered(cell)
-        peer.pose_tick = max(peer.pose_tick, res.tick)
-        self.model.mark_covered(res.cell)
-        self._bodies.discard(res.cell)  # a body we sensed there was this peer
-        self.model.merge_obstacles(res.obstacles)
+        self._learn_from(peer, res.tick, res.cell, res.trail, res.obstacles)
         peer.cell = dst if dst is not None else res.cell
         peer.mode, peer.goal, peer.settled = res.mode, res.goal, res.settled
+
+    def _learn_from(
+        self,
+        peer: PeerState,
+        tick: int,
+        cell: Cell,
+        trail: tuple[Cell, ...],
+        obstacles: tuple[Cell, ...],
+    ) -> None:
+        """What a peer's message of `tick` tells M: its cell is covered (and its trail, if we
+        missed some of its messages), the obstacles it sensed; a body we sensed there was it."""
+        if tick > peer.pose_tick + 1:
+            for c in trail:
+                self.model.mark_covered(c)
+        peer.pose_tick = max(peer.pose_tick, tick)
+        self.model.mark_covered(cell)
+        self._bodies.discard(cell)
+        self.model.merge_obstacles(obstacles)
 
     def _on_sensed(
         self, cell: Cell, obstacles: tuple[Cell, ...], occupied: tuple[Cell, ...] = ()
