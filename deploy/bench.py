@@ -215,7 +215,8 @@ FULL_SIM = SimPlan(
     teams=(1, 4, 16, 64),
     capped={1024: 20_000},
     skipped=(
-        "1024x1024 to completion (~1M ticks for 4 robots; extrapolate with the fitted exponent)",
+        "1024x1024 to completion (~270k ticks and ~20 min for 4 robots; extrapolated from the "
+        "two largest complete sizes)",
         "512x512 and 1024x1024 with 16 and 64 robots (each broadcast reaches n-1 brains in one "
         "process, so a tick costs O(n^2) messages)",
     ),
@@ -283,13 +284,22 @@ def run_sim_bench(
         ),
         "linear": 1.0,
     }
+    # The growth steepens with size (a 1024x1024 run measured 1156 s where the exponent of all
+    # sizes predicted 661 s): capped sizes are extrapolated from the two largest complete ones.
+    top = sorted(size_rows, key=lambda r: r["free_cells"])[-2:]
+    exponent["wall_vs_cells_top"] = (
+        fit_exponent([r["free_cells"] for r in top], [r["wall_s"] for r in top])
+        if len(top) == 2
+        else None
+    )
     capped = [r for r in by_size_all if r["capped"]]
     estimates = {}
-    if exponent["wall_vs_cells"] is not None and size_rows:
-        ref = max(size_rows, key=lambda r: r["free_cells"])
+    if exponent["wall_vs_cells_top"] is not None:
+        ref = top[-1]
         for r in capped:
             estimates[f"{r['size']}x{r['size']}"] = round(
-                ref["wall_s"] * (r["free_cells"] / ref["free_cells"]) ** exponent["wall_vs_cells"],
+                ref["wall_s"]
+                * (r["free_cells"] / ref["free_cells"]) ** exponent["wall_vs_cells_top"],
                 1,
             )
     return {
@@ -635,7 +645,10 @@ def _format_sim(sim: dict[str, Any]) -> list[str]:
         "just before the run",
     ]
     for name, est in sim.get("estimated_full_wall_s", {}).items():
-        lines.append(f"{name} to completion, extrapolated with the wall exponent: ~{est:.0f} s")
+        lines.append(
+            f"{name} to completion, extrapolated with the exponent of the two largest complete "
+            f"sizes ({_fmt(e.get('wall_vs_cells_top'), '.2f')}): ~{est:.0f} s"
+        )
     if sim["skipped"]:
         lines.append("skipped: " + "; ".join(sim["skipped"]))
     return lines

@@ -251,6 +251,7 @@ def test_bench_quick_writes_every_section(
         assert case["coverage"] == 1.0 and case["collisions"] == 0
         assert case["wall_s"] > 0 and case["cpu_s"] >= 0 and case["peak_rss_mb"] > 10
     assert isinstance(sim["growth_exponent"]["wall_vs_cells"], float)
+    assert isinstance(sim["growth_exponent"]["wall_vs_cells_top"], float)
     assert any(c.get("speedup_vs_1_robot") for c in sim["cases"])
     assert sim["skipped"]
 
