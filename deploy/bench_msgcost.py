@@ -23,11 +23,9 @@ SECONDS = 4.0
 def _session(endpoint: str):
     import zenoh
 
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("connect/endpoints", f'["{endpoint}"]')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    return zenoh.open(conf)
+    from bus.zenoh_transport import build_config
+
+    return zenoh.open(build_config(mode="client", connect=[endpoint]))
 
 
 def subscribe(endpoint: str, way: str) -> None:

@@ -38,7 +38,7 @@ from bus.router import free_tcp_port
 from bus.snapshot import fetch_model
 from bus.transport import Transport, TransportError
 from deploy.scenario import Scenario, build_scenario, map_spec
-from sim_world.monitor import TeamMonitor
+from sim_world.maps import reachable_mask
 
 STOP_GRACE_S = 2.0
 
@@ -121,7 +121,6 @@ class Team:
         self._observer: Transport | None = None
         self._coverage = 0.0
         self._poller: asyncio.Task | None = None
-        self._regs: list = []
         self.drops = DropCounter("launcher")
 
     # -- starting ---------------------------------------------------------------------------
@@ -308,7 +307,7 @@ class Team:
         """Follow the coverage from the monitor's model snapshot, a few times a second (rather
         than decoding every robot's every pose here too, on the cores the team runs on)."""
         s = self.config.scenario
-        reachable = TeamMonitor(s.grid_map.free, dict(enumerate(s.starts, start=1))).reachable()
+        reachable = reachable_mask(s.grid_map.free, s.starts)
         total = int(reachable.sum()) or 1
         while self._poller is not None:  # (Python 3.11's wait_for may swallow a cancel)
             try:
@@ -405,8 +404,6 @@ class Team:
             poller, self._poller = self._poller, None
             poller.cancel()
             await asyncio.wait({poller}, timeout=1.5)  # bounded, whatever it was doing
-        for reg in self._regs:
-            reg.close()
         if self._observer is not None:
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(self._observer.close(), 2.0)

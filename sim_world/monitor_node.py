@@ -34,7 +34,7 @@ from bus.schemas import (
 from bus.snapshot import fetch_model, serve_model
 from bus.transport import Transport, publish_message, query_messages, subscribe_messages
 from sim_world.maps import GridMap, MapError, load_map
-from sim_world.monitor import TeamMonitor
+from sim_world.monitor import TeamMonitor, move_event
 from sim_world.progress import Progress
 from sim_world.render import render_coverage
 
@@ -164,29 +164,11 @@ class MonitorServer:
         self.last_tick = max(self.last_tick, msg.tick)
         self.collisions = max(self.collisions, msg.refusals)
         for robot, sr, sc, dr, dc in msg.moves:
-            self.events.append(
-                {
-                    "tick": msg.tick,
-                    "robot": robot,
-                    "event": "move",
-                    "src": [sr, sc],
-                    "dst": [dr, dc],
-                    "granted": True,
-                    "reason": "",
-                }
-            )
+            self.events.append(move_event(msg.tick, robot, (sr, sc), (dr, dc), granted=True))
         for (robot, sr, sc, dr, dc), reason in zip(msg.refused, msg.reasons, strict=False):
             self.refusals[reason] = self.refusals.get(reason, 0) + 1
             self.events.append(
-                {
-                    "tick": msg.tick,
-                    "robot": robot,
-                    "event": "move",
-                    "src": [sr, sc],
-                    "dst": [dr, dc],
-                    "granted": False,
-                    "reason": reason,
-                }
+                move_event(msg.tick, robot, (sr, sc), (dr, dc), granted=False, reason=reason)
             )
 
     def _on_alive(self, key: str, alive: bool) -> None:

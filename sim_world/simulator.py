@@ -31,7 +31,7 @@ from bus.schemas import (
     Tick,
 )
 from sim_world.maps import GridMap
-from sim_world.monitor import TeamMonitor
+from sim_world.monitor import TeamMonitor, move_event
 from sim_world.render import render_coverage
 from sim_world.world import World
 
@@ -116,15 +116,14 @@ def simulate(
                 outcome = world.move(msg.robot, msg.dst)
                 if msg.dst is not None and msg.dst != msg.src:
                     events.append(
-                        {
-                            "tick": tick,
-                            "robot": msg.robot,
-                            "event": "move",
-                            "src": list(msg.src),
-                            "dst": list(msg.dst),
-                            "granted": outcome.granted,
-                            "reason": outcome.reason,
-                        }
+                        move_event(
+                            tick,
+                            msg.robot,
+                            msg.src,
+                            msg.dst,
+                            granted=outcome.granted,
+                            reason=outcome.reason,
+                        )
                     )
                 cell, obstacles, occupied = world.sense(msg.robot)
                 world_seq += 1
