@@ -147,6 +147,8 @@ class RobotBrain:
         self._early_pose: Pose | None = None
         self._next_step_at = -1e9  # free mode
         self._step_started = 0.0
+        # free mode: (cell, next) of our reservations and the step that began this run of them
+        self._reserving: tuple[Cell, Cell | None, float] = ((-1, -1), None, 0.0)
         self._intent: Step | None = None
         self._my_reserve: Reserve | None = None
         # lockstep: the peers' latest reservations, taken into account when we commit their tick
@@ -315,6 +317,8 @@ class RobotBrain:
         if not self.config.lockstep:
             peer = self._peer(msg.robot, msg.cell)
             peer.reserve, peer.reserve_at = msg, now
+            if msg.tick >= peer.pose_tick:
+                peer.cell = msg.cell  # where it stands now, possibly since after its last pose
             return
         self._proposals[msg.robot] = msg
         if msg.tick == self._tick and self._phase == "reserves":
@@ -479,21 +483,30 @@ class RobotBrain:
 
     def _free_blocked(self, dst: Cell, now: float) -> bool:
         """Free mode: a peer wins `dst` if it stands there, or holds a live reservation of it
-        that arrived before ours went out (it may have moved already) or comes from a lower id."""
+        that comes from a lower id, or that arrived before our step began (it may be moving
+        already). Not if that peer renewed it a step period after we started to reserve `dst`:
+        by then it had heard of ours, and a higher id gives way to a lower one, so it is
+        waiting for us (without this rule two robots that each heard the other first would
+        wait for each other for good)."""
         mine_at = self._step_started
+        _, _, since = self._reserving
         for r, p in self.peers.items():
             if p.cell == dst:
                 return True
             res = p.reserve
-            # a reservation holds until the peer's next pose shows where it went (however slow
-            # it is), or until the peer falls silent
+            # a reservation holds until a later one replaces it, or a later pose shows that the
+            # peer left the cell it reserved from (however slow it is), or the peer falls
+            # silent; a later pose from the same cell arrives before the reservation that goes
+            # with it as often as after
             live = (
-                p.pose_tick <= res.tick and now - p.reserve_at < self.config.peer_timeout_s
+                not (p.pose_tick > res.tick and p.cell != res.cell)
+                and now - p.reserve_at < self.config.peer_timeout_s
                 if res
                 else False
             )
             if res is not None and res.next == dst and live:
-                if p.reserve_at <= mine_at or r < self.robot:
+                waits_for_us = p.reserve_at >= since + self.config.step_period_s
+                if r < self.robot or (p.reserve_at <= mine_at and not waits_for_us):
                     return True
         return False
 
@@ -616,6 +629,8 @@ class RobotBrain:
             self._send_claim()
         self._intent = step
         nxt = step.cell if step is not None and step.cell != self.cell else None
+        if (self.cell, nxt) != self._reserving[:2]:
+            self._reserving = (self.cell, nxt, self._step_started)
         ahead = tuple(
             s.cell
             for s in self.route[self.route_index : self.route_index + self.config.ahead_cells]
