@@ -161,7 +161,7 @@ class RobotBrain:
         self._goal_cost = 0.0
         self._idle_since = 0
         self._left_to_sweepers = False
-        self._last_step: Cell = (-1, 0)  # greedy: keep going the way we went
+        self._last_step: Cell = (-1, 0)  # greedy, improved: keep going the way we went
         self._settled = False
         self._was_settled = False  # what Pose(t) said: settled since the previous tick
         self._settled_steps = 0
@@ -592,7 +592,7 @@ class RobotBrain:
                 if self.config.strategy == "greedy":
                     nxt = next_greedy_cell(self.model, self.cell, self._last_step, occupied)
                 elif self.config.strategy == "improved":
-                    nxt = next_tidy_cell(self.model, self.cell, occupied)
+                    nxt = next_tidy_cell(self.model, self.cell, occupied, self._last_step)
                 else:
                     nxt = next_boustrophedon_cell(self.model, self.cell, occupied)
                 if nxt is not None:

@@ -551,6 +551,37 @@ def test_tidy_step_prefers_the_fewest_ways_on_and_skips_occupied_cells() -> None
     assert next_tidy_cell(model, s) == (0, 2)
 
 
+def test_tidy_step_goes_straight_on_a_tie() -> None:
+    model, s, _ = draw(
+        """
+        .......
+        .......
+        .ccS...
+        .......
+        .......
+        """
+    )
+    assert s is not None
+    # north, south and east all have 2.5 ways on: without a heading Alg. 2's order picks north;
+    # coming from the west the robot keeps going east (turning off a tie cuts strips)
+    assert next_tidy_cell(model, s) == (1, 3)
+    assert next_tidy_cell(model, s, heading=(0, 1)) == (2, 4)
+    assert next_tidy_cell(model, s, heading=(1, 0)) == (3, 3)
+    # a heading into a blocked cell falls back to N, S, E, W
+    assert next_tidy_cell(model, s, {(2, 4)}, heading=(0, 1)) == (1, 3)
+    model, s, _ = draw(
+        """
+        #####
+        ###.#
+        #.S.#
+        #####
+        """
+    )
+    assert s is not None
+    # fewer ways on still beats going straight, and so does the small enclosed side
+    assert next_tidy_cell(model, s, heading=(0, 1)) == (2, 1)
+
+
 # -- Eq. 4 exclusions ------------------------------------------------------------------------
 
 

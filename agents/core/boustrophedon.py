@@ -37,15 +37,19 @@ _RING = ((-1, 0), (-1, 1), (0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1))
 
 
 def next_tidy_cell(
-    model: CoverageModel, cell: Cell, occupied: Collection[Cell] = ()
+    model: CoverageModel, cell: Cell, occupied: Collection[Cell] = (), heading: Cell = (0, 0)
 ) -> Cell | None:
     """The "improved" strategy's step: Warnsdorff's rule on the known model.
 
     Where the uncovered cells around `cell` fall apart into separate sides and one side is a
     small enclosed part, step into it (`small_side_first`): swept now it costs a step or two back,
     left behind it costs a backtracking trip later. Otherwise take the unblocked 4-neighbour with
-    the fewest ways on (`expected_ways`), ties in Alg. 2's order N, S, E, W: a cell with few ways
-    on is a pocket that the sweep would otherwise leave behind as a fragment.
+    the fewest ways on (`expected_ways`): a cell with few ways on is a pocket that the sweep would
+    otherwise leave behind as a fragment. Ties go straight on (`heading`, the last step), then in
+    Alg. 2's order N, S, E, W: turning off a tie at every cell of a run east or west cuts the
+    area beside it into strips that each cost a trip (10 placements, 4 robots: office 1.153 ->
+    1.146 overlap, cave 1.156 -> 1.148, warehouse 1.078 -> 1.079; 1 robot: office 1.089 ->
+    1.077, cave 1.116 -> 1.110, warehouse 1.036 -> 1.043).
     """
     r, c = cell
     candidates = [
@@ -57,9 +61,10 @@ def next_tidy_cell(
         small = small_side_first(model, cell, candidates, SMALL_SIDE_CELLS)
         if small is not None:
             return small
+    straight = (r + heading[0], c + heading[1])
     best: Cell | None = None
     best_ways = math.inf
-    for n in candidates:
+    for n in sorted(candidates, key=lambda n: n != straight):  # stable: N, S, E, W after it
         ways = expected_ways(model, n)
         if ways < best_ways:
             best, best_ways = n, ways
