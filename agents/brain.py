@@ -81,6 +81,9 @@ class BrainConfig:
     resend_s: float = 0.1  # lockstep: re-publish our message of a phase this often while waiting
 
 
+_NOWHERE: Cell = (-1, -1)  # a peer whose cell we do not know
+
+
 @dataclass(slots=True)
 class PeerState:
     cell: Cell
@@ -373,6 +376,15 @@ class RobotBrain:
                 explained |= {p.reserve.cell, p.reserve.next} - {None}
         self._bodies -= around
         self._bodies |= {o for o in occupied if o not in explained}
+        for o in occupied:
+            if o not in explained:  # a robot stands there, so it has been covered
+                self.model.mark_covered(o)
+        # A peer that left the team is not moving; if we see its cell empty, it died before the
+        # move we settled for it (its body is then one of the unexplained ones)
+        seen = set(occupied)
+        for r, p in self.peers.items():
+            if r not in self._team and p.cell in around and p.cell not in seen:
+                p.cell = _NOWHERE
 
     def _on_tick(self, msg: Tick, now: float) -> None:
         if msg.inc < self._world_inc:

@@ -32,11 +32,24 @@ _BROADCAST = (Pose, Reserve, GoalClaim, Status)
 
 
 def run_shuffled(
-    free, starts: list[Cell], *, seed: int, strategy: str = "paper", max_ticks: int = 5000
+    free,
+    starts: list[Cell],
+    *,
+    seed: int,
+    strategy: str = "paper",
+    max_ticks: int = 5000,
+    kill_at: dict[int, int] | None = None,
 ) -> dict[int, list[tuple[int, Cell, Cell]]]:
-    """Granted moves per robot, (tick, src, dst), with deliveries in a random order."""
+    """Granted moves per robot, (tick, src, dst), with deliveries in a random order.
+
+    `kill_at` {robot: tick}: that robot dies at that tick after its reservation went out and
+    before the world got its move (so its peers settle a move it never makes); the world leaves
+    it out of the ticks after. The run ends when every live robot is done.
+    """
     rng = random.Random(seed)
     ids = list(range(1, len(starts) + 1))
+    kill_at = kill_at or {}
+    alive = set(ids)
     world = World(free, dict(zip(ids, starts, strict=True)), lockstep=True)
     config = BrainConfig(shape=world.shape, strategy=strategy)
     brains = {r: RobotBrain(r, config=config, start=s) for r, s in zip(ids, starts, strict=True)}
@@ -66,6 +79,10 @@ def run_shuffled(
             )
         else:
             assert isinstance(msg, MoveRequest) and msg.tick == tick
+            if tick >= kill_at.get(msg.robot, max_ticks + 1):
+                alive.discard(msg.robot)  # it dies with its move of this tick in its hands
+                in_flight[:] = [(to, m) for to, m in in_flight if to != msg.robot]
+                return
             outcome = world.move(msg.robot, msg.dst)
             assert outcome.granted, outcome.reason
             if msg.dst is not None and msg.dst != msg.src:
@@ -92,19 +109,22 @@ def run_shuffled(
         send_from(to)
     del in_flight[: 2 * len(ids)]
     in_flight.extend((r, Tick(robot=WORLD_ID, seq=1, tick=0, robots=tuple(ids))) for r in ids)
-    while tick < max_ticks and not all(b.finished for b in brains.values()):
+    while tick < max_ticks and not all(brains[r].finished for r in alive):
         if not in_flight:
             raise AssertionError(f"tick {tick}: nothing in flight and the team is not done")
         to, msg = in_flight.pop(rng.randrange(len(in_flight)))
         if to == WORLD_ID:
             world_handles(msg)
-        else:
+        elif to in alive:
             brains[to].handle(msg, float(tick))
             send_from(to)
-        if len(moved) == len(ids):  # every move of this tick is in: the world ticks
+        if moved >= alive:  # every live robot's move of this tick is in: the world ticks
             world.end_tick()
             tick, moved = tick + 1, set()
+            team = tuple(sorted(alive))
             in_flight.extend(
-                (r, Tick(robot=WORLD_ID, seq=tick + 1, tick=tick, robots=tuple(ids))) for r in ids
+                (r, Tick(robot=WORLD_ID, seq=tick + 1, tick=tick, robots=team)) for r in team
             )
+    if tick >= max_ticks:
+        raise AssertionError(f"the live robots are not done after {max_ticks} ticks")
     return moves
