@@ -144,10 +144,11 @@ class TeamMonitor:
         if all(rec.alive for rec in self.robots.values()):
             return reachable_mask(self.free, [rec.start for rec in self.robots.values()])
         floor = self.free.copy()
+        live = {rec.cell for rec in self.robots.values() if rec.alive}
         for rec in self.robots.values():
-            if not rec.alive:
+            if not rec.alive and rec.cell not in live:  # (a stale cell of the dead one is not)
                 floor[rec.cell] = False
-        return reachable_mask(floor, [rec.cell for rec in self.robots.values() if rec.alive])
+        return reachable_mask(floor, [c for c in live if floor[c]])
 
     def merge_model(self, covered: np.ndarray, obstacle: np.ndarray) -> None:
         """A restarted monitor takes in what the robots know."""

@@ -165,6 +165,13 @@ class MonitorServer:
         self.collisions = max(self.collisions, msg.refusals)
         for robot, sr, sc, dr, dc in msg.moves:
             self.events.append(move_event(msg.tick, robot, (sr, sc), (dr, dc), granted=True))
+        if self.model is not None and msg.tick >= self.last_tick:
+            # a dead robot's body is where the world has it (it may have made one move more
+            # than its last pose told)
+            for robot, row, col in msg.positions:
+                rec = self.model.robots.get(robot)
+                if rec is not None and not rec.alive:
+                    rec.cell = (row, col)
         for (robot, sr, sc, dr, dc), reason in zip(msg.refused, msg.reasons, strict=False):
             self.refusals[reason] = self.refusals.get(reason, 0) + 1
             self.events.append(

@@ -574,3 +574,18 @@ def test_improved_strategy_meets_the_issue_target_on_the_warehouse() -> None:
     assert result["collisions"] == 0
     assert result["overlap"] <= 1.10
     assert result["makespan"] <= 1.15 * result["lower_bound"] / 4
+
+
+def test_a_dead_robots_stale_cell_does_not_block_the_survivor_standing_on_it() -> None:
+    # The monitor heard robot 2 last at (1, 2); it made one more move before it died, and
+    # robot 1 has since stepped onto (1, 2). The floor there is not a body (the monitor's
+    # reachability once raised "start (1, 2) is an obstacle cell" and took the monitor down).
+    from sim_world.monitor import TeamMonitor
+
+    free = _free("#####\n#...#\n#...#\n#####\n")
+    monitor = TeamMonitor(free, {1: (1, 1), 2: (1, 2)})
+    monitor.robots[2].alive = False
+    monitor.robots[1].cell = (1, 2)
+    assert int(monitor.reachable().sum()) == 6
+    monitor.robots[2].cell = (2, 3)  # where the world's log has its body
+    assert int(monitor.reachable().sum()) == 5
