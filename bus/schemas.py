@@ -244,6 +244,17 @@ class RunResult:
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
+class LogRequest:
+    """Someone (the monitor, id 0) missed tick `tick`'s `worldlog`: the world sends it again."""
+
+    TAG: ClassVar[str] = "logreq"
+    robot: int = WORLD_ID
+    seq: int
+    inc: int = 0
+    tick: int
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
 class ModelRequest:
     """Robot `robot` asks for the rows [row_from, row_to) of someone's model M."""
 
@@ -301,6 +312,7 @@ MESSAGE_TYPES: tuple[type, ...] = (
     MoveReply,
     WorldInfo,
     WorldLog,
+    LogRequest,
     RunResult,
     ModelRequest,
     ModelSnapshot,

@@ -24,6 +24,7 @@ from bus.schemas import (
     DONE,
     WORLD_ID,
     GoalClaim,
+    LogRequest,
     Message,
     Pose,
     RunResult,
@@ -38,6 +39,7 @@ from sim_world.monitor import TeamMonitor, move_event
 from sim_world.progress import Progress
 from sim_world.render import render_coverage
 
+MAX_REFETCH = 512  # ticks of the world's log asked for again at most, per gap
 log = logging.getLogger("sweepteam.monitor")
 
 
@@ -86,6 +88,10 @@ class MonitorServer:
         self._seq = 0
         self._all_dead_since: float | None = None
         self._world_inc: int | None = None
+        # a gap in the world's log being filled (`logreq`): the logs that came meanwhile
+        self._held: list[WorldLog] | None = None
+        self._filling: asyncio.Task[None] | None = None
+        self.refetched_logs = 0
         self._world_answers = True
 
     async def fetch_info(self, stop: asyncio.Event) -> WorldInfo:
@@ -142,6 +148,38 @@ class MonitorServer:
     def _on_world(self, _key: str, msg: Message) -> None:
         if not isinstance(msg, WorldLog):
             return
+        if self._held is not None:  # a gap is being filled: the events stay in tick order
+            self._held.append(msg)
+            return
+        if msg.inc == self._world_inc and msg.tick > self.last_tick + 1 and self.model is not None:
+            # we missed some (a router restart, a dropped sample): ask the world for them
+            self._held = [msg]
+            self._filling = asyncio.ensure_future(self._fill_gap(self.last_tick + 1, msg.tick))
+            return
+        self._apply_world(msg)
+
+    async def _fill_gap(self, first: int, end: int) -> None:
+        try:
+            for tick in range(max(first, end - MAX_REFETCH), end):
+                replies = await query_messages(
+                    self.transport,
+                    self.keys.world_log(),
+                    LogRequest(seq=tick, tick=tick),
+                    timeout_s=0.5,
+                    drops=self.drops,
+                )
+                log_of = [r for r in replies if isinstance(r, WorldLog) and r.tick == tick]
+                if log_of and log_of[0].inc == self._world_inc:
+                    self.refetched_logs += 1
+                    self._apply_world(log_of[0])
+                else:
+                    log.warning("monitor: the world's log of tick %d is lost", tick)
+        finally:
+            held, self._held = self._held or [], None
+            for msg in held:
+                self._on_world("", msg)
+
+    def _apply_world(self, msg: WorldLog) -> None:
         if self._world_inc is not None and msg.inc != self._world_inc and msg.inc > 0:
             # a restarted world: where it found the robots, before this tick's moves (the old
             # world's last tick is lost)

@@ -15,6 +15,7 @@ import asyncio
 import logging
 import sys
 import time
+from collections import deque
 from dataclasses import dataclass
 
 from agents.core.grid import Cell, RobotId
@@ -23,6 +24,7 @@ from bus.keys import KeySpace
 from bus.process import EXIT_BAD_INPUT, OneLineParser, add_bus_flags, run_node
 from bus.schemas import (
     WORLD_ID,
+    LogRequest,
     Message,
     MoveReply,
     MoveRequest,
@@ -40,6 +42,7 @@ from sim_world.world import World
 log = logging.getLogger("sweepteam.world")
 
 LOCKSTEP, FREE = "lockstep", "free"
+LOG_HISTORY = 4096  # ticks of `worldlog` kept for a monitor that missed some
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -78,6 +81,7 @@ class WorldServer:
         self._joined = asyncio.Event()
         self._last_reply: dict[RobotId, tuple[int, int, MoveReply]] = {}
         self._moves: list[tuple[int, int, int, int, int]] = []
+        self._logged: deque[WorldLog] = deque(maxlen=LOG_HISTORY)  # for `logreq` (gaps)
         self._refused: list[tuple[int, int, int, int, int]] = []
         self._reasons: list[str] = []
         self._seq = 0
@@ -377,7 +381,18 @@ class WorldServer:
             elapsed_s=round(time.monotonic() - self._clock_start, 6),
         )
         self._moves, self._refused, self._reasons = [], [], []
+        self._logged.append(entry)
         return entry
+
+    def on_log_request(self, _key: str, msg: Message) -> Message | None:
+        """A tick's `worldlog` again, for whoever missed it (None: not kept, or not ours)."""
+        if not isinstance(msg, LogRequest) or not self._logged:
+            return None
+        first = self._logged[0].tick
+        i = msg.tick - first
+        if 0 <= i < len(self._logged) and self._logged[i].tick == msg.tick:
+            return self._logged[i]
+        return next((e for e in self._logged if e.tick == msg.tick), None)
 
     async def run(self, stop: asyncio.Event) -> None:
         keys, drops = self.keys, self.drops
@@ -385,6 +400,7 @@ class WorldServer:
             serve_messages(self.transport, keys.world_sense(), self.on_sense, drops=drops),
             serve_messages(self.transport, keys.world_move(), self.on_move, drops=drops),
             serve_messages(self.transport, keys.world_info(), self.on_info, drops=drops),
+            serve_messages(self.transport, keys.world_log(), self.on_log_request, drops=drops),
             self.transport.watch_liveliness(keys.all_alive(), self.on_alive),
             subscribe_messages(self.transport, keys.monitor_result(), self.on_result, drops=drops),
         ]
