@@ -35,6 +35,7 @@ from agents.core.boustrophedon import next_boustrophedon_cell, next_greedy_cell,
 from agents.core.following import Step, route_steps, segment_distance, segment_heading, wrap_angle
 from agents.core.grid import Cell, CoverageModel, RobotId, neighbours4
 from agents.core.priority import resolve_claims, resolve_reservations
+from agents.core.regions import UncoveredRegions, is_worth_joining
 from agents.core.sidestep import find_sidestep
 from agents.core.theta_star import plan_to_nearest
 from agents.strategies import STRATEGIES as STRATEGIES  # re-exported
@@ -61,6 +62,11 @@ _TRAIL = 4
 # "improved": a robot leaves goals to nearer sweeping robots, but not for longer than this many
 # idle ticks: helping late beats waiting (measured on office and cave, 3 placements each)
 IDLE_HELP_TICKS = 10
+# "improved": once an idle robot stops leaving goals to nearer sweepers, it joins a region other
+# robots serve only where none of them is nearer than this to its goal, else it chases a corner
+# that robot is about to sweep (office, 4 robots, 10 placements, overlap / makespan-ideal: no
+# margin 1.150 / 1.182, 10 cells 1.150 / 1.179; 5 cells 1.152 / 1.182, 15 cells 1.148 / 1.183)
+JOIN_MARGIN_CELLS = 10.0
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -711,7 +717,70 @@ class RobotBrain:
             )
             self._left_to_sweepers = len(kept_fallback) < len(fallback)
             points, fallback = kept_points, kept_fallback
+        if self.config.strategy == "improved" and fallback:
+            kept_points, kept_fallback = self._leave_served_regions(
+                others, points, fallback, waited
+            )
+            self._left_to_sweepers |= len(kept_fallback) < len(fallback)
+            points, fallback = kept_points, kept_fallback
         return points, fallback
+
+    def _leave_served_regions(
+        self,
+        others: dict[RobotId, PeerState],
+        points: list[Cell],
+        fallback: list[Cell],
+        waited: int,
+    ) -> tuple[list[Cell], list[Cell]]:
+        """The "improved" team rule for leftover regions (the uncovered parts of M, each a piece of
+        work): a goal that opens onto a region other robots already serve (sweep, or head to) is
+        ours only where we would get to it before any of them, and in time to help
+        (`is_worth_joining`). With no such goal left, after IDLE_HELP_TICKS idle ticks we join a
+        served region where that still helps, away from its robots. A region stays served until
+        its robots leave it: no time limit, so a far robot waits rather than chasing corners."""
+        regions = UncoveredRegions(self.model)
+        # per region: where each serving robot starts from and how far it has to go first
+        servers: dict[int, list[tuple[Cell, float]]] = {}
+        for p in others.values():
+            if p.mode == SWEEPING:
+                anchors, origin, lead = regions.regions_next_to(p.cell), p.cell, 0.0
+            elif p.mode == BACKTRACKING and p.goal is not None:
+                anchors, origin = regions.regions_next_to(p.goal), p.goal
+                lead = math.dist(p.cell, p.goal)
+            else:
+                continue
+            for region in anchors:
+                servers.setdefault(region, []).append((origin, lead))
+        if not servers:
+            return points, fallback
+
+        def is_ours(goal: Cell) -> bool:
+            distance = math.dist(self.cell, goal)
+            for region in regions.regions_next_to(goal):
+                mates = servers.get(region, [])
+                if not mates:
+                    return True
+                if all(
+                    lead + math.dist(origin, goal) > distance for origin, lead in mates
+                ) and is_worth_joining(distance, regions.size(region), len(mates)):
+                    return True
+            return False
+
+        def is_worth(goal: Cell) -> bool:
+            distance = math.dist(self.cell, goal)
+            return any(
+                is_worth_joining(distance, regions.size(region), len(servers.get(region, [])))
+                and all(
+                    lead + math.dist(origin, goal) >= JOIN_MARGIN_CELLS
+                    for origin, lead in servers.get(region, [])
+                )
+                for region in regions.regions_next_to(goal)
+            )
+
+        ours = [g for g in fallback if is_ours(g)]
+        if ours or waited < IDLE_HELP_TICKS:
+            return [g for g in points if is_ours(g)], ours
+        return [g for g in points if is_worth(g)], [g for g in fallback if is_worth(g)]
 
     def _passable(self, occupied: set[Cell] | None) -> np.ndarray:
         passable = self.model.covered

@@ -45,6 +45,7 @@ from agents.core.following import (
 )
 from agents.core.grid import Cell, CoverageModel, neighbours4, neighbours8
 from agents.core.priority import resolve_claims, resolve_reservations
+from agents.core.regions import UncoveredRegions, is_worth_joining
 
 # -- drawing helpers -------------------------------------------------------------------------
 
@@ -910,3 +911,49 @@ def test_frontier_matches_brute_force_after_every_update(ops: list, shape: tuple
 def test_coverage_model_rejects_an_empty_shape() -> None:
     with pytest.raises(ValueError):
         CoverageModel((0, 3))
+
+
+# -- uncovered regions (the "improved" team rule) --------------------------------------------
+
+# Two rooms on either side of a covered corridor: 6 uncovered cells west, 3 east, and a walled
+# pocket of 1 that only a diagonal joins to the east room.
+TWO_ROOMS = """
+#########
+#..ccc..#
+#..#c#.##
+#..#S##.#
+#########
+"""
+
+
+def test_regions_are_4_connected_uncovered_parts_with_their_sizes() -> None:
+    model, s, _ = draw(TWO_ROOMS)
+    assert s is not None
+    regions = UncoveredRegions(model)
+    west, east = regions.region_of((1, 1)), regions.region_of((1, 6))
+    pocket = regions.region_of((3, 7))
+    assert None not in (west, east, pocket)
+    assert len({west, east, pocket}) == 3
+    assert regions.size(west) == 6
+    assert regions.size(east) == 3
+    assert regions.size(pocket) == 1
+    assert regions.region_of((1, 3)) is None  # covered
+    assert regions.region_of((0, 0)) is None  # a known wall
+    assert regions.region_of((9, 9)) is None  # outside
+    assert regions.regions_next_to((1, 3)) == {west}
+    assert regions.regions_next_to((1, 5)) == {east}
+
+
+@pytest.mark.parametrize(
+    ("distance", "size", "servers", "worth"),
+    [
+        pytest.param(100.0, 5, 0, True, id="unserved_is_always_worth_it"),
+        pytest.param(10.0, 40, 2, True, id="arrives_before_the_two_are_done"),
+        pytest.param(20.0, 40, 2, False, id="arrives_when_the_two_are_done"),
+        pytest.param(50.0, 40, 1, False, id="arrives_after_the_one_is_done"),
+    ],
+)
+def test_is_worth_joining_when_the_trip_is_shorter_than_the_servers_share(
+    distance: float, size: int, servers: int, worth: bool
+) -> None:
+    assert is_worth_joining(distance, size, servers) is worth
