@@ -80,6 +80,10 @@ class TeamMonitor:
             self._cover(start)
         return rec
 
+    def cover(self, cell: Cell) -> None:
+        """A cell a robot entered (the world's log says so; poses may have been lost)."""
+        self._cover(cell)
+
     def _cover(self, cell: Cell) -> None:
         r, c = cell
         if 0 <= r < self.covered.shape[0] and 0 <= c < self.covered.shape[1]:

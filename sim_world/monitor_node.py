@@ -203,6 +203,8 @@ class MonitorServer:
         self.collisions = max(self.collisions, msg.refusals)
         for robot, sr, sc, dr, dc in msg.moves:
             self.events.append(move_event(msg.tick, robot, (sr, sc), (dr, dc), granted=True))
+            if self.model is not None:  # the world's word: covered, whatever poses were lost
+                self.model.cover((dr, dc))
         if self.model is not None and msg.tick >= self.last_tick:
             # a dead robot's body is where the world has it (it may have made one move more
             # than its last pose told)

@@ -67,3 +67,14 @@ async def test_a_monitor_fills_a_gap_in_the_log_in_tick_order(tmp_path: Path) ->
     assert asked == [3, 4] and monitor.refetched_logs == 2
     await world_side.close()
     await monitor_side.close()
+
+
+async def test_the_worlds_log_marks_cells_covered_when_poses_are_lost(tmp_path: Path) -> None:
+    # drop-10 (10% of poses dropped) once left the monitor 2 cells short of what the robots
+    # covered: a run of lost poses longer than the trail they repeat
+    bus = InProcBus()
+    monitor = MonitorServer(bus.join(), KeySpace("t"), MonitorOptions(out_dir=tmp_path))
+    monitor.model = TeamMonitor(load_map("fig5").free, {1: (1, 1)})
+    for tick in range(1, 4):
+        monitor._on_world("", _log(tick))
+    assert [c for c in range(1, 6) if monitor.model.covered[1, c]] == [1, 2, 3, 4]
