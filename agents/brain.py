@@ -60,8 +60,11 @@ from bus.schemas import (
 _TRAIL = 4
 
 # "improved": a robot leaves goals to nearer sweeping robots, but not for longer than this many
-# idle ticks: helping late beats waiting (measured on office and cave, 3 placements each)
-IDLE_HELP_TICKS = 10
+# idle ticks: helping late beats waiting (measured on office and cave, 3 placements each; with
+# the region rules, 4 robots, 20 placements, overlap / makespan-ideal, 10 -> 3 ticks: office
+# 1.138 / 1.169 -> 1.138 / 1.159, cave 1.134 / 1.157 -> 1.136 / 1.154, warehouse 1.074 / 1.092
+# -> 1.073 / 1.088; 5 and 7 ticks no better)
+IDLE_HELP_TICKS = 3
 # "improved": once an idle robot stops leaving goals to nearer sweepers, it joins a region other
 # robots serve only where none of them is nearer than this to its goal, else it chases a corner
 # that robot is about to sweep (office, 4 robots, 10 placements, overlap / makespan-ideal: no
