@@ -160,7 +160,7 @@ class RobotBrain:
         self._next_step_at = -1e9  # free mode
         self._step_started = 0.0
         # free mode: (cell, next) of our reservations and the step that began this run of them
-        self._reserving: tuple[Cell, Cell | None, float] = ((-1, -1), None, 0.0)
+        self._reserving: tuple[Cell, Cell | None, float] = (_NOWHERE, None, 0.0)
         self._intent: Step | None = None
         self._my_reserve: Reserve | None = None
         # lockstep: the peers' latest reservations, taken into account when we commit their tick
@@ -307,7 +307,7 @@ class RobotBrain:
     def _peer(self, robot: RobotId, cell: Cell | None) -> PeerState:
         peer = self.peers.get(robot)
         if peer is None:
-            peer = self.peers[robot] = PeerState(cell=cell or (-1, -1))
+            peer = self.peers[robot] = PeerState(cell=cell or _NOWHERE)
         return peer
 
     def _on_pose(self, msg: Pose, now: float) -> None:
@@ -383,11 +383,11 @@ class RobotBrain:
         for p in live:  # the world may answer us before or after it moves that peer
             if p.reserve is not None:
                 explained |= {p.reserve.cell, p.reserve.next} - {None}
+        unexplained = {o for o in occupied if o not in explained}
         self._bodies -= around
-        self._bodies |= {o for o in occupied if o not in explained}
-        for o in occupied:
-            if o not in explained:  # a robot stands there, so it has been covered
-                self.model.mark_covered(o)
+        self._bodies |= unexplained
+        for o in unexplained:  # a robot stands there, so it has been covered
+            self.model.mark_covered(o)
         # A peer that left the team is not moving; if we see its cell empty, it died before the
         # move we settled for it (its body is then one of the unexplained ones)
         seen = set(occupied)

@@ -77,14 +77,11 @@ class TeamMonitor:
             rec = self.robots[robot] = RobotRecord(start=start, cell=start)
             rec.points.append((float(start[0]), float(start[1])))
             self.starts.setdefault(robot, start)
-            self._cover(start)
+            self.cover(start)
         return rec
 
     def cover(self, cell: Cell) -> None:
-        """A cell a robot entered (the world's log says so; poses may have been lost)."""
-        self._cover(cell)
-
-    def _cover(self, cell: Cell) -> None:
+        """A cell a robot entered (a pose says so, or the world's log when poses were lost)."""
         r, c = cell
         if 0 <= r < self.covered.shape[0] and 0 <= c < self.covered.shape[1]:
             self.covered[r, c] = True
@@ -122,7 +119,7 @@ class TeamMonitor:
             return
         rec.last_pose_tick = msg.tick
         for cell in (*msg.trail, msg.cell):
-            self._cover(cell)
+            self.cover(cell)
         for r, c in msg.obstacles:
             if 0 <= r < self.obstacle.shape[0] and 0 <= c < self.obstacle.shape[1]:
                 self.obstacle[r, c] = True

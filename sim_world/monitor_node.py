@@ -169,11 +169,12 @@ class MonitorServer:
                     drops=self.drops,
                 )
                 log_of = [r for r in replies if isinstance(r, WorldLog) and r.tick == tick]
-                if log_of and log_of[0].inc == self._world_inc:
-                    self.refetched_logs += 1
-                    self._apply_world(log_of[0])
-                else:
-                    log.warning("monitor: the world's log of tick %d is lost", tick)
+                if not log_of or log_of[0].inc != self._world_inc:
+                    # the world no longer has it (or is gone): later ones would wait as long
+                    log.warning("monitor: the world's log of ticks %d-%d is lost", tick, end - 1)
+                    break
+                self.refetched_logs += 1
+                self._apply_world(log_of[0])
         finally:
             held, self._held = self._held or [], None
             for msg in held:

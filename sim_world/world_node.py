@@ -386,13 +386,9 @@ class WorldServer:
 
     def on_log_request(self, _key: str, msg: Message) -> Message | None:
         """A tick's `worldlog` again, for whoever missed it (None: not kept, or not ours)."""
-        if not isinstance(msg, LogRequest) or not self._logged:
+        if not isinstance(msg, LogRequest):
             return None
-        first = self._logged[0].tick
-        i = msg.tick - first
-        if 0 <= i < len(self._logged) and self._logged[i].tick == msg.tick:
-            return self._logged[i]
-        return next((e for e in self._logged if e.tick == msg.tick), None)
+        return next((e for e in reversed(self._logged) if e.tick == msg.tick), None)
 
     async def run(self, stop: asyncio.Event) -> None:
         keys, drops = self.keys, self.drops

@@ -28,7 +28,7 @@ from bus.schemas import (
 )
 from sim_world.world import World
 
-_BROADCAST = (Pose, Reserve, GoalClaim, Status)
+BROADCAST = (Pose, Reserve, GoalClaim, Status)  # what a robot publishes to all
 
 
 def run_shuffled(
@@ -59,7 +59,7 @@ def run_shuffled(
 
     def send_from(robot: int) -> None:
         for msg in brains[robot].drain_outbox():
-            if isinstance(msg, _BROADCAST):
+            if isinstance(msg, BROADCAST):
                 in_flight.extend((r, msg) for r in ids if r != robot)
             else:
                 in_flight.append((WORLD_ID, msg))

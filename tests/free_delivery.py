@@ -17,22 +17,10 @@ import numpy as np
 
 from agents.brain import BrainConfig, RobotBrain
 from agents.core.grid import Cell
-from bus.schemas import (
-    WORLD_ID,
-    GoalClaim,
-    Message,
-    MoveReply,
-    MoveRequest,
-    Pose,
-    Reserve,
-    SenseReply,
-    SenseRequest,
-    Status,
-)
+from bus.schemas import WORLD_ID, Message, MoveReply, MoveRequest, SenseReply, SenseRequest
 from sim_world.maps import reachable_mask
 from sim_world.world import World
-
-_BROADCAST = (Pose, Reserve, GoalClaim, Status)
+from tests.async_delivery import BROADCAST
 
 
 @dataclass
@@ -84,7 +72,7 @@ def run_free(
 
     def send_from(robot: int, now: float) -> None:
         for msg in brains[robot].drain_outbox():
-            if isinstance(msg, _BROADCAST):
+            if isinstance(msg, BROADCAST):
                 for r in ids:
                     if r != robot:
                         push(now + latency(), r, msg)
@@ -92,17 +80,15 @@ def run_free(
                 push(now + latency(), WORLD_ID, msg)
         brains[robot].drain_events()
 
+    def sensed(robot: int) -> SenseReply:
+        cell, obstacles, occupied = world.sense(robot)
+        return SenseReply(
+            robot=robot, seq=1, cell=cell, obstacles=obstacles, occupied=occupied, shape=world.shape
+        )
+
     def world_handles(msg: Message, now: float) -> None:
         if isinstance(msg, SenseRequest):
-            cell, obstacles, occupied = world.sense(msg.robot)
-            reply: Message = SenseReply(
-                robot=msg.robot,
-                seq=1,
-                cell=cell,
-                obstacles=obstacles,
-                occupied=occupied,
-                shape=world.shape,
-            )
+            reply: Message = sensed(msg.robot)
         else:
             assert isinstance(msg, MoveRequest)
             outcome = world.move(msg.robot, msg.dst)
@@ -123,13 +109,7 @@ def run_free(
         push(now + latency(), msg.robot, reply)
 
     for r in ids:  # joining: each robot senses where it stands, then its clock starts
-        cell, obstacles, occupied = world.sense(r)
-        brains[r].handle(
-            SenseReply(
-                robot=r, seq=1, cell=cell, obstacles=obstacles, occupied=occupied, shape=world.shape
-            ),
-            0.0,
-        )
+        brains[r].handle(sensed(r), 0.0)
         send_from(r, 0.0)
         push(rng.uniform(0.0, clock_period_s), r, None)
     now = 0.0
