@@ -15,6 +15,7 @@ import signal
 import sys
 import time
 from collections.abc import Awaitable, Callable
+from pathlib import Path
 
 from bus.keys import KeySpace
 from bus.transport import Transport, TransportError
@@ -82,6 +83,18 @@ def parse_cell(text: str, what: str) -> tuple[int, int]:
         return int(parts[0]), int(parts[1])
     except ValueError:
         raise NodeError(f"{what} {text!r} is not 'row,col'") from None
+
+
+def prepare_out_dir(path: Path, what: str = "--out") -> None:
+    """Create the output directory `path` now, so that a run never gets far and then fails on it.
+
+    Raises NodeError naming the path and why (a file is in the way, no permission)."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise NodeError(f"{what} {path}: a file is in the way of the directory") from None
+    except OSError as exc:
+        raise NodeError(f"{what} {path}: cannot create the directory ({exc.strerror})") from None
 
 
 def run_node(args: argparse.Namespace, body: NodeBody, *, name: str) -> int:

@@ -221,6 +221,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _run_node_command(argv[0], argv[1:])
     try:
         args = build_parser().parse_args(argv)
+        _prepare_out(args)
         return _COMMANDS[args.command](args)
     except UsageError as err:
         print(err, file=sys.stderr)
@@ -231,6 +232,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("sweepteam: interrupted", file=sys.stderr)
         return 130
+
+
+def _prepare_out(args: argparse.Namespace) -> None:
+    """A bad --out (a file in the way, no permission) is a usage error before any work starts."""
+    from bus.process import NodeError, prepare_out_dir
+
+    out = getattr(args, "out", None)
+    if out is None or getattr(args, "list", False):
+        return
+    target = out.parent if args.command == "bench" and out.suffix == ".json" else out
+    try:
+        prepare_out_dir(target)
+    except NodeError as err:
+        raise UsageError(f"sweepteam {args.command}: error: {err}") from None
 
 
 def _cmd_maps(args: argparse.Namespace) -> int:

@@ -19,7 +19,14 @@ from pathlib import Path
 
 from bus.codec import DropCounter
 from bus.keys import KeySpace
-from bus.process import EXIT_BAD_INPUT, NodeError, OneLineParser, add_bus_flags, run_node
+from bus.process import (
+    EXIT_BAD_INPUT,
+    NodeError,
+    OneLineParser,
+    add_bus_flags,
+    prepare_out_dir,
+    run_node,
+)
 from bus.schemas import (
     DONE,
     WORLD_ID,
@@ -449,6 +456,11 @@ def main(argv: list[str] | None = None) -> int:
         print(
             "sweepteam monitor: error: --timeout and --robots must not be negative", file=sys.stderr
         )
+        return EXIT_BAD_INPUT
+    try:
+        prepare_out_dir(args.out)
+    except NodeError as err:
+        print(f"sweepteam monitor: error: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
     extra = {"seed": args.seed, "placement": args.placement, "strategy": args.strategy}
     options = MonitorOptions(

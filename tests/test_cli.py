@@ -382,3 +382,27 @@ def test_bad_input_as_a_real_process(args: list[str], tmp_path: Path) -> None:
     assert "Traceback" not in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
     assert proc.stdout == ""
+
+
+@pytest.mark.parametrize(
+    "command",
+    [
+        ["sim", "--map", "fig6"],
+        ["run", "--map", "fig6"],
+        ["faults", "--scenario", "kill-one"],
+        ["experiment", "sweep"],
+        ["experiment", "paper"],
+        ["monitor"],
+    ],
+    ids=lambda c: " ".join(c[:2]),
+)
+def test_out_blocked_by_a_file_is_bad_input_before_any_work(
+    command: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    blocker = tmp_path / "taken"
+    blocker.write_text("not a directory")
+    for out in (blocker, blocker / "below"):
+        code, _, err = run_cli([*command, "--out", str(out)], capsys)
+        assert code == 2
+        assert err.count("\n") == 1 and str(out) in err, err
+    assert blocker.read_text() == "not a directory"
