@@ -11,6 +11,7 @@ import argparse
 import asyncio
 import contextlib
 import logging
+import os
 import signal
 import sys
 import time
@@ -85,16 +86,19 @@ def parse_cell(text: str, what: str) -> tuple[int, int]:
         raise NodeError(f"{what} {text!r} is not 'row,col'") from None
 
 
-def prepare_out_dir(path: Path, what: str = "--out") -> None:
-    """Create the output directory `path` now, so that a run never gets far and then fails on it.
+def check_out_dir(path: Path, what: str = "--out") -> None:
+    """Fail now, not at the end of a run, when the output directory `path` cannot be made: a
+    file is in the way, or the nearest existing folder is not writable. Creates nothing.
 
-    Raises NodeError naming the path and why (a file is in the way, no permission)."""
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except FileExistsError:
-        raise NodeError(f"{what} {path}: a file is in the way of the directory") from None
-    except OSError as exc:
-        raise NodeError(f"{what} {path}: cannot create the directory ({exc.strerror})") from None
+    Raises NodeError naming the path and why."""
+    existing = path
+    while not existing.exists() and existing.parent != existing:
+        existing = existing.parent
+    if not existing.is_dir():
+        where = "" if existing == path else f" ({existing} is a file)"
+        raise NodeError(f"{what} {path}: a file is in the way of the directory{where}")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise NodeError(f"{what} {path}: {existing} is not writable")
 
 
 def run_node(args: argparse.Namespace, body: NodeBody, *, name: str) -> int:

@@ -236,14 +236,14 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _prepare_out(args: argparse.Namespace) -> None:
     """A bad --out (a file in the way, no permission) is a usage error before any work starts."""
-    from bus.process import NodeError, prepare_out_dir
+    from bus.process import NodeError, check_out_dir
 
     out = getattr(args, "out", None)
     if out is None or getattr(args, "list", False):
         return
     target = out.parent if args.command == "bench" and out.suffix == ".json" else out
     try:
-        prepare_out_dir(target)
+        check_out_dir(target)
     except NodeError as err:
         raise UsageError(f"sweepteam {args.command}: error: {err}") from None
 

@@ -24,7 +24,7 @@ from bus.process import (
     NodeError,
     OneLineParser,
     add_bus_flags,
-    prepare_out_dir,
+    check_out_dir,
     run_node,
 )
 from bus.schemas import (
@@ -458,7 +458,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         return EXIT_BAD_INPUT
     try:
-        prepare_out_dir(args.out)
+        check_out_dir(args.out)
     except NodeError as err:
         print(f"sweepteam monitor: error: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
