@@ -101,6 +101,24 @@ def check_out_dir(path: Path, what: str = "--out") -> None:
         raise NodeError(f"{what} {path}: {existing} is not writable")
 
 
+def event_loop_factory() -> Callable[[], asyncio.AbstractEventLoop] | None:
+    """The event loop the processes run on: uvloop where it is installed, else asyncio's own.
+
+    Every message a process receives wakes its loop from a Zenoh thread
+    (``call_soon_threadsafe``) and runs a few callbacks; uvloop does both with less CPU, which is
+    what bounds a lockstep team on a small machine (office, 4 robots, 2 cores, 5 interleaved
+    pairs: 158 -> 187 ticks/s, 9.9 -> 8.6 ms of CPU per tick for the whole team).
+    ``SWEEPTEAM_LOOP=asyncio`` picks asyncio's loop (to compare, or to debug with its tools).
+    """
+    if os.environ.get("SWEEPTEAM_LOOP", "").lower() == "asyncio":
+        return None
+    try:
+        import uvloop
+    except ImportError:
+        return None
+    return uvloop.new_event_loop
+
+
 def run_node(args: argparse.Namespace, body: NodeBody, *, name: str) -> int:
     """Run `body` in a fresh event loop with the process's transport; return its exit code."""
     logging.basicConfig(
@@ -114,7 +132,8 @@ def run_node(args: argparse.Namespace, body: NodeBody, *, name: str) -> int:
         print(f"{name}: error: --namespace: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
     try:
-        return asyncio.run(_main(args, body, keys, name))
+        with asyncio.Runner(loop_factory=event_loop_factory()) as runner:
+            return runner.run(_main(args, body, keys, name))
     except NodeError as err:
         print(f"{name}: error: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -2,9 +2,10 @@
 
 A publisher process sends Reserve-sized messages (bursts of 4, as four robots do in a tick) through
 a router; a subscriber process measures its own CPU time (all threads, zenoh's included) per
-message received, three ways: a bare zenoh-python callback; the same callback handing every
-message to an asyncio loop (`call_soon_threadsafe`); and our whole receiving path
-(`bus.zenoh_transport` + `subscribe_messages`: copy, hand-over, strict decode, handler).
+message received: a bare zenoh-python callback; the same callback handing every message to an
+event loop (`call_soon_threadsafe`); and our whole receiving path (`bus.zenoh_transport` +
+`subscribe_messages`: copy, hand-over, strict decode, handler); the last two on asyncio's own
+loop and on uvloop (what the processes run on).
 """
 
 from __future__ import annotations
@@ -17,6 +18,14 @@ import time
 from bus.router import free_tcp_port
 
 KEYEXPR = "msgcost/v1/robot/*/reserve"
+# (way, event loop): the processes run on uvloop where it is installed (bus/process.py)
+WAYS = (
+    ("raw", "-"),
+    ("loop", "asyncio"),
+    ("loop", "uvloop"),
+    ("stack", "asyncio"),
+    ("stack", "uvloop"),
+)
 SECONDS = 4.0
 
 
@@ -28,7 +37,7 @@ def _session(endpoint: str):
     return zenoh.open(build_config(mode="client", connect=[endpoint]))
 
 
-def subscribe(endpoint: str, way: str) -> None:
+def subscribe(endpoint: str, way: str, loop_name: str = "asyncio") -> None:
     """Count messages for SECONDS after a warm-up; print CPU microseconds per message."""
     import zenoh
 
@@ -71,9 +80,19 @@ def subscribe(endpoint: str, way: str) -> None:
         await asyncio.sleep(SECONDS)
         n = count[0] - n0
         us = (time.process_time() - cpu0) / n * 1e6 if n else float("nan")
-        print(f"{way:>6}: {n} messages, {us:.0f} us CPU per message received", flush=True)
+        label = f"{way} ({loop_name})" if way != "raw" else way
+        print(f"{label:>16}: {n} messages, {us:.0f} us CPU per message received", flush=True)
 
-    asyncio.run(main())
+    factory = None
+    if loop_name == "uvloop":
+        from bus.process import event_loop_factory
+
+        factory = event_loop_factory()
+        if factory is None:
+            print(f"{way} (uvloop): uvloop is not installed here", flush=True)
+            return
+    with asyncio.Runner(loop_factory=factory) as runner:
+        runner.run(main())
 
 
 def publish(endpoint: str) -> None:
@@ -110,8 +129,8 @@ def main() -> int:
     )
     try:
         time.sleep(1.5)
-        for way in ("raw", "loop", "stack"):
-            sub = subprocess.Popen([*me, "--subscribe", endpoint, way])
+        for way, loop_name in WAYS:
+            sub = subprocess.Popen([*me, "--subscribe", endpoint, way, loop_name])
             time.sleep(0.5)
             subprocess.run([*me, "--publish", endpoint], check=True)
             sub.wait(timeout=30)
@@ -123,7 +142,7 @@ def main() -> int:
 
 if __name__ == "__main__":
     if len(sys.argv) >= 3 and sys.argv[1] == "--subscribe":
-        subscribe(sys.argv[2], sys.argv[3])
+        subscribe(sys.argv[2], sys.argv[3], *sys.argv[4:5])
     elif len(sys.argv) >= 3 and sys.argv[1] == "--publish":
         publish(sys.argv[2])
     else:
