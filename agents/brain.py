@@ -6,10 +6,12 @@ Zenoh robot process run exactly the same code.
 
 Lockstep protocol of one tick t (DESIGN.md section 4), all message-driven:
 
-1. `Tick(t)` from the world -> publish `Pose(t)` (position, sensed obstacles, mode, claim).
-2. Once every robot of the tick has published `Pose(t)`, all share the same model M: decide
-   (boustrophedon step, backtracking plan, yield) and publish `Reserve(t)` (next cell, goal) and,
-   when the claim changes, `GoalClaim`.
+1. `Tick(t)` from the world -> publish `Pose(t)` (position, sensed obstacles, mode, claim) for
+   the monitor and other observers.
+2. Decide at once: what the peers sensed and where they went in tick t-1 came with their
+   `Reserve(t-1)`, so every robot decides on the same M (boustrophedon step, backtracking plan,
+   yield); publish `Reserve(t)` (next cell, goal, and what the Pose says) and, when the claim
+   changes, `GoalClaim`. (Free mode waits for the peers' poses instead.)
 3. Once every `Reserve(t)` is known, commit: the lowest id wins each contested goal and cell
    (`agents.core.priority`); send `MoveRequest(t)` to the world (dst None = stay).
 4. `MoveReply(t)` gives the new cell and what is sensed there; wait for `Tick(t+1)`.
@@ -156,7 +158,6 @@ class RobotBrain:
         self._phase_sent_at = 0.0
         self._waiting: set[RobotId] = set()  # robots whose message of the current phase is due
         self._pending_tick: Tick | None = None
-        self._early_pose: Pose | None = None
         self._next_step_at = -1e9  # free mode
         self._step_started = 0.0
         # free mode: (cell, next) of our reservations and the step that began this run of them
@@ -423,21 +424,17 @@ class RobotBrain:
         self._phase, self._phase_since = "poses", now
         # lockstep: the peers' states of this tick came with their reservations of the last one
         self._waiting = set()
-        early = self._early_pose
-        self._early_pose = None
-        pose = (
-            early
-            if early is not None and early.tick == self._tick
-            else self._publish_pose(self._tick)
-        )
+        pose = self._publish_pose(self._tick)
         self._resend, self._phase_sent_at = [pose], now
         self._try_decide(now)
 
     def _publish_pose(self, tick: int) -> Pose:
         """Pose(tick): where we are and what we sensed, our mode, claim and settledness.
 
-        In lockstep it goes out as soon as our move of the previous tick is answered (nothing
-        changes until the next tick), so that the poses travel while the world closes the tick.
+        It goes out with our Reserve of the tick, in one burst: a message sent on its own costs
+        a Zenoh process ~130 us of CPU (its threads wake up for it), one of a burst ~30 us. (In
+        lockstep it used to go out as soon as our move of the previous tick was answered;
+        office x4, 5 interleaved pairs: 168 -> 174 ticks/s, 9.6 -> 9.3 ms CPU per tick.)
         """
         pose = Pose(
             robot=self.robot,
@@ -547,9 +544,6 @@ class RobotBrain:
             )
         self._on_sensed(msg.cell, msg.obstacles, msg.occupied)
         self._phase = "wait_tick"
-        if self.config.lockstep:
-            self._early_pose = self._publish_pose(self._tick + 1)
-            self._resend.append(self._early_pose)
         if self._pending_tick is not None:
             pending, self._pending_tick = self._pending_tick, None
             self._on_tick(pending, now)
