@@ -231,10 +231,60 @@ _SCALARS: dict[type, tuple[_Conv, _Conv]] = {
 }
 
 
+def _dec_cell(x: Any) -> tuple[int, int]:
+    """tuple[int, int] from the wire: the commonest field (cells), so checked inline."""
+    if type(x) is list and len(x) == 2:
+        a, b = x
+        if type(a) is int and type(b) is int:
+            return (a, b)
+    return _GENERIC_CELL(x)  # raises the generic converter's error
+
+
+def _dec_cells(x: Any) -> tuple[tuple[int, int], ...]:
+    """tuple[tuple[int, int], ...] from the wire (obstacles, trails, paths)."""
+    if type(x) is list and len(x) <= MAX_LIST_LEN:
+        cells = []
+        for c in x:
+            if type(c) is not list or len(c) != 2:
+                break
+            a, b = c
+            if type(a) is not int or type(b) is not int:
+                break
+            cells.append((a, b))
+        else:
+            return tuple(cells)
+    return _GENERIC_CELLS(x)  # raises the generic converter's error
+
+
+def _enc_cell(x: Any) -> Any:
+    if type(x) is tuple and len(x) == 2 and type(x[0]) is int and type(x[1]) is int:
+        return x  # msgpack packs a tuple as an array
+    return _GENERIC_ENC_CELL(x)
+
+
+def _enc_cells(x: Any) -> Any:
+    if type(x) is tuple and len(x) <= MAX_LIST_LEN:
+        for c in x:
+            if (
+                type(c) is not tuple
+                or len(c) != 2
+                or type(c[0]) is not int
+                or type(c[1]) is not int
+            ):
+                break
+        else:
+            return x
+    return _GENERIC_ENC_CELLS(x)
+
+
 def _converter(hint: Any, *, decoding: bool) -> _Conv:
     """The converter for one field annotation; unsupported annotations fail at import."""
     if hint in _SCALARS:
         return _SCALARS[hint][0 if decoding else 1]
+    if hint == _CELL:
+        return _dec_cell if decoding else _enc_cell
+    if hint == tuple[_CELL, ...]:
+        return _dec_cells if decoding else _enc_cells
     origin = typing.get_origin(hint)
     args = typing.get_args(hint)
     if origin in (types.UnionType, typing.Union):
@@ -248,6 +298,14 @@ def _converter(hint: Any, *, decoding: bool) -> _Conv:
             tuple(_converter(a, decoding=decoding) for a in args), decoding=decoding
         )
     raise TypeError(f"bus.codec cannot put {hint!r} on the wire; extend the codec first")
+
+
+_CELL = tuple[int, int]
+# What the fast cell decoders fall back on to name a wrong shape, with the generic message.
+_GENERIC_CELL = _fixed_tuple((_dec_int, _dec_int), decoding=True)
+_GENERIC_CELLS = _var_tuple(_GENERIC_CELL, decoding=True)
+_GENERIC_ENC_CELL = _fixed_tuple((_enc_int, _enc_int), decoding=False)
+_GENERIC_ENC_CELLS = _var_tuple(_GENERIC_ENC_CELL, decoding=False)
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
