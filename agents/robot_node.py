@@ -87,6 +87,8 @@ class RobotNode:
         self.options = options
         self.drops = DropCounter(f"robot {options.robot}")
         self.brain: RobotBrain | None = None
+        # what arrives while a new brain catches up (a restart, a late join): handled after it
+        self._backlog: list[Message] | None = None
         self._out: asyncio.Queue[Message] = asyncio.Queue()
         self._loop = asyncio.get_running_loop()
         self.result: RunResult | None = None
@@ -166,6 +168,9 @@ class RobotNode:
             self.result = msg
             return
         if self.brain is None:
+            return
+        if self._backlog is not None:
+            self._backlog.append(msg)
             return
         if isinstance(msg, Tick):
             self._last_tick_at = self.now()
@@ -352,9 +357,15 @@ class RobotNode:
                 )
             )
             if sensed.tick > 0:  # the run is under way (a restart, a late join): catch up
+                # The brain must not decide before it knows M and what is around it: a tick
+                # that arrived during the catch-up once sent a restarted robot into a wall.
+                self._backlog = []
                 await self._catch_up()
             self.brain.handle(sensed, self.now())
             self._flush()
+            backlog, self._backlog = self._backlog or [], None
+            for msg in backlog:
+                self._on_message("", msg)
             log.info("robot %d: at %s, map %dx%d", opts.robot, sensed.cell, *sensed.shape)
             async with asyncio.TaskGroup() as tg:
                 sender = tg.create_task(self._sender())
