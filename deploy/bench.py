@@ -340,6 +340,49 @@ def _vm_rss_mb(pid: int | None) -> float | None:
     return None
 
 
+def _process_cpu_s(pid: int | None) -> float | None:
+    """User + system CPU seconds of a live process, from /proc (None when it is gone)."""
+    if pid is None:
+        return None
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+async def _sample_cpu(team: Any, samples: list[tuple[float, dict[str, float]]]) -> None:
+    """Every 0.25 s: (time, CPU seconds so far per role); robots summed. Until cancelled."""
+    last: dict[int, tuple[str, float]] = {}
+    while True:
+        for p in team.processes:
+            cpu = _process_cpu_s(p.pid)
+            if cpu is not None:
+                last[p.pid] = ("robots" if p.role == "robot" else p.role, cpu)
+        by_role: dict[str, float] = {}
+        for role, cpu in last.values():
+            by_role[role] = by_role.get(role, 0.0) + cpu
+        samples.append((time.perf_counter(), by_role))
+        await asyncio.sleep(0.25)
+
+
+def _cpu_per_tick(
+    samples: list[tuple[float, dict[str, float]]], ticks_per_s: float | None
+) -> dict[str, Any] | None:
+    """CPU per tick by role and cores busy, over the middle of the run (30% to 80% of the
+    samples: after every process is up, before robots go idle at the end)."""
+    if len(samples) < 8 or not ticks_per_s:
+        return None
+    (ta, a), (tb, b) = samples[int(len(samples) * 0.3)], samples[int(len(samples) * 0.8)]
+    ticks = ticks_per_s * (tb - ta)
+    used = {role: b[role] - a.get(role, 0.0) for role in b}
+    return {
+        "cores_busy": round(sum(used.values()) / (tb - ta), 2),
+        "ms_per_tick": round(1e3 * sum(used.values()) / ticks, 2),
+        "ms_per_tick_by_role": {r: round(1e3 * v / ticks, 2) for r, v in sorted(used.items())},
+    }
+
+
 def _percentile_ms(samples: Sequence[float], q: float) -> float | None:
     return round(float(np.percentile(samples, q)) * 1e3, 3) if samples else None
 
@@ -401,6 +444,8 @@ async def _run_bus_case(case: BusCase, out_dir: Path, *, queries: int) -> dict[s
             coverage=min(0.5, (case.robots * 3 + 5) / free_cells), timeout_s=120.0
         )
         started_s = time.perf_counter() - t0
+        cpu_samples: list[tuple[float, dict[str, float]]] = []
+        sampler = asyncio.create_task(_sample_cpu(team, cpu_samples))
         # memory first: a short run may be over by the time the sense probe is done
         robot_rss = _vm_rss_mb(team.process("robot", 1).pid)
         team_rss = [_vm_rss_mb(p.pid) for p in team.processes if p.returncode() is None]
@@ -408,7 +453,10 @@ async def _run_bus_case(case: BusCase, out_dir: Path, *, queries: int) -> dict[s
         if queries:
             latency = await _sense_latency(team, queries)
             latency["during_run"] = team.monitor.returncode() is None
-        outcome = await team.wait_done(timeout_s=case.cap_s + 60.0)
+        try:
+            outcome = await team.wait_done(timeout_s=case.cap_s + 60.0)
+        finally:
+            sampler.cancel()
     r = outcome.result
     ticks = int(r.get("ticks") or 0)
     elapsed = float(r.get("world_elapsed_s") or 0.0)
@@ -430,6 +478,7 @@ async def _run_bus_case(case: BusCase, out_dir: Path, *, queries: int) -> dict[s
         "messages_per_s": round(total / elapsed, 1) if elapsed else None,
         "messages_per_tick_per_robot": round(total / ticks / case.robots, 3) if ticks else None,
         "sense": latency,
+        "cpu": _cpu_per_tick(cpu_samples, tps),
         "robot_rss_mb": robot_rss,
         "team_rss_mb": round(sum(x for x in team_rss if x is not None), 1),
         "team_processes": len(team_rss),
@@ -659,10 +708,11 @@ def _format_bus(bus: dict[str, Any]) -> list[str]:
         "== bus (lockstep over Zenoh, one OS process per robot) vs the in-process simulator ==",
         f"{'map':>5} {'n':>3} {'ticks':>6} {'cover':>6} {'bus t/s':>8} {'sim t/s':>8} "
         f"{'bus/sim':>8} {'msg/s':>8} {'msg/t/r':>8} {'sim':>6} {'sense p50':>9} {'p99 ms':>7} "
-        f"{'robot MB':>8} {'team MB':>8}",
+        f"{'robot MB':>8} {'team MB':>8} {'cpu ms/t':>8} {'cores':>5}",
     ]
     for r in bus["cases"]:
         s = r["sense"] or {}
+        cpu = r.get("cpu") or {}
         lines.append(
             f"{r['map']:>5} {r['robots']:>3} {r['ticks']:>6} "
             f"{100 * (r['coverage'] or 0):>5.1f}% {_fmt(r['ticks_per_s'], '.1f'):>8} "
@@ -671,7 +721,8 @@ def _format_bus(bus: dict[str, Any]) -> list[str]:
             f"{_fmt(r['messages_per_tick_per_robot'], '.2f'):>8} "
             f"{_fmt(r['sim_messages_per_tick_per_robot'], '.2f'):>6} "
             f"{_fmt(s.get('p50_ms'), '.2f'):>9} {_fmt(s.get('p99_ms'), '.2f'):>7} "
-            f"{_fmt(r['robot_rss_mb'], '.0f'):>8} {_fmt(r['team_rss_mb'], '.0f'):>8}"
+            f"{_fmt(r['robot_rss_mb'], '.0f'):>8} {_fmt(r['team_rss_mb'], '.0f'):>8} "
+            f"{_fmt(cpu.get('ms_per_tick'), '.2f'):>8} {_fmt(cpu.get('cores_busy'), '.2f'):>5}"
             + ("" if r["verdict"] == "finished" else f"  ({r['verdict']} after {r['cap_s']:.0f} s)")
             + (
                 ""
@@ -686,6 +737,8 @@ def _format_bus(bus: dict[str, Any]) -> list[str]:
         f"sense: {bus['sense_queries']} world/sense queries for robot 1 from our own Zenoh "
         "client while a team runs (the full bench: in a run of the first case of its own); "
         "robot MB: VmRSS of robot 1 mid-run; team MB: every process of the team",
+        "cpu ms/t: the whole team's CPU per tick over the middle of the run (bench.json splits it "
+        "by role), cores: how many of the machine's cores it kept busy",
     ]
     return lines
 

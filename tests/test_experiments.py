@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -263,3 +264,8 @@ def test_bench_quick_writes_every_section(
     sense = bus["sense"]
     assert sense["answered"] > 0 and 0 < sense["p50_ms"] <= sense["p99_ms"]
     assert bus["robot_rss_mb"] > 10 and bus["team_rss_mb"] >= bus["robot_rss_mb"]
+    cpu = bus["cpu"]  # a short quick run may leave too few samples on a slow machine
+    if cpu is not None:
+        assert 0 < cpu["cores_busy"] <= os.cpu_count()
+        assert set(cpu["ms_per_tick_by_role"]) == {"robots", "router", "world", "monitor"}
+        assert cpu["ms_per_tick"] == pytest.approx(sum(cpu["ms_per_tick_by_role"].values()), 0.01)
