@@ -28,6 +28,7 @@ from agents.core.backtracking import (
     sweeping_exclusion,
 )
 from agents.core.boustrophedon import (
+    cuts_off,
     enclosed_size,
     expected_ways,
     is_sensed,
@@ -523,6 +524,60 @@ def test_tidy_step_sweeps_the_small_side_before_warnsdorff() -> None:
     # Warnsdorff alone would go east (1.5 ways on against 2.5), Alg. 2 east too.
     assert next_boustrophedon_cell(model, s) == (2, 4)
     assert next_tidy_cell(model, s) == (2, 2)
+
+
+RING_ROOM = """
+##########
+#cccc#####
+#c..c#####
+#c..c#####
+#cS.......
+##########
+"""
+
+
+def test_cuts_off_an_enclosed_part_below_the_limit() -> None:
+    model, s, _ = draw(RING_ROOM)
+    assert s is not None
+    # east would close the ring: the 2 x 2 interior is then cut off from the corridor
+    assert cuts_off(model, (4, 3))
+    assert cuts_off(model, (4, 3), limit=5)
+    assert not cuts_off(model, (4, 3), limit=4)  # a part of 4 cells is not below 4
+    assert cuts_off(model, (4, 3), low=5)  # the corridor (6 cells) is enclosed too
+    assert not cuts_off(model, (4, 3), low=7)
+    # north goes into the interior, which stays one part with the corridor
+    assert not cuts_off(model, (3, 2))
+
+
+def test_cuts_off_needs_two_parts() -> None:
+    model, _, _ = draw(
+        """
+        ######
+        #c...#
+        #c.#.#
+        #c...#
+        ######
+        """
+    )
+    # (1, 2) splits its sides locally, but they meet again round the pillar
+    assert not cuts_off(model, (1, 2))
+    model, _, _ = draw(
+        """
+        #####
+        #c.##
+        #####
+        """
+    )
+    assert not cuts_off(model, (1, 2))  # a dead end: nothing left beyond it
+
+
+def test_tidy_step_does_not_close_a_ring() -> None:
+    model, s, _ = draw(RING_ROOM)
+    assert s is not None
+    # going east is straight on and as few ways on (2) as north, but it would leave the
+    # interior behind; north sweeps it and comes out at (4, 3)
+    assert next_tidy_cell(model, s, heading=(0, 1)) == (3, 2)
+    assert next_tidy_cell(model, s, {(3, 2)}, heading=(0, 1)) == (4, 3)  # no other way: the cut
 
 
 def test_tidy_step_prefers_the_fewest_ways_on_and_skips_occupied_cells() -> None:

@@ -5,6 +5,9 @@ from __future__ import annotations
 import math
 from collections.abc import Collection, Sequence
 
+import numpy as np
+from numba import njit
+
 from agents.core.grid import BOUSTROPHEDON_PRIORITY, Cell, CoverageModel
 
 
@@ -31,6 +34,11 @@ def next_boustrophedon_cell(
 UNSENSED_WAY_WEIGHT = 0.5
 # A side of a split smaller than this is swept first (cave 1.157 -> 1.146; 100 or 300 no better).
 SMALL_SIDE_CELLS = 30
+# A step that would cut an enclosed part of fewer than this many uncovered cells off from the rest
+# is not taken while another step is not such a cut (`cuts_off`). 400 cells is a room of the
+# office map; 200 is worse on office (4 robots, 10 placements: overlap 1.143 against 1.128 for 400
+# and 1.129 for 1000, measured with parts from 30 cells on).
+CUT_LIMIT = 400
 
 # The 8-ring around a cell, clockwise from north: the 4-neighbours at the even indices.
 _RING = ((-1, 0), (-1, 1), (0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1))
@@ -43,9 +51,14 @@ def next_tidy_cell(
 
     Where the uncovered cells around `cell` fall apart into separate sides and one side is a
     small enclosed part, step into it (`small_side_first`): swept now it costs a step or two back,
-    left behind it costs a backtracking trip later. Otherwise take the unblocked 4-neighbour with
-    the fewest ways on (`expected_ways`): a cell with few ways on is a pocket that the sweep would
-    otherwise leave behind as a fragment. Ties go straight on (`heading`, the last step), then in
+    left behind it costs a backtracking trip later. A step that would itself cut an enclosed part
+    off (`cuts_off`: a room closed by its ring, a strip or pocket along a wall) is not taken while
+    another step is not such a cut (10 placements, 4 robots, overlap / makespan-ideal: office
+    1.133 / 1.153 -> 1.130 / 1.150, cave 1.134 / 1.151 -> 1.127 / 1.143, warehouse
+    1.075 / 1.085 -> 1.068 / 1.081; 1 robot, 4 placements: office 1.077 -> 1.074, cave 1.110 ->
+    1.105; counting only parts of 5, 15 or 30 cells and more: cave no better, 1.132 to 1.141).
+    Otherwise take the unblocked 4-neighbour with the fewest ways on (`expected_ways`): a cell
+    with few ways on is a pocket that the sweep would otherwise leave behind as a fragment. Ties go straight on (`heading`, the last step), then in
     Alg. 2's order N, S, E, W: turning off a tie at every cell of a run east or west cuts the
     area beside it into strips that each cost a trip (10 placements, 4 robots: office 1.153 ->
     1.146 overlap, cave 1.156 -> 1.148, warehouse 1.078 -> 1.079; 1 robot: office 1.089 ->
@@ -61,6 +74,9 @@ def next_tidy_cell(
         small = small_side_first(model, cell, candidates, SMALL_SIDE_CELLS)
         if small is not None:
             return small
+        keep = [n for n in candidates if not cuts_off(model, n, 1, CUT_LIMIT)]
+        if keep:
+            candidates = keep
     straight = (r + heading[0], c + heading[1])
     best: Cell | None = None
     best_ways = math.inf
@@ -69,6 +85,65 @@ def next_tidy_cell(
         if ways < best_ways:
             best, best_ways = n, ways
     return best
+
+
+def cuts_off(model: CoverageModel, cell: Cell, low: int = 1, limit: int = CUT_LIMIT) -> bool:
+    """Whether covering `cell` would cut an enclosed part of the uncovered cells, of at least
+    `low` and fewer than `limit` cells, off from the rest (the parts are told apart by a
+    flood fill that stops after `limit` cells, so a bigger part counts as open)."""
+    if uncovered_sides(model, cell) < 2:
+        return False
+    return bool(_cut_kernel(model.grid, cell[0], cell[1], low, limit))
+
+
+@njit(cache=True, nogil=True)
+def _cut_kernel(grid: np.ndarray, r: int, c: int, low: int, limit: int) -> bool:
+    """`cuts_off` on the model's state grid (UNCOVERED_STATE = 0): flood-fill the uncovered cells
+    around (r, c) side by side with (r, c) blocked, each fill stopping at `limit` cells; a fill
+    that reaches an earlier one's cells is the same part."""
+    rows, cols = grid.shape
+    part = np.zeros(rows * cols, dtype=np.int8)  # 0 unseen, -1 the cell, else the fill's label
+    stack = np.empty(limit + 4, dtype=np.int64)
+    part[r * cols + c] = -1
+    parts = 0
+    closed_big = False
+    for k in range(4):
+        a = r + (-1, 1, 0, 0)[k]
+        b = c + (0, 0, 1, -1)[k]
+        if not (0 <= a < rows and 0 <= b < cols) or grid[a, b] != 0 or part[a * cols + b] != 0:
+            continue
+        label = k + 1  # one label per fill, even one that turns out to join an earlier part
+        part[a * cols + b] = label
+        stack[0] = a * cols + b
+        top, size, is_open, joined = 1, 1, False, False
+        while top > 0 and not is_open and not joined:
+            top -= 1
+            i = stack[top]
+            y, x = i // cols, i % cols
+            for d in range(4):
+                ny = y + (-1, 1, 0, 0)[d]
+                nx = x + (0, 0, 1, -1)[d]
+                if not (0 <= ny < rows and 0 <= nx < cols) or grid[ny, nx] != 0:
+                    continue
+                j = ny * cols + nx
+                seen = part[j]
+                if seen == 0:
+                    part[j] = label
+                    size += 1
+                    if size >= limit:
+                        is_open = True
+                        break
+                    stack[top] = j
+                    top += 1
+                elif seen > 0 and seen != label:
+                    joined = True
+                    break
+        if joined:
+            continue
+        parts += 1
+        if not is_open and size >= low:
+            closed_big = True
+    return parts >= 2 and closed_big
 
 
 def expected_ways(model: CoverageModel, cell: Cell) -> float:
