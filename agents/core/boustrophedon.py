@@ -35,10 +35,14 @@ UNSENSED_WAY_WEIGHT = 0.5
 # A side of a split smaller than this is swept first (cave 1.157 -> 1.146; 100 or 300 no better).
 SMALL_SIDE_CELLS = 30
 # A step that would cut an enclosed part of fewer than this many uncovered cells off from the rest
-# is not taken while another step is not such a cut (`cuts_off`). 400 cells is a room of the
-# office map; 200 is worse on office (4 robots, 10 placements: overlap 1.143 against 1.128 for 400
-# and 1.129 for 1000, measured with parts from 30 cells on).
-CUT_LIMIT = 400
+# is not taken while another step is not such a cut (`cuts_off`); about the interior of an office
+# room. 4 robots, overlap / makespan-ideal, seeds 0..9: 100 cells office 1.127 / 1.147, cave
+# 1.132 / 1.152; 200: office 1.121 / 1.140, cave 1.122 / 1.138, warehouse 1.072 / 1.087; 300:
+# office 1.131, cave 1.127; 400: office 1.130 / 1.150, cave 1.127 / 1.143, warehouse
+# 1.068 / 1.081; 1000: office 1.129, cave 1.129, warehouse 1.062. On seeds 10..19 200 and 400 are
+# alike (office 1.113 / 1.114, cave 1.141 / 1.141, warehouse 1.066 / 1.064; without the rule
+# 1.143, 1.139, 1.072).
+CUT_LIMIT = 200
 
 # The 8-ring around a cell, clockwise from north: the 4-neighbours at the even indices.
 _RING = ((-1, 0), (-1, 1), (0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1))
@@ -54,9 +58,9 @@ def next_tidy_cell(
     left behind it costs a backtracking trip later. A step that would itself cut an enclosed part
     off (`cuts_off`: a room closed by its ring, a strip or pocket along a wall) is not taken while
     another step is not such a cut (10 placements, 4 robots, overlap / makespan-ideal: office
-    1.133 / 1.153 -> 1.130 / 1.150, cave 1.134 / 1.151 -> 1.127 / 1.143, warehouse
-    1.075 / 1.085 -> 1.068 / 1.081; 1 robot, 4 placements: office 1.077 -> 1.074, cave 1.110 ->
-    1.105; counting only parts of 5, 15 or 30 cells and more: cave no better, 1.132 to 1.141).
+    1.133 / 1.153 -> 1.121 / 1.140, cave 1.134 / 1.151 -> 1.122 / 1.138, warehouse
+    1.075 / 1.085 -> 1.072 / 1.087; counting only parts of 5, 15 or 30 cells and more, with
+    parts up to 400 cells: cave no better, 1.132 to 1.141).
     Otherwise take the unblocked 4-neighbour with the fewest ways on (`expected_ways`): a cell
     with few ways on is a pocket that the sweep would otherwise leave behind as a fragment. Ties go straight on (`heading`, the last step), then in
     Alg. 2's order N, S, E, W: turning off a tie at every cell of a run east or west cuts the
