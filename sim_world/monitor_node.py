@@ -40,7 +40,13 @@ from bus.schemas import (
     WorldLog,
 )
 from bus.snapshot import fetch_model, serve_model
-from bus.transport import Transport, publish_message, query_messages, subscribe_messages
+from bus.transport import (
+    Closeable,
+    Transport,
+    publish_message,
+    query_messages,
+    subscribe_messages,
+)
 from sim_world.maps import GridMap, MapError, load_map
 from sim_world.monitor import TeamMonitor, move_event
 from sim_world.progress import Progress
@@ -158,7 +164,12 @@ class MonitorServer:
         if self._held is not None:  # a gap is being filled: the events stay in tick order
             self._held.append(msg)
             return
-        if msg.inc == self._world_inc and msg.tick > self.last_tick + 1 and self.model is not None:
+        if (
+            self._world_inc in (None, msg.inc)
+            and msg.tick > self.last_tick + 1
+            and self.model is not None
+        ):
+            self._world_inc = msg.inc
             # we missed some (a router restart, a dropped sample): ask the world for them
             self._held = [msg]
             self._filling = asyncio.ensure_future(self._fill_gap(self.last_tick + 1, msg.tick))
@@ -329,7 +340,16 @@ class MonitorServer:
             )
         starts = {r: (row, col) for r, row, col in self.info.starts}
         self.model = TeamMonitor(grid_map.free, starts)
+        world_log: Closeable | None = None
         if self.info.tick > 0:  # a restarted monitor: rebuild the global model from the robots
+            # The robots' models miss the ticks after they were read: the world's log fills
+            # them in, from about the tick the world told us. Logs that arrive meanwhile wait
+            # (in tick order) until the model is rebuilt; then the gap back to it is fetched.
+            self.last_tick = max(0, self.info.tick - 2)  # a tick early: a model lags one
+            self._held = []
+            world_log = subscribe_messages(
+                self.transport, keys.world_log(), self._on_world, drops=drops
+            )
             model = await fetch_model(
                 self.transport, keys.all_robot_models(), 0, timeout_s=1.0, drops=drops
             )
@@ -343,6 +363,9 @@ class MonitorServer:
                         "covered": int(self.model.covered.sum()),
                     }
                 )
+            held, self._held = self._held, None
+            for msg in held:
+                self._on_world("", msg)
         regs = [
             *(  # reservations are the robots' business
                 subscribe_messages(
@@ -350,7 +373,8 @@ class MonitorServer:
                 )
                 for kind in ("pose", "claim", "status")
             ),
-            subscribe_messages(self.transport, keys.world_log(), self._on_world, drops=drops),
+            world_log
+            or subscribe_messages(self.transport, keys.world_log(), self._on_world, drops=drops),
             self.transport.watch_liveliness(keys.all_alive(), self._on_alive),
             serve_model(
                 self.transport,

@@ -10,11 +10,14 @@ from __future__ import annotations
 import asyncio
 from pathlib import Path
 
+import numpy as np
+
 from bus.codec import DropCounter
 from bus.inproc import InProcBus
 from bus.keys import KeySpace
-from bus.schemas import LogRequest, WorldLog
-from bus.transport import serve_messages
+from bus.schemas import LogRequest, WorldInfo, WorldLog
+from bus.snapshot import serve_model
+from bus.transport import publish_message, serve_messages
 from sim_world.maps import load_map
 from sim_world.monitor import TeamMonitor
 from sim_world.monitor_node import MonitorOptions, MonitorServer
@@ -78,3 +81,59 @@ async def test_the_worlds_log_marks_cells_covered_when_poses_are_lost(tmp_path: 
     for tick in range(1, 4):
         monitor._on_world("", _log(tick))
     assert [c for c in range(1, 6) if monitor.model.covered[1, c]] == [1, 2, 3, 4]
+
+
+async def test_a_restarted_monitor_fills_in_the_ticks_after_the_robots_snapshot(
+    tmp_path: Path,
+) -> None:
+    """The robots' models are read at some tick; what they entered after it comes from the
+    world's log, back to the tick the world named when the monitor asked it (faults
+    restart-monitor on office, seed 2: 19 cells missed, entered while the model was read)."""
+    bus, keys, drops = InProcBus(), KeySpace("t"), DropCounter("test")
+    world_side, robot_side = bus.join(), bus.join()
+    grid = load_map("fig5")
+    now = 4  # the world's tick when the monitor asks; robot 1 stood at (1, 1)..(1, 5) by then
+    kept = {t: _log(t) for t in range(1, 12)}
+
+    def info(_key, _msg):
+        return WorldInfo(
+            seq=1,
+            inc=INC,
+            map_name="fig5",
+            map_source="builtin:fig5",
+            shape=grid.free.shape,
+            mode="lockstep",
+            tick=now,
+            robots=(1,),
+            starts=((1, 1, 1),),
+        )
+
+    serve_messages(world_side, keys.world_info(), info, drops=drops)
+    serve_messages(world_side, keys.world_log(), lambda _k, m: kept.get(m.tick), drops=drops)
+    covered = np.zeros(grid.free.shape, dtype=bool)
+    covered[1, 1:4] = True  # what the robot's model had when it was read
+
+    def slow_model():  # the ticks go on while the monitor reads the robots' models
+        return covered, np.zeros_like(covered)
+
+    serve_model(robot_side, keys.robot_model(1), 1, slow_model, drops=drops)
+    monitor = MonitorServer(
+        bus.join(), keys, MonitorOptions(out_dir=tmp_path, progress=False, timeout_s=30)
+    )
+    stop = asyncio.Event()
+    run = asyncio.create_task(monitor.run(stop))
+    for _ in range(100):  # the monitor subscribes; ticks 9 and 10 reach it live
+        await asyncio.sleep(0.02)
+        if monitor.model is not None and monitor._held is None:
+            break
+    for tick in (9, 10):
+        await publish_message(world_side, keys.world_log(), kept[tick])
+    for _ in range(100):
+        await asyncio.sleep(0.02)
+        if monitor.last_tick == 10 and monitor._held is None:
+            break
+    stop.set()
+    await asyncio.wait({run}, timeout=5)
+    ticks = [e["tick"] for e in monitor.events if e.get("event") == "move"]
+    assert ticks == list(range(now - 1, 11)), ticks
+    assert all(monitor.model.covered[1, c] for c in range(1, 12))

@@ -62,11 +62,12 @@ def next_tidy_cell(
     1.075 / 1.085 -> 1.072 / 1.087; counting only parts of 5, 15 or 30 cells and more, with
     parts up to 400 cells: cave no better, 1.132 to 1.141).
     Otherwise take the unblocked 4-neighbour with the fewest ways on (`expected_ways`): a cell
-    with few ways on is a pocket that the sweep would otherwise leave behind as a fragment. Ties go straight on (`heading`, the last step), then in
-    Alg. 2's order N, S, E, W: turning off a tie at every cell of a run east or west cuts the
-    area beside it into strips that each cost a trip (10 placements, 4 robots: office 1.153 ->
-    1.146 overlap, cave 1.156 -> 1.148, warehouse 1.078 -> 1.079; 1 robot: office 1.089 ->
-    1.077, cave 1.116 -> 1.110, warehouse 1.036 -> 1.043).
+    with few ways on is a pocket that the sweep would otherwise leave behind as a fragment. Ties
+    go straight on (`heading`, the last step), then in Alg. 2's order N, S, E, W: turning off a
+    tie at every cell of a run east or west cuts the area beside it into strips that each cost a
+    trip (10 placements, 4 robots: office 1.153 -> 1.146 overlap, cave 1.156 -> 1.148,
+    warehouse 1.078 -> 1.079; 1 robot: office 1.089 -> 1.077, cave 1.116 -> 1.110, warehouse
+    1.036 -> 1.043).
     """
     r, c = cell
     candidates = [
