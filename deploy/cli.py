@@ -221,7 +221,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _run_node_command(argv[0], argv[1:])
     try:
         args = build_parser().parse_args(argv)
-        _prepare_out(args)
+        _check_out(args)
         return _COMMANDS[args.command](args)
     except UsageError as err:
         print(err, file=sys.stderr)
@@ -234,7 +234,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
 
 
-def _prepare_out(args: argparse.Namespace) -> None:
+def _check_out(args: argparse.Namespace) -> None:
     """A bad --out (a file in the way, no permission) is a usage error before any work starts."""
     from bus.process import NodeError, check_out_dir
 

@@ -40,13 +40,7 @@ from bus.schemas import (
     WorldLog,
 )
 from bus.snapshot import fetch_model, serve_model
-from bus.transport import (
-    Closeable,
-    Transport,
-    publish_message,
-    query_messages,
-    subscribe_messages,
-)
+from bus.transport import Transport, publish_message, query_messages, subscribe_messages
 from sim_world.maps import GridMap, MapError, load_map
 from sim_world.monitor import TeamMonitor, move_event
 from sim_world.progress import Progress
@@ -194,9 +188,13 @@ class MonitorServer:
                 self.refetched_logs += 1
                 self._apply_world(log_of[0])
         finally:
-            held, self._held = self._held or [], None
-            for msg in held:
-                self._on_world("", msg)
+            self._release_held()
+
+    def _release_held(self) -> None:
+        """The logs held back while a gap was filled (or the model rebuilt), in order."""
+        held, self._held = self._held or [], None
+        for msg in held:
+            self._on_world("", msg)
 
     def _apply_world(self, msg: WorldLog) -> None:
         if self._world_inc is not None and msg.inc != self._world_inc and msg.inc > 0:
@@ -340,16 +338,17 @@ class MonitorServer:
             )
         starts = {r: (row, col) for r, row, col in self.info.starts}
         self.model = TeamMonitor(grid_map.free, starts)
-        world_log: Closeable | None = None
-        if self.info.tick > 0:  # a restarted monitor: rebuild the global model from the robots
+        restarted = self.info.tick > 0
+        if restarted:
             # The robots' models miss the ticks after they were read: the world's log fills
             # them in, from about the tick the world told us. Logs that arrive meanwhile wait
             # (in tick order) until the model is rebuilt; then the gap back to it is fetched.
             self.last_tick = max(0, self.info.tick - 2)  # a tick early: a model lags one
             self._held = []
-            world_log = subscribe_messages(
-                self.transport, keys.world_log(), self._on_world, drops=drops
-            )
+        world_log = subscribe_messages(
+            self.transport, keys.world_log(), self._on_world, drops=drops
+        )
+        if restarted:  # rebuild the global model from the robots
             model = await fetch_model(
                 self.transport, keys.all_robot_models(), 0, timeout_s=1.0, drops=drops
             )
@@ -363,9 +362,7 @@ class MonitorServer:
                         "covered": int(self.model.covered.sum()),
                     }
                 )
-            held, self._held = self._held, None
-            for msg in held:
-                self._on_world("", msg)
+            self._release_held()
         regs = [
             *(  # reservations are the robots' business
                 subscribe_messages(
@@ -373,8 +370,7 @@ class MonitorServer:
                 )
                 for kind in ("pose", "claim", "status")
             ),
-            world_log
-            or subscribe_messages(self.transport, keys.world_log(), self._on_world, drops=drops),
+            world_log,
             self.transport.watch_liveliness(keys.all_alive(), self._on_alive),
             serve_model(
                 self.transport,
