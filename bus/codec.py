@@ -10,7 +10,8 @@ A payload is one msgpack map with string keys:
 - ``v``: the schema version, an int; this codec writes ``SCHEMA_VERSION`` (1);
 - one entry per dataclass field, by field name. Cells are 2-element int arrays, tuples are
   arrays, ``None`` is nil, floats are floats (an int is accepted where a float is expected).
-  No numpy scalars, no bin, no ext types.
+  A message inside a message (a Tick's `moved` outcomes) is the same map it would be on its
+  own, ``t`` and ``v`` included. No numpy scalars, no bin, no ext types.
 
 Decoding is strict and never returns garbage: anything wrong raises `DecodeError`, whose
 ``reason`` is one of `DROP_REASONS`. Two deliberate leniencies, both for schema evolution
@@ -285,6 +286,8 @@ def _converter(hint: Any, *, decoding: bool) -> _Conv:
         return _dec_cell if decoding else _enc_cell
     if hint == tuple[_CELL, ...]:
         return _dec_cells if decoding else _enc_cells
+    if hint in MESSAGE_TYPES:
+        return _nested(hint, decoding=decoding)
     origin = typing.get_origin(hint)
     args = typing.get_args(hint)
     if origin in (types.UnionType, typing.Union):
@@ -298,6 +301,28 @@ def _converter(hint: Any, *, decoding: bool) -> _Conv:
             tuple(_converter(a, decoding=decoding) for a in args), decoding=decoding
         )
     raise TypeError(f"bus.codec cannot put {hint!r} on the wire; extend the codec first")
+
+
+def _nested(cls: type, *, decoding: bool) -> _Conv:
+    """A message inside a message (a Tick's move outcomes): the same map as on its own."""
+    tag = cls.TAG  # type: ignore[attr-defined]
+
+    def convert(x: Any) -> Any:
+        if decoding:
+            if type(x) is not dict or not all(type(k) is str for k in x) or x.get("t") != tag:
+                raise _FieldError(f"expected a {tag} map, got {_describe(x)}")
+            try:
+                return _decode_body(x, None)
+            except DecodeError as exc:
+                raise _FieldError(f"{tag} inside: {exc}") from None
+        if type(x) is not cls:
+            raise _FieldError(f"expected {cls.__name__}, got {type(x).__name__}")
+        try:
+            return _encode_body(x)
+        except EncodeError as exc:
+            raise _FieldError(str(exc)) from None
+
+    return convert
 
 
 _CELL = tuple[int, int]
@@ -356,13 +381,7 @@ def encode(msg: Message, *, max_bytes: int = MAX_PAYLOAD_BYTES) -> bytes:
     entry = _BY_TYPE.get(type(msg))
     if entry is None:
         raise EncodeError(f"not a bus.schemas message: {type(msg).__name__}")
-    tag, schema = entry
-    body: dict[str, Any] = {"t": tag, "v": SCHEMA_VERSION}
-    for f in schema.fields:
-        try:
-            body[f.name] = f.encode(getattr(msg, f.name))
-        except _FieldError as exc:
-            raise EncodeError(f"{type(msg).__name__}.{f.name}: {exc}") from None
+    body = _encode_body(msg)
     try:
         raw = msgpack.packb(body, use_bin_type=True)
     except (OverflowError, ValueError, TypeError) as exc:  # e.g. an int beyond 64 bits
@@ -370,6 +389,17 @@ def encode(msg: Message, *, max_bytes: int = MAX_PAYLOAD_BYTES) -> bytes:
     if len(raw) > max_bytes:
         raise EncodeError(f"{type(msg).__name__} is {len(raw)} bytes > cap {max_bytes}")
     return raw
+
+
+def _encode_body(msg: Message) -> dict[str, Any]:
+    tag, schema = _BY_TYPE[type(msg)]
+    body: dict[str, Any] = {"t": tag, "v": SCHEMA_VERSION}
+    for f in schema.fields:
+        try:
+            body[f.name] = f.encode(getattr(msg, f.name))
+        except _FieldError as exc:
+            raise EncodeError(f"{type(msg).__name__}.{f.name}: {exc}") from None
+    return body
 
 
 def decode(

@@ -27,7 +27,7 @@ from bus.codec import (
     decode,
     encode,
 )
-from bus.schemas import MESSAGE_TYPES, GoalClaim, Pose, SenseReply, Status
+from bus.schemas import MESSAGE_TYPES, GoalClaim, MoveReply, Pose, SenseReply, Status, Tick
 
 HYPOTHESIS = settings(max_examples=60, deadline=None, database=None)
 
@@ -36,6 +36,8 @@ HYPOTHESIS = settings(max_examples=60, deadline=None, database=None)
 
 
 def _strategy(hint: Any) -> st.SearchStrategy[Any]:
+    if hint in MESSAGE_TYPES:  # a message inside a message
+        return st.deferred(lambda: _message_strategy(hint))
     if hint is int:
         return st.integers(-(2**63), 2**63 - 1)
     if hint is float:
@@ -326,6 +328,36 @@ def test_nested_tuples_of_cells() -> None:
     reply = SenseReply(robot=1, seq=1, cell=(2, 2), obstacles=((1, 1),), shape=(30, 40))
     assert decode(encode(reply)) == reply
     assert _reason(_pack(_body(reply) | {"shape": [30]})) == "wrong_type"
+
+
+MOVED = MoveReply(robot=2, seq=9, tick=4, granted=True, cell=(3, 3), obstacles=((2, 2),))
+TICK = Tick(seq=5, tick=5, robots=(1, 2), moved=(MOVED,))
+
+
+def test_a_message_inside_a_message_is_the_map_it_would_be_alone() -> None:
+    assert decode(encode(TICK)) == TICK
+    assert _body(TICK)["moved"] == [_body(MOVED)]
+
+
+@pytest.mark.parametrize(
+    "inner",
+    [
+        {"t": "moved", "v": 1, "robot": 2},  # fields missing
+        _body(MOVED) | {"cell": [1, 2, 3]},
+        _body(MOVED) | {"t": "pose"},  # another message where a MoveReply belongs
+        _body(MOVED) | {"v": 0},
+        [2, 9, 4],  # not a map
+        {"robot": 2},  # no tag
+    ],
+    ids=lambda v: repr(v)[:30],
+)
+def test_a_bad_message_inside_is_wrong_type(inner: Any) -> None:
+    assert _reason(_pack(_body(TICK) | {"moved": [inner]})) == "wrong_type"
+
+
+def test_encode_refuses_another_message_inside() -> None:
+    with pytest.raises(EncodeError, match="moved"):
+        encode(dataclasses.replace(TICK, moved=(POSE,)))
 
 
 # --- DropCounter -----------------------------------------------------------------------------
