@@ -5,6 +5,12 @@ the brain with the loop's clock, and sends what the brain leaves in its outbox, 
 for poses, claims, reservations and status; queries (with timeouts and retries) for the world's
 sense and move services. It holds a liveliness token while it runs and stops on SIGINT/SIGTERM,
 or once the monitor has published the run's result.
+
+Moves in lockstep are published on `robot/{id}/move`, and the world answers them all at once in
+its next Tick (`Tick.moved`); a lost move is published again when the world repeats its Tick.
+When a tick tells nothing certain of our move (a later tick, after a lost one; a restarted
+world), the node asks `world/move` with the same request, which the world answers from memory
+without applying it twice, and holds what arrives meanwhile until the brain knows.
 """
 
 from __future__ import annotations
@@ -57,6 +63,13 @@ def _urgency(msg: Message) -> int:
 _LOGGED_EVENTS = frozenset({"phase_timeout", "tick_overrun", "world_restarted", "rejoin"})
 
 
+@dataclass(frozen=True, slots=True)
+class _AskWorld:
+    """For the sender: ask `world/move` what became of `move` (when a tick did not say)."""
+
+    move: MoveRequest
+
+
 class RobotStartError(Exception):
     """The robot cannot start (bad start cell, no world); the message is one line."""
 
@@ -89,7 +102,7 @@ class RobotNode:
         self.brain: RobotBrain | None = None
         # what arrives while a new brain catches up (a restart, a late join): handled after it
         self._backlog: list[Message] | None = None
-        self._out: asyncio.Queue[Message] = asyncio.Queue()
+        self._out: asyncio.Queue[Message | _AskWorld] = asyncio.Queue()
         self._loop = asyncio.get_running_loop()
         self.result: RunResult | None = None
         self.incarnation = time.time_ns() // 1_000_000  # a restarted robot gets a larger one
@@ -98,6 +111,9 @@ class RobotNode:
         self.fences = 0
         self.rejoins = 0
         self._last_tick_at = 0.0
+        # lockstep: the move we published, and the incarnation of the world whose tick it is for
+        self._pending_move: tuple[MoveRequest, int] | None = None
+        self._world_inc = -1
 
     def now(self) -> float:
         return self._loop.time()
@@ -174,13 +190,51 @@ class RobotNode:
             return
         if isinstance(msg, Tick):
             self._last_tick_at = self.now()
+            if self._pending_move is not None and not self._settle_move(msg):
+                return  # held until the world has told us what became of our move
+            self._world_inc = max(self._world_inc, msg.inc)
         self.brain.handle(msg, self.now())
         self._flush()
+
+    def _settle_move(self, tick: Tick) -> bool:
+        """Lockstep: what `tick` says of the move we published. False: it says nothing certain,
+        so the world is asked, and `tick` waits in the backlog until the answer is in."""
+        assert self._pending_move is not None and self.brain is not None
+        move, inc = self._pending_move
+        if tick.inc < inc:
+            return True  # a replaced world's tick: the brain ignores it
+        if tick.inc == inc and tick.tick <= move.tick:
+            if tick.tick == move.tick:  # the world repeats the tick: our move did not reach it
+                self._out.put_nowait(move)
+            return True
+        self._pending_move = None
+        if tick.inc == inc and tick.tick == move.tick + 1:
+            reply = next(
+                (m for m in tick.moved if m.robot == move.robot and m.tick == move.tick), None
+            )
+            if reply is None:  # the world closed the tick before our move arrived
+                reply = MoveReply(
+                    robot=move.robot,
+                    seq=0,
+                    tick=move.tick,
+                    granted=False,
+                    cell=move.src,
+                    reason="the tick closed without our move",
+                )
+            self.brain.handle(reply, self.now())
+            self._flush()
+            return True
+        # a tick missed in between (it told our outcome), or a world restarted since our move
+        self._backlog = [tick]
+        self._out.put_nowait(_AskWorld(move))
+        return False
 
     def _flush(self) -> None:
         assert self.brain is not None
         # what the peers and the world wait for goes first; poses and claims are for observers
         for msg in sorted(self.brain.drain_outbox(), key=_urgency):
+            if isinstance(msg, MoveRequest) and self.options.lockstep:
+                self._pending_move = (msg, self._world_inc)
             self._out.put_nowait(msg)
         for event in self.brain.drain_events():  # the monitor rebuilds events from the wire
             if event.get("event") in _LOGGED_EVENTS:
@@ -201,7 +255,15 @@ class RobotNode:
     async def _sender(self) -> None:
         while True:
             msg = await self._out.get()
-            if isinstance(msg, MoveRequest):
+            if isinstance(msg, _AskWorld):
+                await self._move(msg.move)
+                backlog, self._backlog = self._backlog or [], None
+                for held in backlog:
+                    self._on_message("", held)
+            elif isinstance(msg, MoveRequest) and self.options.lockstep:
+                await publish_message(self.transport, self.keys.move(msg.robot), msg)
+                self.sent += 1
+            elif isinstance(msg, MoveRequest):
                 await self._move(msg)
             elif isinstance(msg, SenseRequest):
                 pass  # answered when we joined
@@ -282,6 +344,7 @@ class RobotNode:
             "robot %d: rejoining with incarnation %d: %s", self.options.robot, self.incarnation, why
         )
         self.brain.rejoin(self.incarnation)
+        self._pending_move = None  # the brain has let go of it
         self._flush()
         if self.token is None:
             # stay fenced a moment, so that watchers see the token go and come back as two events

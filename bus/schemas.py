@@ -115,7 +115,11 @@ class Status:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class Tick:
-    """The world's clock in lockstep mode: tick `tick` starts; `robots` take part in it."""
+    """The world's clock in lockstep mode: tick `tick` starts; `robots` take part in it.
+
+    `moved` answers the moves the robots published for tick `tick - 1`: one `MoveReply` per
+    robot whose move arrived in time (a robot missing from it was not moved).
+    """
 
     TAG: ClassVar[str] = "tick"
     robot: int = WORLD_ID
@@ -123,6 +127,7 @@ class Tick:
     inc: int = 0
     tick: int
     robots: tuple[int, ...]
+    moved: tuple[MoveReply, ...] = ()
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

@@ -3,10 +3,12 @@
 Serves `world/sense` (the 8 neighbours of the asking robot's cell; the first query of a robot
 places its body at its start) and `world/move` (validated moves, every refusal counted), and
 `world/info` (what the world is, never the map itself). In lockstep mode it is the clock: it
-publishes `Tick(t)` for the robots taking part, waits until each has sent its move of tick t (or
-the tick deadline passes: a silent robot is skipped, not waited for forever), then starts tick
-t+1 and only then publishes tick t's `WorldLog` (the monitor's, off the robots' critical path).
-In free mode moves are applied as they come.
+publishes `Tick(t)` for the robots taking part, waits until each has published its move of tick
+t on `robot/{id}/move` (or the tick deadline passes: a silent robot is skipped, not waited for
+forever), then publishes `Tick(t+1)`, which carries the outcome of every move of tick t (one
+message for the team instead of a query and its reply per robot), and only then tick t's
+`WorldLog` (the monitor's, off the robots' critical path). In free mode moves are queries,
+applied and answered as they come; lockstep moves may be queries too (any client's).
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from dataclasses import dataclass
 
 from agents.core.grid import Cell, RobotId
 from bus.codec import DropCounter
-from bus.keys import KeySpace
+from bus.keys import MOVE, KeySpace
 from bus.process import EXIT_BAD_INPUT, OneLineParser, add_bus_flags, run_node
 from bus.schemas import (
     WORLD_ID,
@@ -80,6 +82,7 @@ class WorldServer:
         self._tick_done = asyncio.Event()
         self._joined = asyncio.Event()
         self._last_reply: dict[RobotId, tuple[int, int, MoveReply]] = {}
+        self._moved: dict[RobotId, MoveReply] = {}  # lockstep: this tick's, for the next Tick
         self._moves: list[tuple[int, int, int, int, int]] = []
         self._logged: deque[WorldLog] = deque(maxlen=LOG_HISTORY)  # for `logreq` (gaps)
         self._refused: list[tuple[int, int, int, int, int]] = []
@@ -187,6 +190,12 @@ class WorldServer:
             if not self._waiting:
                 self._tick_done.set()
         return reply
+
+    def on_published_move(self, key: str, msg: Message) -> None:
+        """Lockstep: a move a robot published; it is answered in the next Tick (`moved`)."""
+        reply = self.on_move(key, msg)
+        if reply is not None and reply.tick == self.tick:  # a stale one the robot settles itself
+            self._moved[reply.robot] = reply
 
     def _reply(self, msg: MoveRequest, *, granted: bool, reason: str) -> MoveReply:
         cell, obstacles, occupied = (
@@ -321,8 +330,14 @@ class WorldServer:
             self._waiting = set(robots)
             self._tick_done.clear()
             tick_msg = Tick(
-                robot=WORLD_ID, seq=self._next_seq(), inc=self.inc, tick=self.tick, robots=robots
+                robot=WORLD_ID,
+                seq=self._next_seq(),
+                inc=self.inc,
+                tick=self.tick,
+                robots=robots,
+                moved=tuple(reply for _, reply in sorted(self._moved.items())),
             )
+            self._moved = {}
             await publish_message(self.transport, self.keys.world_tick(), tick_msg)
             if done_log is not None:  # the robots are on their way: now the monitor's log
                 await publish_message(self.transport, self.keys.world_log(), done_log)
@@ -400,6 +415,16 @@ class WorldServer:
             self.transport.watch_liveliness(keys.all_alive(), self.on_alive),
             subscribe_messages(self.transport, keys.monitor_result(), self.on_result, drops=drops),
         ]
+        if self.options.mode == LOCKSTEP:
+            regs.append(
+                subscribe_messages(
+                    self.transport,
+                    keys.all_of_kind(MOVE),
+                    self.on_published_move,
+                    drops=drops,
+                    keys=keys,
+                )
+            )
         try:
             if self.options.mode == LOCKSTEP:
                 await self.run_lockstep(stop)

@@ -23,7 +23,7 @@ from bus.schemas import (
     Tick,
 )
 from bus.snapshot import snapshot
-from bus.transport import publish_message, serve_messages
+from bus.transport import publish_message, serve_messages, subscribe_messages
 
 pytestmark = pytest.mark.asyncio
 
@@ -44,10 +44,9 @@ async def test_a_restarted_robot_decides_only_once_it_knows_its_surroundings() -
         assert isinstance(msg, SenseRequest)
         return SenseReply(robot=msg.robot, seq=1, cell=(1, 1), obstacles=WALL, shape=SHAPE, tick=40)
 
-    def on_move(_key: str, msg: Message) -> Message | None:
+    def on_move(_key: str, msg: Message) -> None:  # lockstep: moves are published
         assert isinstance(msg, MoveRequest)
         moves.append(msg)
-        return MoveReply(robot=msg.robot, seq=2, tick=msg.tick, granted=True, cell=msg.dst)
 
     async def on_model(_key: str, msg: Message) -> Message | None:
         assert isinstance(msg, ModelRequest)
@@ -59,7 +58,7 @@ async def test_a_restarted_robot_decides_only_once_it_knows_its_surroundings() -
         return snapshot(0, 1, covered, obstacle, msg.row_from, msg.row_to)
 
     serve_messages(world, keys.world_sense(), on_sense, drops=drops)
-    serve_messages(world, keys.world_move(), on_move, drops=drops)
+    subscribe_messages(world, keys.all_of_kind("move"), on_move, drops=drops, keys=keys)
     serve_messages(monitor, keys.monitor_model(), on_model, drops=drops)
     node = RobotNode(bus.join("robot"), keys, RobotOptions(robot=1, start=None))
     stop = asyncio.Event()
@@ -75,4 +74,135 @@ async def test_a_restarted_robot_decides_only_once_it_knows_its_surroundings() -
     await asyncio.wait_for(run, 5.0)
     assert moves, "the robot never moved"
     assert moves[0].src == (1, 1) and moves[0].dst == (2, 1), moves[0]
+    assert node.brain is not None and node.brain.refusals == 0
+
+
+# --- lockstep moves: published, answered in the next tick -------------------------------------
+
+OPEN = ((0, 0), (0, 1), (0, 2))  # a wall to the north of (1, 1): the robot sweeps south
+
+
+class ScriptedWorld:
+    """A world that places robot 1 at (1, 1), records its published moves, answers `world/move`
+    queries from a script, and publishes the ticks a test asks for."""
+
+    def __init__(self, bus: InProcBus, keys: KeySpace) -> None:
+        self.keys, self.drops = keys, DropCounter("scripted world")
+        self.transport = bus.join("world")
+        self.moves: list[MoveRequest] = []
+        self.queries: list[MoveRequest] = []
+        self.answer: MoveReply | None = None  # what a `world/move` query gets
+        serve_messages(self.transport, keys.world_sense(), self._on_sense, drops=self.drops)
+        serve_messages(self.transport, keys.world_move(), self._on_query, drops=self.drops)
+        subscribe_messages(
+            self.transport, keys.all_of_kind("move"), self._on_move, drops=self.drops, keys=keys
+        )
+
+    def _on_sense(self, _key: str, msg: Message) -> Message | None:
+        assert isinstance(msg, SenseRequest)
+        return SenseReply(robot=msg.robot, seq=1, cell=(1, 1), obstacles=OPEN, shape=SHAPE)
+
+    def _on_move(self, _key: str, msg: Message) -> None:
+        assert isinstance(msg, MoveRequest)
+        self.moves.append(msg)
+
+    def _on_query(self, _key: str, msg: Message) -> Message | None:
+        assert isinstance(msg, MoveRequest)
+        self.queries.append(msg)
+        return self.answer
+
+    async def tick(self, tick: int, *moved: MoveReply, inc: int = 0) -> None:
+        msg = Tick(robot=WORLD_ID, seq=tick + 1, inc=inc, tick=tick, robots=(1,), moved=moved)
+        await publish_message(self.transport, self.keys.world_tick(), msg)
+
+    async def next_move(self, count: int) -> MoveRequest:
+        """The robot's `count`-th published move (1-based), once it has come."""
+        for _ in range(200):
+            if len(self.moves) >= count:
+                return self.moves[count - 1]
+            await asyncio.sleep(0.01)
+        raise AssertionError(f"the robot published {len(self.moves)} moves, not {count}")
+
+
+def granted(move: MoveRequest) -> MoveReply:
+    assert move.dst is not None
+    return MoveReply(robot=move.robot, seq=move.seq, tick=move.tick, granted=True, cell=move.dst)
+
+
+async def _robot(bus: InProcBus, keys: KeySpace) -> tuple[RobotNode, asyncio.Event, asyncio.Task]:
+    node = RobotNode(bus.join("robot"), keys, RobotOptions(robot=1, start=(1, 1)))
+    stop = asyncio.Event()
+    return node, stop, asyncio.create_task(node.run(stop))
+
+
+async def _stop(stop: asyncio.Event, run: asyncio.Task) -> None:
+    stop.set()
+    await asyncio.wait_for(run, 5.0)
+
+
+async def test_the_next_tick_tells_a_robot_where_its_move_took_it() -> None:
+    bus, keys = InProcBus(), KeySpace("t")
+    world = ScriptedWorld(bus, keys)
+    node, stop, run = await _robot(bus, keys)
+    await asyncio.sleep(0.1)  # joined
+    await world.tick(0)
+    first = await world.next_move(1)
+    assert (first.tick, first.src, first.dst) == (0, (1, 1), (2, 1))
+    await world.tick(1, granted(first))
+    second = await world.next_move(2)
+    assert (second.tick, second.src, second.dst) == (1, (2, 1), (3, 1))
+    await _stop(stop, run)
+    assert node.brain is not None and node.brain.refusals == 0
+    assert world.queries == []  # nothing asked: the ticks said it all
+
+
+async def test_a_lost_move_is_published_again_when_the_world_repeats_its_tick() -> None:
+    bus, keys = InProcBus(), KeySpace("t")
+    world = ScriptedWorld(bus, keys)
+    node, stop, run = await _robot(bus, keys)
+    await asyncio.sleep(0.1)
+    await world.tick(0)
+    first = await world.next_move(1)
+    await world.tick(0)  # the world did not get it: it says tick 0 again
+    again = await world.next_move(2)
+    assert again == first  # the same request (same seq): the world applies it once
+    await world.tick(1, granted(first))
+    assert (await world.next_move(3)).src == (2, 1)
+    await _stop(stop, run)
+
+
+async def test_a_move_the_next_tick_does_not_answer_was_not_made() -> None:
+    """The world closed tick 0 before the move came: the robot is where it was, and says so."""
+    bus, keys = InProcBus(), KeySpace("t")
+    world = ScriptedWorld(bus, keys)
+    node, stop, run = await _robot(bus, keys)
+    await asyncio.sleep(0.1)
+    await world.tick(0)
+    await world.next_move(1)
+    await world.tick(1)  # no outcome for robot 1
+    second = await world.next_move(2)
+    assert (second.tick, second.src, second.dst) == (1, (1, 1), (2, 1))
+    await _stop(stop, run)
+    assert world.queries == []
+
+
+@pytest.mark.parametrize("restarted", [False, True], ids=["tick missed", "world restarted"])
+async def test_a_robot_asks_the_world_when_a_tick_cannot_tell_it(restarted: bool) -> None:
+    """A tick missed in between (it carried the outcome), or a restarted world: the robot asks
+    `world/move` with the same request and goes on from the answer, the held tick after it."""
+    bus, keys = InProcBus(), KeySpace("t")
+    world = ScriptedWorld(bus, keys)
+    node, stop, run = await _robot(bus, keys)
+    await asyncio.sleep(0.1)
+    await world.tick(0)
+    first = await world.next_move(1)
+    world.answer = granted(first)  # the world remembers: it moved us
+    if restarted:
+        await world.tick(0, inc=1)
+    else:
+        await world.tick(2)  # tick 1, with our outcome, was lost
+    second = await world.next_move(2)
+    assert world.queries == [first]
+    assert second.src == (2, 1), second
+    await _stop(stop, run)
     assert node.brain is not None and node.brain.refusals == 0
