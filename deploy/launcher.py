@@ -37,8 +37,9 @@ from bus.keys import KeySpace
 from bus.router import free_tcp_port
 from bus.snapshot import fetch_model
 from bus.transport import Transport, TransportError
-from deploy.scenario import Scenario, build_scenario, map_spec
+from deploy.scenario import Scenario, ScenarioError, build_scenario, map_spec
 from sim_world.maps import reachable_mask
+from sim_world.world_node import MAX_LOCKSTEP_TEAM
 
 STOP_GRACE_S = 2.0
 
@@ -107,6 +108,14 @@ class TeamConfig:
     robot_args: dict[int, list[str]] = field(default_factory=dict)
     robot_connect: dict[int, str] = field(default_factory=dict)
     start_gap_s: float = 0.0  # pause between starting one role and the next (a late router, say)
+
+    def __post_init__(self) -> None:
+        robots = len(self.scenario.starts)
+        if self.mode == "lockstep" and robots > MAX_LOCKSTEP_TEAM:
+            raise ScenarioError(
+                f"a lockstep team has at most {MAX_LOCKSTEP_TEAM} robots, not {robots}"
+                " (--mode free has no such limit)"
+            )
 
 
 class Team:

@@ -47,6 +47,12 @@ LOCKSTEP, FREE = "lockstep", "free"
 LOG_HISTORY = 4096  # ticks of `worldlog` kept for a monitor that missed some
 
 
+# Every Tick carries the outcome of each robot's move (at most ~260 bytes, reasons cut to
+# MAX_REASON characters): this many fit within the codec's 64 KiB cap.
+MAX_LOCKSTEP_TEAM = 200
+MAX_REASON = 64
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class WorldOptions:
     mode: str = LOCKSTEP
@@ -117,6 +123,8 @@ class WorldServer:
         if msg.robot not in self.world.positions:
             if msg.start is None:
                 error = f"robot {msg.robot} is unknown to the world and gave no start cell"
+            elif self.options.mode == LOCKSTEP and len(self.world.positions) >= MAX_LOCKSTEP_TEAM:
+                error = f"a lockstep world takes at most {MAX_LOCKSTEP_TEAM} robots"
             else:
                 try:
                     self.world.place(msg.robot, msg.start)
@@ -207,7 +215,7 @@ class WorldServer:
             tick=msg.tick,
             granted=granted,
             cell=cell,
-            reason=reason,
+            reason=reason[:MAX_REASON],
             obstacles=obstacles,
             occupied=occupied,
         )

@@ -406,3 +406,21 @@ def test_out_blocked_by_a_file_is_bad_input_before_any_work(
         assert code == 2
         assert err.count("\n") == 1 and str(out) in err, err
     assert blocker.read_text() == "not a directory"
+
+
+def test_run_refuses_a_lockstep_team_too_big_for_a_tick_before_starting_anything(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from sim_world.world_node import MAX_LOCKSTEP_TEAM
+
+    out = tmp_path / "big"
+    too_many = str(MAX_LOCKSTEP_TEAM + 1)
+    code, _, err = run_cli(
+        ["run", "--map", "cave", "--robots", too_many, "--out", str(out)], capsys
+    )
+    assert code == 2
+    assert err == (
+        f"sweepteam: error: a lockstep team has at most {MAX_LOCKSTEP_TEAM} robots, not"
+        f" {too_many} (--mode free has no such limit)\n"
+    )
+    assert not out.exists()
