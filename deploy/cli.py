@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -219,6 +220,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] in NODE_COMMANDS:  # each process has its own flags and parser
         return _run_node_command(argv[0], argv[1:])
+    # SIGTERM stops a command as Ctrl-C does: the teams it started are stopped on the way out
+    # (`sweepteam run` has its own handler; the others would otherwise die and leave theirs)
+    try:
+        previous = signal.signal(signal.SIGTERM, _interrupt)
+    except ValueError:  # main() called from a thread other than the main one: leave it be
+        previous = None
     try:
         args = build_parser().parse_args(argv)
         _check_out(args)
@@ -232,6 +239,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("sweepteam: interrupted", file=sys.stderr)
         return 130
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _interrupt(_signum: int, _frame: object) -> None:
+    signal.raise_signal(signal.SIGINT)  # asyncio.run cancels its task on SIGINT, then raises
 
 
 def _check_out(args: argparse.Namespace) -> None:

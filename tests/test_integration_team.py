@@ -125,8 +125,14 @@ def deadline_misses(team: Team) -> list[str]:
     return lines
 
 
-@pytest.mark.timeout(90)
-async def test_lockstep_over_zenoh_gives_the_simulation_paths(tmp_path: Path) -> None:
+# Every robot loses 5% of its published moves and sends 20% twice: a lost move is published again
+# when the world repeats its tick, a duplicate is applied once, and the paths stay the same.
+MOVE_CHAOS = "drop=0.05,dup=0.2,families=move"
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("chaos", [False, True], ids=["clean", "moves lost and duplicated"])
+async def test_lockstep_over_zenoh_gives_the_simulation_paths(tmp_path: Path, chaos: bool) -> None:
     scenario = build_scenario("fig6", robots=FIG6_ROBOTS, placement="corners", seed=0)
     sim = simulate(
         scenario.grid_map,
@@ -134,6 +140,10 @@ async def test_lockstep_over_zenoh_gives_the_simulation_paths(tmp_path: Path) ->
         SimOptions(seed=0, placement=scenario.placement),
     )
     write_outputs(sim, tmp_path / "sim", free=scenario.grid_map.free, title="fig6 (sim)")
+    stats = {k: tmp_path / f"chaos-robot{k}.json" for k in range(1, FIG6_ROBOTS + 1)}
+    robot_args = {
+        k: ["--chaos", f"{MOVE_CHAOS},seed={k},stats={path}"] for k, path in stats.items()
+    }
     async with launch_team(
         map="fig6",
         robots=FIG6_ROBOTS,
@@ -146,8 +156,12 @@ async def test_lockstep_over_zenoh_gives_the_simulation_paths(tmp_path: Path) ->
         # generous deadlines: on a loaded machine a missed one would make the paths differ
         tick_timeout_s=20.0,
         phase_timeout_s=10.0,
+        robot_args=robot_args if chaos else {},
     ) as team:
         outcome = await team.wait_done(timeout_s=80)
+    if chaos:  # the chaos did strike
+        counts = [json.loads(path.read_text())["stats"]["move"] for path in stats.values()]
+        assert sum(c["dropped"] for c in counts) > 0 and sum(c["duplicated"] for c in counts) > 0
     assert_team_done(outcome)
     missed = deadline_misses(team)
     assert not missed, f"a deadline was missed (overloaded machine?), paths may differ: {missed}"
@@ -373,6 +387,40 @@ def test_sigterm_stops_sweepteam_run_and_every_process_it_started(tmp_path: Path
     assert rc is not None, f"sweepteam run still running {took:.1f} s after SIGTERM"
     assert rc == 130, (tmp_path / "run.log").read_text()
     assert not alive_at_exit, f"still running after sweepteam run exited: {alive_at_exit}"
+
+
+@pytest.mark.timeout(120)
+def test_sigterm_stops_sweepteam_faults_and_the_team_it_runs(tmp_path: Path) -> None:
+    """The faults command used to die on SIGTERM and leave its running team behind."""
+    out = tmp_path / "faults"
+    argv = [*sweepteam_command(), "faults", "--scenario", "kill-one", "--map", "office"]
+    argv += ["--seeds", "1", "--out", str(out), "--quiet"]
+    team = out / "baseline" / "seed0"  # the first run of the experiment: a team without faults
+    with (tmp_path / "faults.log").open("wb") as log:
+        proc = subprocess.Popen(
+            argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT
+        )
+    pids: list[int] = []
+    rc: int | None = None
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and proc.poll() is None:
+            doc = _read_processes(team)
+            if doc is not None and len(doc["processes"]) == 7:
+                logs = [team / "logs" / f"robot{k}.log" for k in range(1, 5)]
+                if all(p.exists() and " at (" in p.read_text() for p in logs):
+                    pids = [row["pid"] for row in doc["processes"]]
+                    break
+            time.sleep(0.1)
+        assert pids, f"the baseline team never got going; see {tmp_path / 'faults.log'}"
+        proc.send_signal(signal.SIGTERM)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            rc = proc.wait(timeout=6.0)
+        alive_at_exit = [pid for pid in pids if is_alive(pid)]
+    finally:
+        _stop_run(proc, pids)
+    assert rc == 130, (tmp_path / "faults.log").read_text()
+    assert not alive_at_exit, f"still running after sweepteam faults exited: {alive_at_exit}"
 
 
 def _stop_run(proc: subprocess.Popen[bytes], pids: list[int]) -> None:
