@@ -31,6 +31,7 @@ import resource
 import sys
 import tempfile
 import time
+from collections import Counter
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
@@ -390,7 +391,7 @@ def _percentile_ms(samples: Sequence[float], q: float) -> float | None:
 async def _sense_latency(team: Any, queries: int) -> dict[str, Any]:
     """Our own client asks `world/sense` about robot 1 (already placed) `queries` times."""
     from bus.codec import DropCounter
-    from bus.schemas import SenseRequest
+    from bus.schemas import SenseRequest, Tick
     from bus.transport import query_messages
     from bus.zenoh_transport import open_zenoh
 
@@ -398,6 +399,15 @@ async def _sense_latency(team: Any, queries: int) -> dict[str, Any]:
     drops = DropCounter("bench")
     samples: list[float] = []
     failed = 0
+    census: Counter[str] = Counter()  # publications seen meanwhile, by the key's last chunk
+    ticks: set[int] = set()
+
+    def count(key: str, payload: bytes) -> None:
+        census[key.rsplit("/", 1)[-1]] += 1
+        if key == team.keys.world_tick() and isinstance(tick := drops.decode(payload), Tick):
+            ticks.add(tick.tick)
+
+    watching = client.subscribe(f"{team.keys.root}/**", count)
     try:
         for seq in range(1, queries + 1):
             t0 = time.perf_counter()
@@ -414,6 +424,7 @@ async def _sense_latency(team: Any, queries: int) -> dict[str, Any]:
             else:
                 failed += 1
     finally:
+        watching.close()
         with contextlib.suppress(Exception):
             await asyncio.wait_for(client.close(), 5.0)
     return {
@@ -423,6 +434,26 @@ async def _sense_latency(team: Any, queries: int) -> dict[str, Any]:
         "p50_ms": _percentile_ms(samples, 50),
         "p99_ms": _percentile_ms(samples, 99),
         "max_ms": round(max(samples) * 1e3, 3) if samples else None,
+        "wire": _wire_census(census, len(ticks), team.config.scenario.robots),
+    }
+
+
+def _wire_census(census: Counter[str], ticks: int, robots: int) -> dict[str, Any] | None:
+    """Messages per tick and robot from what a subscriber to everything saw: what each robot
+    publishes, and what it receives (in lockstep a robot subscribes to the tick and to its
+    peers' reservations only)."""
+    if ticks < 2:
+        return None
+    robot_kinds = ("pose", "claim", "reserve", "status", "move")
+    sent = {k: round(census[k] / ticks / robots, 3) for k in robot_kinds}
+    tick_copies = census["tick"] / ticks  # the world repeats a tick nobody answered in time
+    return {
+        "ticks": ticks,
+        "published": dict(sorted(census.items())),
+        "sent_per_tick_per_robot": sent,
+        "received_per_tick_per_robot": round(
+            tick_copies + census["reserve"] / ticks * (robots - 1) / robots, 3
+        ),
     }
 
 
@@ -545,9 +576,10 @@ def run_bus_bench(
         "placement": "corners",
         "sense_queries": queries,
         "note": "messages = the robots' broadcasts the monitor counted (pose, claim, status; "
-        "the monitor does not subscribe to reserve), compared with the same tags in the "
-        "simulator; world queries (sense, move) are not counted. The bus run is capped by the "
-        "monitor's timeout (cap_s); the simulator runs the same number of ticks.",
+        "the monitor subscribes to neither reserve nor move), compared with the same tags in "
+        "the simulator; sense.wire counts every publication a subscriber to the team's whole "
+        "key space saw during the sense probe. The bus run is capped by the monitor's timeout "
+        "(cap_s); the simulator runs the same number of ticks.",
         "cases": rows,
         "wall_time_s": round(time.perf_counter() - t0, 1),
     }
@@ -740,6 +772,15 @@ def _format_bus(bus: dict[str, Any]) -> list[str]:
         "cpu ms/t: the whole team's CPU per tick over the middle of the run (bench.json splits it "
         "by role), cores: how many of the machine's cores it kept busy",
     ]
+    for r in bus["cases"]:
+        wire = (r["sense"] or {}).get("wire")
+        if wire:
+            sent = ", ".join(f"{k} {v:.2f}" for k, v in wire["sent_per_tick_per_robot"].items())
+            lines.append(
+                f"wire ({r['map']} x{r['robots']}, {wire['ticks']} ticks seen by the sense "
+                f"client): a robot publishes per tick {sent}; it receives "
+                f"{wire['received_per_tick_per_robot']:.2f} (the tick and its peers' reserve)"
+            )
     return lines
 
 
