@@ -15,6 +15,7 @@ from pathlib import Path
 
 from agents.core.backtracking import CORNER_RULES
 from agents.strategies import STRATEGIES
+from deploy.errors import ConfigError, LaunchError
 from deploy.scenario import PLACEMENTS, ScenarioError, build_scenario
 
 EXIT_COMPLETE, EXIT_INCOMPLETE, EXIT_BAD_INPUT = 0, 1, 2
@@ -233,9 +234,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except UsageError as err:
         print(err, file=sys.stderr)
         return EXIT_BAD_INPUT
-    except ScenarioError as err:
+    except (ScenarioError, ConfigError) as err:
         print(f"sweepteam: error: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except LaunchError as err:  # a process of the team did not come up
+        print(f"sweepteam: {err}", file=sys.stderr)
+        return EXIT_INCOMPLETE
     except KeyboardInterrupt:
         print("sweepteam: interrupted", file=sys.stderr)
         return 130

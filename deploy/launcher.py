@@ -37,15 +37,25 @@ from bus.keys import KeySpace
 from bus.router import free_tcp_port
 from bus.snapshot import fetch_model
 from bus.transport import Transport, TransportError
-from deploy.scenario import Scenario, ScenarioError, build_scenario, map_spec
+from deploy.errors import ConfigError, LaunchError
+from deploy.scenario import Scenario, build_scenario, map_spec
 from sim_world.maps import reachable_mask
 from sim_world.world_node import MAX_LOCKSTEP_TEAM
 
 STOP_GRACE_S = 2.0
 
 
-class LaunchError(RuntimeError):
-    """A process of the team could not be started."""
+def check_listen(endpoint: str) -> str:
+    """`endpoint` if the router can listen there and we can tell when it does: `tcp/HOST:PORT`
+    or `unixsock-stream/PATH`; else ConfigError naming what is wrong."""
+    protocol, _, address = endpoint.partition("/")
+    if protocol == "unixsock-stream" and address:
+        return endpoint
+    if protocol == "tcp":
+        host, _, port = address.rpartition(":")
+        if host and port.isdigit() and 0 < int(port) < 65536:
+            return endpoint
+    raise ConfigError(f"--listen {endpoint!r}: expected tcp/HOST:PORT or unixsock-stream/PATH")
 
 
 @dataclass(slots=True)
@@ -110,9 +120,11 @@ class TeamConfig:
     start_gap_s: float = 0.0  # pause between starting one role and the next (a late router, say)
 
     def __post_init__(self) -> None:
+        if self.listen is not None:
+            check_listen(self.listen)
         robots = len(self.scenario.starts)
         if self.mode == "lockstep" and robots > MAX_LOCKSTEP_TEAM:
-            raise ScenarioError(
+            raise ConfigError(
                 f"a lockstep team has at most {MAX_LOCKSTEP_TEAM} robots, not {robots}"
                 " (--mode free has no such limit)"
             )
@@ -280,7 +292,7 @@ class Team:
         await self._open_observer()
 
     async def _wait_router(self, timeout_s: float = 10.0) -> None:
-        host, port = self.listen.split("/", 1)[1].rsplit(":", 1)
+        protocol, address = self.listen.split("/", 1)
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             router = next(p for p in self.processes if p.role == "router")
@@ -289,9 +301,13 @@ class Team:
                     f"the router exited with {router.returncode()}; see {router.log_path}"
                 )
             with contextlib.suppress(OSError):
-                _, writer = await asyncio.open_connection(
-                    host if host != "0.0.0.0" else "127.0.0.1", int(port)
-                )
+                if protocol == "unixsock-stream":
+                    _, writer = await asyncio.open_unix_connection(address)
+                else:
+                    host, port = address.rsplit(":", 1)
+                    _, writer = await asyncio.open_connection(
+                        host if host != "0.0.0.0" else "127.0.0.1", int(port)
+                    )
                 writer.close()
                 return
             await asyncio.sleep(0.05)

@@ -424,3 +424,20 @@ def test_run_refuses_a_lockstep_team_too_big_for_a_tick_before_starting_anything
         f" {too_many} (--mode free has no such limit)\n"
     )
     assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "endpoint", ["garbage", "udp/127.0.0.1:7447", "tcp/127.0.0.1", "tcp/:7447", "tcp/h:99999"]
+)
+def test_run_refuses_a_listen_endpoint_it_cannot_wait_for_in_one_line(
+    endpoint: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "run"
+    code, _, err = run_cli(
+        ["run", "--map", "fig6", "--listen", endpoint, "--out", str(out)], capsys
+    )
+    assert code == 2
+    assert err == (
+        f"sweepteam: error: --listen {endpoint!r}: expected tcp/HOST:PORT or unixsock-stream/PATH\n"
+    )
+    assert not out.exists()

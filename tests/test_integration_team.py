@@ -107,6 +107,26 @@ async def test_four_robots_cover_fig6(tmp_path: Path, mode: str, step_period_s: 
     assert outcome.result["mode"] == mode
 
 
+@pytest.mark.timeout(90)
+async def test_a_team_on_one_machine_may_talk_over_a_unix_socket(tmp_path: Path) -> None:
+    socket = Path("/tmp") / f"sweepteam-test-{uuid.uuid4().hex[:8]}.sock"  # paths are short
+    try:
+        async with launch_team(
+            map="fig6",
+            robots=FIG6_ROBOTS,
+            out=tmp_path,
+            namespace=unique_namespace(),
+            listen=f"unixsock-stream/{socket}",
+            timeout_s=75,
+        ) as team:
+            outcome = await team.wait_done(timeout_s=80)
+    finally:
+        socket.unlink(missing_ok=True)
+    assert_team_done(outcome)
+    doc = json.loads((tmp_path / "processes.json").read_text())
+    assert doc["router"] == f"unixsock-stream/{socket}"
+
+
 def deadline_misses(team: Team) -> list[str]:
     """What the robots logged about missed lockstep deadlines (agents.robot_node logs them)."""
     lines = []
