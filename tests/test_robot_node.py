@@ -129,10 +129,21 @@ def granted(move: MoveRequest) -> MoveReply:
     return MoveReply(robot=move.robot, seq=move.seq, tick=move.tick, granted=True, cell=move.dst)
 
 
-async def _robot(bus: InProcBus, keys: KeySpace) -> tuple[RobotNode, asyncio.Event, asyncio.Task]:
+async def _first_move() -> tuple[
+    ScriptedWorld, RobotNode, asyncio.Event, asyncio.Task, MoveRequest
+]:
+    """Robot 1 placed at (1, 1), the world's tick 0, and the move the robot published for it."""
+    bus, keys = InProcBus(), KeySpace("t")
+    world = ScriptedWorld(bus, keys)
     node = RobotNode(bus.join("robot"), keys, RobotOptions(robot=1, start=(1, 1)))
     stop = asyncio.Event()
-    return node, stop, asyncio.create_task(node.run(stop))
+    run = asyncio.create_task(node.run(stop))
+    for _ in range(200):  # joined: it has a brain
+        if node.brain is not None:
+            break
+        await asyncio.sleep(0.01)
+    await world.tick(0)
+    return world, node, stop, run, await world.next_move(1)
 
 
 async def _stop(stop: asyncio.Event, run: asyncio.Task) -> None:
@@ -141,12 +152,7 @@ async def _stop(stop: asyncio.Event, run: asyncio.Task) -> None:
 
 
 async def test_the_next_tick_tells_a_robot_where_its_move_took_it() -> None:
-    bus, keys = InProcBus(), KeySpace("t")
-    world = ScriptedWorld(bus, keys)
-    node, stop, run = await _robot(bus, keys)
-    await asyncio.sleep(0.1)  # joined
-    await world.tick(0)
-    first = await world.next_move(1)
+    world, node, stop, run, first = await _first_move()
     assert (first.tick, first.src, first.dst) == (0, (1, 1), (2, 1))
     await world.tick(1, granted(first))
     second = await world.next_move(2)
@@ -157,12 +163,7 @@ async def test_the_next_tick_tells_a_robot_where_its_move_took_it() -> None:
 
 
 async def test_a_lost_move_is_published_again_when_the_world_repeats_its_tick() -> None:
-    bus, keys = InProcBus(), KeySpace("t")
-    world = ScriptedWorld(bus, keys)
-    node, stop, run = await _robot(bus, keys)
-    await asyncio.sleep(0.1)
-    await world.tick(0)
-    first = await world.next_move(1)
+    world, node, stop, run, first = await _first_move()
     await world.tick(0)  # the world did not get it: it says tick 0 again
     again = await world.next_move(2)
     assert again == first  # the same request (same seq): the world applies it once
@@ -173,12 +174,7 @@ async def test_a_lost_move_is_published_again_when_the_world_repeats_its_tick() 
 
 async def test_a_move_the_next_tick_does_not_answer_was_not_made() -> None:
     """The world closed tick 0 before the move came: the robot is where it was, and says so."""
-    bus, keys = InProcBus(), KeySpace("t")
-    world = ScriptedWorld(bus, keys)
-    node, stop, run = await _robot(bus, keys)
-    await asyncio.sleep(0.1)
-    await world.tick(0)
-    await world.next_move(1)
+    world, node, stop, run, _ = await _first_move()
     await world.tick(1)  # no outcome for robot 1
     second = await world.next_move(2)
     assert (second.tick, second.src, second.dst) == (1, (1, 1), (2, 1))
@@ -190,12 +186,7 @@ async def test_a_move_the_next_tick_does_not_answer_was_not_made() -> None:
 async def test_a_robot_asks_the_world_when_a_tick_cannot_tell_it(restarted: bool) -> None:
     """A tick missed in between (it carried the outcome), or a restarted world: the robot asks
     `world/move` with the same request and goes on from the answer, the held tick after it."""
-    bus, keys = InProcBus(), KeySpace("t")
-    world = ScriptedWorld(bus, keys)
-    node, stop, run = await _robot(bus, keys)
-    await asyncio.sleep(0.1)
-    await world.tick(0)
-    first = await world.next_move(1)
+    world, node, stop, run, first = await _first_move()
     world.answer = granted(first)  # the world remembers: it moved us
     if restarted:
         await world.tick(0, inc=1)
