@@ -251,6 +251,11 @@ class RobotBrain:
         return self._tick
 
     @property
+    def world_inc(self) -> int:
+        """The incarnation of the world whose ticks we follow (-1: none yet)."""
+        return self._world_inc
+
+    @property
     def finished(self) -> bool:
         """The team is done as far as this robot knows (Alg. 3, step 3.2 ii)."""
         return self.mode == DONE

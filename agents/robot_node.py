@@ -70,6 +70,13 @@ class _AskWorld:
     move: MoveRequest
 
 
+def _stayed(move: MoveRequest, reason: str) -> MoveReply:
+    """What the brain is told of a move nobody answered: it was not made."""
+    return MoveReply(
+        robot=move.robot, seq=0, tick=move.tick, granted=False, cell=move.src, reason=reason
+    )
+
+
 class RobotStartError(Exception):
     """The robot cannot start (bad start cell, no world); the message is one line."""
 
@@ -113,7 +120,6 @@ class RobotNode:
         self._last_tick_at = 0.0
         # lockstep: the move we published, and the incarnation of the world whose tick it is for
         self._pending_move: tuple[MoveRequest, int] | None = None
-        self._world_inc = -1
 
     def now(self) -> float:
         return self._loop.time()
@@ -192,7 +198,6 @@ class RobotNode:
             self._last_tick_at = self.now()
             if self._pending_move is not None and not self._settle_move(msg):
                 return  # held until the world has told us what became of our move
-            self._world_inc = max(self._world_inc, msg.inc)
         self.brain.handle(msg, self.now())
         self._flush()
 
@@ -213,14 +218,7 @@ class RobotNode:
                 (m for m in tick.moved if m.robot == move.robot and m.tick == move.tick), None
             )
             if reply is None:  # the world closed the tick before our move arrived
-                reply = MoveReply(
-                    robot=move.robot,
-                    seq=0,
-                    tick=move.tick,
-                    granted=False,
-                    cell=move.src,
-                    reason="the tick closed without our move",
-                )
+                reply = _stayed(move, "the tick closed without our move")
             self.brain.handle(reply, self.now())
             self._flush()
             return True
@@ -229,12 +227,18 @@ class RobotNode:
         self._out.put_nowait(_AskWorld(move))
         return False
 
+    def _release_backlog(self) -> None:
+        """What was held while the brain could not take it, in the order it came."""
+        backlog, self._backlog = self._backlog or [], None
+        for msg in backlog:
+            self._on_message("", msg)
+
     def _flush(self) -> None:
         assert self.brain is not None
         # what the peers and the world wait for goes first; poses and claims are for observers
         for msg in sorted(self.brain.drain_outbox(), key=_urgency):
             if isinstance(msg, MoveRequest) and self.options.lockstep:
-                self._pending_move = (msg, self._world_inc)
+                self._pending_move = (msg, self.brain.world_inc)
             self._out.put_nowait(msg)
         for event in self.brain.drain_events():  # the monitor rebuilds events from the wire
             if event.get("event") in _LOGGED_EVENTS:
@@ -257,9 +261,7 @@ class RobotNode:
             msg = await self._out.get()
             if isinstance(msg, _AskWorld):
                 await self._move(msg.move)
-                backlog, self._backlog = self._backlog or [], None
-                for held in backlog:
-                    self._on_message("", held)
+                self._release_backlog()
             elif isinstance(msg, MoveRequest) and self.options.lockstep:
                 await publish_message(self.transport, self.keys.move(msg.robot), msg)
                 self.sent += 1
@@ -294,10 +296,7 @@ class RobotNode:
             "robot %d: no answer to move of tick %d; holding position", self.options.robot, msg.tick
         )
         assert self.brain is not None
-        held = MoveReply(
-            robot=msg.robot, seq=0, tick=msg.tick, granted=False, cell=msg.src, reason="no world"
-        )
-        self.brain.handle(held, self.now())
+        self.brain.handle(_stayed(msg, "no world"), self.now())
         self._flush()
 
     async def _clock(self, stop: asyncio.Event) -> None:
@@ -426,9 +425,7 @@ class RobotNode:
                 await self._catch_up()
             self.brain.handle(sensed, self.now())
             self._flush()
-            backlog, self._backlog = self._backlog or [], None
-            for msg in backlog:
-                self._on_message("", msg)
+            self._release_backlog()
             log.info("robot %d: at %s, map %dx%d", opts.robot, sensed.cell, *sensed.shape)
             async with asyncio.TaskGroup() as tg:
                 sender = tg.create_task(self._sender())

@@ -384,15 +384,7 @@ def test_sigterm_stops_sweepteam_run_and_every_process_it_started(tmp_path: Path
     pids: list[int] = []
     rc: int | None = None
     try:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and proc.poll() is None:
-            doc = _read_processes(out)
-            if doc is not None and len(doc["processes"]) == 3 + FIG6_ROBOTS:
-                logs = [out / "logs" / f"robot{k}.log" for k in range(1, FIG6_ROBOTS + 1)]
-                if all(p.exists() and " at (" in p.read_text() for p in logs):  # all joined
-                    pids = [row["pid"] for row in doc["processes"]]
-                    break
-            time.sleep(0.1)
+        pids = _joined_team_pids(proc, out, FIG6_ROBOTS, timeout_s=60)
         assert pids, f"the team never got going; see {tmp_path / 'run.log'}"
         assert all(is_alive(pid) for pid in pids)
         time.sleep(0.5)  # robots are moving now
@@ -423,15 +415,7 @@ def test_sigterm_stops_sweepteam_faults_and_the_team_it_runs(tmp_path: Path) -> 
     pids: list[int] = []
     rc: int | None = None
     try:
-        deadline = time.monotonic() + 90
-        while time.monotonic() < deadline and proc.poll() is None:
-            doc = _read_processes(team)
-            if doc is not None and len(doc["processes"]) == 7:
-                logs = [team / "logs" / f"robot{k}.log" for k in range(1, 5)]
-                if all(p.exists() and " at (" in p.read_text() for p in logs):
-                    pids = [row["pid"] for row in doc["processes"]]
-                    break
-            time.sleep(0.1)
+        pids = _joined_team_pids(proc, team, 4, timeout_s=90)
         assert pids, f"the baseline team never got going; see {tmp_path / 'faults.log'}"
         proc.send_signal(signal.SIGTERM)
         with contextlib.suppress(subprocess.TimeoutExpired):
@@ -441,6 +425,22 @@ def test_sigterm_stops_sweepteam_faults_and_the_team_it_runs(tmp_path: Path) -> 
         _stop_run(proc, pids)
     assert rc == 130, (tmp_path / "faults.log").read_text()
     assert not alive_at_exit, f"still running after sweepteam faults exited: {alive_at_exit}"
+
+
+def _joined_team_pids(
+    proc: subprocess.Popen[bytes], out: Path, robots: int, *, timeout_s: float
+) -> list[int]:
+    """The pids in `out`/processes.json once router, world, monitor and every robot run and each
+    robot has joined (its log says where it is); [] if `proc` ends or time runs out first."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and proc.poll() is None:
+        doc = _read_processes(out)
+        if doc is not None and len(doc["processes"]) == 3 + robots:
+            logs = [out / "logs" / f"robot{k}.log" for k in range(1, robots + 1)]
+            if all(p.exists() and " at (" in p.read_text() for p in logs):
+                return [row["pid"] for row in doc["processes"]]
+        time.sleep(0.1)
+    return []
 
 
 def _stop_run(proc: subprocess.Popen[bytes], pids: list[int]) -> None:

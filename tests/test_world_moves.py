@@ -22,10 +22,12 @@ START = (1, 1)  # fig5's open top-left corner: (2, 1) to the south is free
 class Team:
     """A lockstep world on the in-process bus, and robot 1's side of the wire."""
 
-    def __init__(self) -> None:
+    def __init__(self, tick_timeout_s: float = 2.0) -> None:
         bus = InProcBus()
         self.drops = DropCounter("test")
-        options = WorldOptions(expected_robots=1, monitor_wait_s=0, tick_resend_s=0.05)
+        options = WorldOptions(
+            expected_robots=1, monitor_wait_s=0, tick_resend_s=0.05, tick_timeout_s=tick_timeout_s
+        )
         self.server = WorldServer(bus.join("world"), KEYS, load_map("fig5"), options)
         self.robot = bus.join("robot")
         self.ticks: list[Tick] = []
@@ -87,10 +89,7 @@ async def test_the_next_tick_carries_the_outcome_of_a_published_move() -> None:
 
 @pytest.mark.asyncio
 async def test_a_move_after_its_tick_closed_is_not_applied_and_the_query_says_so() -> None:
-    team = Team()
-    team.server.options = WorldOptions(
-        expected_robots=1, monitor_wait_s=0, tick_resend_s=0.05, tick_timeout_s=0.2
-    )
+    team = Team(tick_timeout_s=0.2)
     await team.join()
     await team.tick(0)
     await team.tick(1)  # nobody moved in tick 0: it closed after its deadline
