@@ -222,11 +222,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     if argv and argv[0] in NODE_COMMANDS:  # each process has its own flags and parser
         return _run_node_command(argv[0], argv[1:])
     # SIGTERM stops a command as Ctrl-C does: the teams it started are stopped on the way out
-    # (`sweepteam run` has its own handler; the others would otherwise die and leave theirs)
+    # (`sweepteam run` has its own handler; the others would otherwise die and leave theirs).
+    # A shell script's background job starts with SIGINT ignored, and then neither would reach
+    # us (asyncio.run only cancels on SIGINT where Python's own handler is in place).
     try:
         previous = signal.signal(signal.SIGTERM, _interrupt)
+        ignored_int = signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+        if ignored_int:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
     except ValueError:  # main() called from a thread other than the main one: leave it be
-        previous = None
+        previous, ignored_int = None, False
     try:
         args = build_parser().parse_args(argv)
         _check_out(args)
@@ -246,6 +251,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
+        if ignored_int:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _interrupt(_signum: int, _frame: object) -> None:

@@ -356,8 +356,15 @@ def sweepteam_command() -> list[str]:
     return [str(script)] if script.exists() else [sys.executable, "-m", "deploy.cli"]
 
 
+def _ignore_sigint() -> None:  # what a shell script does to the jobs it starts with `&`
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 @pytest.mark.timeout(90)
-def test_sigterm_stops_sweepteam_run_and_every_process_it_started(tmp_path: Path) -> None:
+@pytest.mark.parametrize("background", [False, True], ids=["foreground", "SIGINT ignored"])
+def test_sigterm_stops_sweepteam_run_and_every_process_it_started(
+    tmp_path: Path, background: bool
+) -> None:
     out = tmp_path / "run"
     # free mode at 10 steps/s: a run of half a minute, so the signal lands while robots move
     argv = [
@@ -379,7 +386,11 @@ def test_sigterm_stops_sweepteam_run_and_every_process_it_started(tmp_path: Path
     ]
     with (tmp_path / "run.log").open("wb") as log:
         proc = subprocess.Popen(
-            argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT
+            argv,
+            stdin=subprocess.DEVNULL,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            preexec_fn=_ignore_sigint if background else None,
         )
     pids: list[int] = []
     rc: int | None = None
@@ -402,15 +413,23 @@ def test_sigterm_stops_sweepteam_run_and_every_process_it_started(tmp_path: Path
 
 
 @pytest.mark.timeout(120)
-def test_sigterm_stops_sweepteam_faults_and_the_team_it_runs(tmp_path: Path) -> None:
-    """The faults command used to die on SIGTERM and leave its running team behind."""
+@pytest.mark.parametrize("background", [False, True], ids=["foreground", "SIGINT ignored"])
+def test_sigterm_stops_sweepteam_faults_and_the_team_it_runs(
+    tmp_path: Path, background: bool
+) -> None:
+    """The faults command used to die on SIGTERM and leave its running team behind; started in
+    the background by a shell script (SIGINT ignored), it used not to stop at all."""
     out = tmp_path / "faults"
     argv = [*sweepteam_command(), "faults", "--scenario", "kill-one", "--map", "office"]
     argv += ["--seeds", "1", "--out", str(out), "--quiet"]
     team = out / "baseline" / "seed0"  # the first run of the experiment: a team without faults
     with (tmp_path / "faults.log").open("wb") as log:
         proc = subprocess.Popen(
-            argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT
+            argv,
+            stdin=subprocess.DEVNULL,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            preexec_fn=_ignore_sigint if background else None,
         )
     pids: list[int] = []
     rc: int | None = None
