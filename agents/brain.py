@@ -12,12 +12,16 @@ Lockstep protocol of one tick t (DESIGN.md section 4), all message-driven:
    `Reserve(t-1)`, so every robot decides on the same M (boustrophedon step, backtracking plan,
    yield); publish `Reserve(t)` (next cell, goal, and what the Pose says) and, when the claim
    changes, `GoalClaim`. (Free mode waits for the peers' poses instead.)
-3. Once every `Reserve(t)` is known, commit: the lowest id wins each contested goal and cell
-   (`agents.core.priority`); send `MoveRequest(t)` to the world (dst None = stay).
+3. Once every `Reserve(t)` is known, commit: settle the tick (`agents.core.priority.settle_tick`:
+   the lowest bid, then the lowest id, wins each contested goal, the lowest id each contested
+   cell) and emit `MoveRequest(t)` (dst None = stay). The simulator hands it to the world; over
+   Zenoh the world settles the same reservations by the same rule, so the robot node keeps it
+   only to ask the world about it when a tick leaves the outcome unsaid.
 4. `MoveReply(t)` gives the new cell and what is sensed there; wait for `Tick(t+1)`.
 
 A robot that misses a phase deadline (`BrainConfig.phase_timeout_s`, measured on the `now` values
-passed in) is left out of that phase: the others keep its last cell as occupied.
+passed in) is left out of that phase: the others keep its last cell as occupied. `close_tick`
+ends the phase at once (the world has settled the tick without waiting for what we miss).
 """
 
 from __future__ import annotations
@@ -36,7 +40,7 @@ from agents.core.backtracking import (
 from agents.core.boustrophedon import next_boustrophedon_cell, next_greedy_cell, next_tidy_cell
 from agents.core.following import Step, route_steps, segment_distance, segment_heading, wrap_angle
 from agents.core.grid import Cell, CoverageModel, RobotId, neighbours4
-from agents.core.priority import resolve_claims, resolve_reservations
+from agents.core.priority import settle_tick
 from agents.core.regions import UncoveredRegions, is_worth_joining
 from agents.core.sidestep import find_sidestep
 from agents.core.theta_star import plan_to_nearest
@@ -236,15 +240,27 @@ class RobotBrain:
             self._phase in ("poses", "reserves")
             and now - self._phase_since > self.config.phase_timeout_s
         ):
-            missing = set(self._waiting)
-            if missing:
-                self._event("phase_timeout", phase=self._phase, missing=sorted(missing))
-                self._expected -= missing
-                self._waiting.clear()
-                if self._phase == "poses":
-                    self._try_decide(now)
-                else:
-                    self._try_commit(now)
+            self._close_phase(now, "phase_timeout")
+
+    def close_tick(self, now: float) -> None:
+        """Lockstep: the world has settled this tick without waiting for the reservations we
+        still miss (it had them all, or skipped who was silent): commit on those we have, as
+        at a phase timeout, so that the world's outcome of our move can be taken in."""
+        for _ in range(2):  # poses, then reserves
+            if not self.config.lockstep or self._phase not in ("poses", "reserves"):
+                return
+            self._close_phase(now, "tick_closed")
+
+    def _close_phase(self, now: float, why: str) -> None:
+        missing = set(self._waiting)
+        if missing:
+            self._event(why, phase=self._phase, missing=sorted(missing))
+            self._expected -= missing
+            self._waiting.clear()
+            if self._phase == "poses":
+                self._try_decide(now)
+            else:
+                self._try_commit(now)
 
     @property
     def tick_seen(self) -> int:
@@ -665,7 +681,9 @@ class RobotBrain:
             goal=self.goal,
             mode=self.mode,
             ahead=ahead if self.mode in (BACKTRACKING, YIELDING) else (),
-            goal_cost=round(self._goal_cost, 6) if self.goal is not None else 0.0,
+            goal_cost=round(self._goal_cost, 6)  # a bid only where the strategy bids with it
+            if self.goal is not None and self.config.strategy == "improved"
+            else 0.0,
             obstacles=self._tick_obstacles,
             trail=tuple(self.trail[-_TRAIL:]),
             settled=self._settled,
@@ -1019,19 +1037,9 @@ class RobotBrain:
             if (res := self._proposals.get(r)) is not None and res.tick == self._tick
         }
         reserves[self.robot] = self._my_reserve
-        goal_winners = resolve_claims(
-            {r: res.goal for r, res in reserves.items()},
-            {r: res.goal_cost for r, res in reserves.items()}
-            if self.config.strategy == "improved"
-            else None,
-        )
-        proposals = {
-            r: (None if res.goal is not None and goal_winners.get(res.goal) != r else res.next)
-            for r, res in reserves.items()
-        }
         positions = {r: p.cell for r, p in self.peers.items()}
         positions.update((r, res.cell) for r, res in reserves.items())
-        granted = resolve_reservations(positions, proposals)
+        goal_winners, granted = settle_tick(positions, reserves)  # the world settles it alike
         for r, res in reserves.items():
             if r != self.robot:
                 peer = self._peer(r, res.cell)

@@ -6,11 +6,13 @@ for poses, claims, reservations and status; queries (with timeouts and retries) 
 sense and move services. It holds a liveliness token while it runs and stops on SIGINT/SIGTERM,
 or once the monitor has published the run's result.
 
-Moves in lockstep are published on `robot/{id}/move`, and the world answers them all at once in
-its next Tick (`Tick.moved`); a lost move is published again when the world repeats its Tick.
-When a tick tells nothing certain of our move (a later tick, after a lost one; a restarted
-world), the node asks `world/move` with the same request, which the world answers from memory
-without applying it twice, and holds what arrives meanwhile until the brain knows.
+In lockstep a robot's move is not sent at all: the world settles each tick from the robots'
+reservations by the rule each robot applies to them (so it moves us where our own commit says),
+and its next Tick tells every robot's outcome (`Tick.moved`). A Tick that comes while the brain
+still waits for a peer's reservation (a lost one, or a skipped peer) closes the brain's tick
+first. When a tick tells nothing certain of our move (a later tick, after a lost one; a restarted
+world), the node asks `world/move` with the move our brain committed, which the world answers
+from memory without applying it twice, and holds what arrives meanwhile until the brain knows.
 """
 
 from __future__ import annotations
@@ -60,7 +62,9 @@ def _urgency(msg: Message) -> int:
 
 # Brain events that mean a deadline was missed or the clock jumped: why a lockstep run over Zenoh
 # can leave the paths of `sweepteam sim` for the same seed. Logged, so a divergence is explained.
-_LOGGED_EVENTS = frozenset({"phase_timeout", "tick_overrun", "world_restarted", "rejoin"})
+_LOGGED_EVENTS = frozenset(
+    {"phase_timeout", "tick_closed", "tick_overrun", "world_restarted", "rejoin"}
+)
 
 
 @dataclass(frozen=True, slots=True)
@@ -196,29 +200,34 @@ class RobotNode:
             return
         if isinstance(msg, Tick):
             self._last_tick_at = self.now()
+            brain = self.brain
+            if (
+                self.options.lockstep and msg.inc == brain.world_inc and msg.tick > brain.tick_seen
+            ):  # the world settled our tick: so do we, on the reservations we have
+                brain.close_tick(self.now())
+                self._flush()
             if self._pending_move is not None and not self._settle_move(msg):
                 return  # held until the world has told us what became of our move
         self.brain.handle(msg, self.now())
         self._flush()
 
     def _settle_move(self, tick: Tick) -> bool:
-        """Lockstep: what `tick` says of the move we published. False: it says nothing certain,
-        so the world is asked, and `tick` waits in the backlog until the answer is in."""
+        """Lockstep: what `tick` says of the move our brain committed to. False: it says nothing
+        certain, so the world is asked, and `tick` waits in the backlog until the answer is in.
+
+        (The world repeating our tick misses a reservation, ours or a peer's: the brain sends
+        its own again on its clock.)"""
         assert self._pending_move is not None and self.brain is not None
         move, inc = self._pending_move
-        if tick.inc < inc:
-            return True  # a replaced world's tick: the brain ignores it
-        if tick.inc == inc and tick.tick <= move.tick:
-            if tick.tick == move.tick:  # the world repeats the tick: our move did not reach it
-                self._out.put_nowait(move)
-            return True
+        if tick.inc < inc or (tick.inc == inc and tick.tick <= move.tick):
+            return True  # a replaced world's tick, or ours again: the brain ignores both
         self._pending_move = None
         if tick.inc == inc and tick.tick == move.tick + 1:
             reply = next(
                 (m for m in tick.moved if m.robot == move.robot and m.tick == move.tick), None
             )
-            if reply is None:  # the world closed the tick before our move arrived
-                reply = _stayed(move, "the tick closed without our move")
+            if reply is None:  # the world closed the tick before our reservation arrived
+                reply = _stayed(move, "the tick closed without our reservation")
             self.brain.handle(reply, self.now())
             self._flush()
             return True
@@ -238,7 +247,8 @@ class RobotNode:
         # what the peers and the world wait for goes first; poses and claims are for observers
         for msg in sorted(self.brain.drain_outbox(), key=_urgency):
             if isinstance(msg, MoveRequest) and self.options.lockstep:
-                self._pending_move = (msg, self.brain.world_inc)
+                self._pending_move = (msg, self.brain.world_inc)  # the world knows it already
+                continue
             self._out.put_nowait(msg)
         for event in self.brain.drain_events():  # the monitor rebuilds events from the wire
             if event.get("event") in _LOGGED_EVENTS:
@@ -262,9 +272,6 @@ class RobotNode:
             if isinstance(msg, _AskWorld):
                 await self._move(msg.move)
                 self._release_backlog()
-            elif isinstance(msg, MoveRequest) and self.options.lockstep:
-                await publish_message(self.transport, self.keys.move(msg.robot), msg)
-                self.sent += 1
             elif isinstance(msg, MoveRequest):
                 await self._move(msg)
             elif isinstance(msg, SenseRequest):

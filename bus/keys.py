@@ -3,7 +3,7 @@
 All keys live under a namespace (``--namespace``, default ``sweepteam``) so several teams can
 share one router::
 
-    {ns}/v1/robot/{id}/{pose|claim|reserve|status|move}
+    {ns}/v1/robot/{id}/{pose|claim|reserve|status}
     {ns}/v1/world/{sense|move|tick}
     {ns}/v1/monitor/{model|result}
     {ns}/v1/alive/{id}/{zid}          (liveliness tokens)
@@ -15,12 +15,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["MOVE", "ROBOT_KINDS", "KeySpace", "validate_namespace"]
+__all__ = ["ROBOT_KINDS", "KeySpace", "validate_namespace"]
 
 VERSION_CHUNK = "v1"
-POSE, CLAIM, RESERVE, STATUS, MOVE = "pose", "claim", "reserve", "status", "move"
-# `move`: a lockstep robot's move, published to the world (free mode asks `world/move` instead)
-ROBOT_KINDS = (POSE, CLAIM, RESERVE, STATUS, MOVE)
+POSE, CLAIM, RESERVE, STATUS = "pose", "claim", "reserve", "status"
+ROBOT_KINDS = (POSE, CLAIM, RESERVE, STATUS)
 _FORBIDDEN = "*$?#"
 
 
@@ -88,9 +87,6 @@ class KeySpace:
 
     def status(self, robot: int) -> str:
         return self.robot(robot, STATUS)
-
-    def move(self, robot: int) -> str:
-        return self.robot(robot, MOVE)
 
     def all_poses(self) -> str:
         return f"{self.root}/robot/*/{POSE}"

@@ -87,7 +87,7 @@ class Reserve:
     goal: Cell | None = None
     mode: str = SWEEPING
     ahead: tuple[Cell, ...] = ()
-    goal_cost: float = 0.0  # planned path length to `goal` (the "improved" strategy bids with it)
+    goal_cost: float = 0.0  # its bid for `goal`: the "improved" strategy's path length, else 0
     obstacles: tuple[Cell, ...] = ()  # as in its Pose of this tick
     trail: tuple[Cell, ...] = ()
     settled: bool = False

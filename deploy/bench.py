@@ -444,7 +444,7 @@ def _wire_census(census: Counter[str], ticks: int, robots: int) -> dict[str, Any
     peers' reservations only)."""
     if ticks < 2:
         return None
-    robot_kinds = ("pose", "claim", "reserve", "status", "move")
+    robot_kinds = ("pose", "claim", "reserve", "status")
     sent = {k: round(census[k] / ticks / robots, 3) for k in robot_kinds}
     tick_copies = census["tick"] / ticks  # the world repeats a tick nobody answered in time
     return {
@@ -576,7 +576,7 @@ def run_bus_bench(
         "placement": "corners",
         "sense_queries": queries,
         "note": "messages = the robots' broadcasts the monitor counted (pose, claim, status; "
-        "the monitor subscribes to neither reserve nor move), compared with the same tags in "
+        "the monitor does not subscribe to reserve), compared with the same tags in "
         "the simulator; sense.wire counts every publication a subscriber to the team's whole "
         "key space saw during the sense probe. The bus run is capped by the monitor's timeout "
         "(cap_s); the simulator runs the same number of ticks.",

@@ -1,7 +1,10 @@
 """The whole team in one process, in lockstep, with no bus (`sweepteam sim`, DESIGN.md section 4).
 
-N `RobotBrain`s, a `World` and a `TeamMonitor` exchange exactly the messages the Zenoh processes
-exchange, delivered in a fixed order, so a run is a pure function of (map, starts, options).
+N `RobotBrain`s, a `World` and a `TeamMonitor` exchange the messages the Zenoh processes
+exchange, delivered in a fixed order, so a run is a pure function of (map, starts, options). One
+difference: here the world applies each brain's `MoveRequest`, its own settling of the tick,
+where over Zenoh the world settles the tick's reservations itself by the same rule (the robots
+send no move); `tests/test_simulation.py` checks that every robot settles every tick alike.
 """
 
 from __future__ import annotations
@@ -82,6 +85,7 @@ def simulate(
         {"tick": 0, "robot": r, "event": "start", "cell": list(start_of[r])} for r in ids
     ]
     queue: deque[Message] = deque()
+    moves: list[MoveRequest] = []  # this tick's, made once every robot has committed
     world_seq = 0
 
     def drain(brain: RobotBrain) -> None:
@@ -113,32 +117,44 @@ def simulate(
                 brains[msg.robot].handle(reply, now)
                 drain(brains[msg.robot])
             elif isinstance(msg, MoveRequest):
-                outcome = world.move(msg.robot, msg.dst)
-                if msg.dst is not None and msg.dst != msg.src:
-                    events.append(
-                        move_event(
-                            tick,
-                            msg.robot,
-                            msg.src,
-                            msg.dst,
-                            granted=outcome.granted,
-                            reason=outcome.reason,
-                        )
+                moves.append(msg)
+
+    def apply_moves(now: float, tick: int) -> None:
+        """The tick's moves, made in id order and answered once all are made (so what a robot
+        senses does not depend on that order), as the world process does."""
+        nonlocal world_seq
+        made = []
+        for msg in sorted(moves, key=lambda m: m.robot):
+            outcome = world.move(msg.robot, msg.dst)
+            if msg.dst is not None and msg.dst != msg.src:
+                events.append(
+                    move_event(
+                        tick,
+                        msg.robot,
+                        msg.src,
+                        msg.dst,
+                        granted=outcome.granted,
+                        reason=outcome.reason,
                     )
-                cell, obstacles, occupied = world.sense(msg.robot)
-                world_seq += 1
-                reply = MoveReply(
-                    robot=msg.robot,
-                    seq=world_seq,
-                    tick=tick,
-                    granted=outcome.granted,
-                    cell=outcome.cell,
-                    reason=outcome.reason,
-                    obstacles=obstacles,
-                    occupied=occupied,
                 )
-                brains[msg.robot].handle(reply, now)
-                drain(brains[msg.robot])
+            made.append((msg, outcome))
+        moves.clear()
+        for msg, outcome in made:
+            cell, obstacles, occupied = world.sense(msg.robot)
+            world_seq += 1
+            reply = MoveReply(
+                robot=msg.robot,
+                seq=world_seq,
+                tick=tick,
+                granted=outcome.granted,
+                cell=outcome.cell,
+                reason=outcome.reason,
+                obstacles=obstacles,
+                occupied=occupied,
+            )
+            brains[msg.robot].handle(reply, now)
+            drain(brains[msg.robot])
+        deliver(now, tick)
 
     for r in ids:
         drain(brains[r])
@@ -156,6 +172,7 @@ def simulate(
             brains[r].handle(msg, now)
             drain(brains[r])
         deliver(now, tick)
+        apply_moves(now, tick)
         world.end_tick()
         tick += 1
         if on_tick is not None:

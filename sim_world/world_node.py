@@ -3,12 +3,13 @@
 Serves `world/sense` (the 8 neighbours of the asking robot's cell; the first query of a robot
 places its body at its start) and `world/move` (validated moves, every refusal counted), and
 `world/info` (what the world is, never the map itself). In lockstep mode it is the clock: it
-publishes `Tick(t)` for the robots taking part, waits until each has published its move of tick
-t on `robot/{id}/move` (or the tick deadline passes: a silent robot is skipped, not waited for
-forever), then publishes `Tick(t+1)`, which carries the outcome of every move of tick t (one
-message for the team instead of a query and its reply per robot), and only then tick t's
-`WorldLog` (the monitor's, off the robots' critical path). In free mode moves are queries,
-applied and answered as they come; lockstep moves may be queries too (any client's).
+publishes `Tick(t)` for the robots taking part and waits for each one's `Reserve` of tick t (or
+for the tick deadline: a silent robot is skipped, not waited for forever). Then it settles the
+tick by the rule every robot applies to the same reservations (`agents.core.priority.settle_tick`:
+lowest id first), applies those moves, each validated as any move is, and publishes `Tick(t+1)`,
+which carries the outcome of every robot's move of tick t, and only then tick t's `WorldLog` (the
+monitor's, off the robots' critical path). In free mode moves are queries, applied and answered
+as they come; lockstep moves may be queries too (a robot that lost track of a tick asks).
 """
 
 from __future__ import annotations
@@ -21,8 +22,9 @@ from collections import deque
 from dataclasses import dataclass
 
 from agents.core.grid import Cell, RobotId
+from agents.core.priority import settle_tick
 from bus.codec import DropCounter
-from bus.keys import MOVE, KeySpace
+from bus.keys import KeySpace
 from bus.process import EXIT_BAD_INPUT, OneLineParser, add_bus_flags, run_node
 from bus.schemas import (
     WORLD_ID,
@@ -30,6 +32,7 @@ from bus.schemas import (
     Message,
     MoveReply,
     MoveRequest,
+    Reserve,
     RunResult,
     SenseReply,
     SenseRequest,
@@ -88,6 +91,7 @@ class WorldServer:
         self._tick_done = asyncio.Event()
         self._joined = asyncio.Event()
         self._last_reply: dict[RobotId, tuple[int, int, MoveReply]] = {}
+        self._proposals: dict[RobotId, Reserve] = {}  # lockstep: this tick's reservations
         self._moved: dict[RobotId, MoveReply] = {}  # lockstep: this tick's, for the next Tick
         self._moves: list[tuple[int, int, int, int, int]] = []
         self._logged: deque[WorldLog] = deque(maxlen=LOG_HISTORY)  # for `logreq` (gaps)
@@ -165,20 +169,28 @@ class WorldServer:
             self.drops.count("wrong_message", f"{msg.TAG} on world/move")
             return None
         cached = self._last_reply.get(msg.robot)
-        if cached is not None and cached[:2] == (msg.inc, msg.seq):
+        if cached is not None and cached[0] == msg.inc and self._answers(cached, msg):
             return cached[2]  # a retried request: same answer, applied once
+        granted, reason = self._apply(msg)
+        reply = self._reply(msg, granted=granted, reason=reason)
+        if self.options.mode == LOCKSTEP:
+            self._waiting.discard(msg.robot)
+            if not self._waiting:
+                self._tick_done.set()
+        return reply
+
+    def _apply(self, msg: MoveRequest) -> tuple[bool, str]:
+        """Check and make one move: (granted, why not)."""
         if msg.robot not in self.world.positions:  # world restarted: take the robot's word
             try:
                 self.world.place(msg.robot, msg.src)
                 self.starts.setdefault(msg.robot, msg.src)
             except ValueError as err:
-                return self._reply(msg, granted=False, reason=f"unknown robot: {err}")
+                return False, f"unknown robot: {err}"
         if self.options.mode == LOCKSTEP and msg.tick != self.tick:
-            return self._reply(
-                msg, granted=False, reason=f"stale tick {msg.tick} (now {self.tick})"
-            )
+            return False, f"stale tick {msg.tick} (now {self.tick})"
         if self.options.mode == LOCKSTEP and msg.robot in self.dead:
-            return self._reply(msg, granted=False, reason="presumed dead: rejoin first")
+            return False, "presumed dead: rejoin first"
         self._missed.pop(msg.robot, None)
         src = self.world.positions[msg.robot]
         outcome = self.world.move(msg.robot, msg.dst)
@@ -192,18 +204,53 @@ class WorldServer:
                 log.warning(
                     "refused move of robot %d %s -> %s: %s", msg.robot, src, msg.dst, outcome.reason
                 )
-        reply = self._reply(msg, granted=outcome.granted, reason=outcome.reason)
-        if self.options.mode == LOCKSTEP:
+        return outcome.granted, outcome.reason
+
+    def _answers(self, cached: tuple[int, int, MoveReply], msg: MoveRequest) -> bool:
+        """Whether `cached` (our last reply to that robot) answers `msg` already: the same
+        request again, or in lockstep a question about a tick that settled its move."""
+        return cached[1] == msg.seq or (
+            self.options.mode == LOCKSTEP and cached[2].tick == msg.tick
+        )
+
+    def on_reserve(self, _key: str, msg: Message) -> None:
+        """Lockstep: a robot's proposal for this tick (a copy of one we have is dropped)."""
+        if isinstance(msg, Reserve) and msg.tick == self.tick and msg.robot in self._waiting:
+            self._proposals[msg.robot] = msg
             self._waiting.discard(msg.robot)
             if not self._waiting:
                 self._tick_done.set()
-        return reply
 
-    def on_published_move(self, key: str, msg: Message) -> None:
-        """Lockstep: a move a robot published; it is answered in the next Tick (`moved`)."""
-        reply = self.on_move(key, msg)
-        if reply is not None and reply.tick == self.tick:  # a stale one the robot settles itself
-            self._moved[reply.robot] = reply
+    def _settle_tick(self) -> None:
+        """Apply the tick's moves as the robots settle them: the same rule on the same
+        reservations (robots that were silent stand where they are). Each outcome is sensed once
+        every move is made, so what a robot senses does not depend on the order they were made
+        in. A robot whose move of this tick was already asked for by query keeps that answer."""
+        proposals = {
+            r: res
+            for r, res in self._proposals.items()
+            if (cached := self._last_reply.get(r)) is None
+            or cached[0] != res.inc
+            or cached[2].tick != self.tick
+        }
+        self._proposals = {}
+        positions = {r: res.cell for r, res in proposals.items()}
+        positions.update(self.world.positions)  # where they are, not where they say
+        _, granted = settle_tick(positions, proposals)
+        moves = [
+            MoveRequest(
+                robot=robot,
+                seq=res.seq,
+                inc=res.inc,
+                tick=res.tick,
+                src=res.cell,
+                dst=granted.get(robot),
+            )
+            for robot, res in sorted(proposals.items())
+        ]
+        verdicts = [self._apply(move) for move in moves]
+        for move, (ok, reason) in zip(moves, verdicts, strict=True):
+            self._moved[move.robot] = self._reply(move, granted=ok, reason=reason)
 
     def _reply(self, msg: MoveRequest, *, granted: bool, reason: str) -> MoveReply:
         cell, obstacles, occupied = (
@@ -373,6 +420,7 @@ class WorldServer:
                     )
                 except TimeoutError:
                     await publish_message(self.transport, self.keys.world_tick(), tick_msg)
+            self._settle_tick()
             done_log = self._log_entry()
             self.world.end_tick()
             self.tick += 1
@@ -427,8 +475,8 @@ class WorldServer:
             regs.append(
                 subscribe_messages(
                     self.transport,
-                    keys.all_of_kind(MOVE),
-                    self.on_published_move,
+                    keys.all_of_kind("reserve"),
+                    self.on_reserve,
                     drops=drops,
                     keys=keys,
                 )

@@ -2,9 +2,20 @@
 
 The brain promises that a lockstep run does not depend on the order in which the messages of a
 tick reach each robot (DESIGN.md section 4: same scenario and seed, same paths, over Zenoh as
-in `sweepteam sim`). This harness checks it without Zenoh: every message is a separate delivery
-to one recipient, picked at random among those in flight; the world starts tick t+1 once every
-robot's move of tick t is in, while replies, poses and reservations may still be on their way.
+in `sweepteam sim`). This harness checks it without Zenoh, with the protocol the processes use:
+every message is a separate delivery to one recipient, picked at random among those in flight;
+the world gets a copy of every reservation, settles tick t once it has all of them
+(`settle_tick`, on the cells where the robots are), and sends tick t+1 with every outcome
+(`Tick.moved`), while poses and reservations may still be on their way to the robots. A robot
+takes a tick as `agents.robot_node` does: it first closes its own tick if a peer's reservation
+is still missing (`RobotBrain.close_tick`), then takes its outcome, then the tick.
+
+`causal=True` delivers as one Zenoh router does: it takes in every message in one order (here,
+the order they are sent in, which never puts an effect before its cause) and passes each process
+its messages in that order, over a link that keeps it; so a tick reaches a robot only after the
+reservations the world settled it from, and a peer's reservation of tick t only after tick t.
+Which process gets its next message is the random part. `causal=False` delivers in any order at
+all (peers linked directly, or a lossy network).
 """
 
 from __future__ import annotations
@@ -13,6 +24,7 @@ import random
 
 from agents.brain import BrainConfig, RobotBrain
 from agents.core.grid import Cell
+from agents.core.priority import settle_tick
 from bus.schemas import (
     WORLD_ID,
     GoalClaim,
@@ -39,12 +51,13 @@ def run_shuffled(
     strategy: str = "paper",
     max_ticks: int = 5000,
     kill_at: dict[int, int] | None = None,
+    causal: bool = True,
 ) -> dict[int, list[tuple[int, Cell, Cell]]]:
     """Granted moves per robot, (tick, src, dst), with deliveries in a random order.
 
-    `kill_at` {robot: tick}: that robot dies at that tick after its reservation went out and
-    before the world got its move (so its peers settle a move it never makes); the world leaves
-    it out of the ticks after. The run ends when every live robot is done.
+    `kill_at` {robot: tick}: that robot dies at that tick as its reservation goes out: its
+    peers get it, the world does not (so its peers settle a move it never makes); the world
+    leaves it out of the ticks after. The run ends when every live robot is done.
     """
     rng = random.Random(seed)
     ids = list(range(1, len(starts) + 1))
@@ -53,78 +66,116 @@ def run_shuffled(
     world = World(free, dict(zip(ids, starts, strict=True)), lockstep=True)
     config = BrainConfig(shape=world.shape, strategy=strategy)
     brains = {r: RobotBrain(r, config=config, start=s) for r, s in zip(ids, starts, strict=True)}
-    in_flight: list[tuple[int, Message]] = []  # (recipient, message); WORLD_ID: the world
+    in_flight: list[tuple[int, Message]] = []  # (recipient, message), in the router's order
     moves: dict[int, list[tuple[int, Cell, Cell]]] = {r: [] for r in ids}
-    tick, moved = 0, set()
+    proposals: dict[int, Reserve] = {}  # the world's, of this tick
+    tick = 0
 
     def send_from(robot: int) -> None:
         for msg in brains[robot].drain_outbox():
             if isinstance(msg, BROADCAST):
                 in_flight.extend((r, msg) for r in ids if r != robot)
-            else:
+                if isinstance(msg, Reserve):
+                    if msg.tick >= kill_at.get(robot, max_ticks + 1):
+                        alive.discard(robot)  # it dies as its reservation goes out
+                        in_flight[:] = [(to, m) for to, m in in_flight if to != robot]
+                    else:
+                        in_flight.append((WORLD_ID, msg))
+            elif isinstance(msg, SenseRequest):
                 in_flight.append((WORLD_ID, msg))
+            else:  # its own settling of the tick: over Zenoh the world settles it itself
+                assert isinstance(msg, MoveRequest)
         brains[robot].drain_events()
 
-    def world_handles(msg: Message) -> None:
-        if isinstance(msg, SenseRequest):
-            cell, obstacles, occupied = world.sense(msg.robot)
-            reply: Message = SenseReply(
-                robot=msg.robot,
-                seq=1,
-                cell=cell,
-                obstacles=obstacles,
-                occupied=occupied,
-                shape=world.shape,
-                tick=tick,
-            )
-        else:
-            assert isinstance(msg, MoveRequest) and msg.tick == tick
-            if tick >= kill_at.get(msg.robot, max_ticks + 1):
-                alive.discard(msg.robot)  # it dies with its move of this tick in its hands
-                in_flight[:] = [(to, m) for to, m in in_flight if to != msg.robot]
-                return
-            outcome = world.move(msg.robot, msg.dst)
+    def sensed(robot: int) -> SenseReply:
+        cell, obstacles, occupied = world.sense(robot)
+        return SenseReply(
+            robot=robot,
+            seq=1,
+            cell=cell,
+            obstacles=obstacles,
+            occupied=occupied,
+            shape=world.shape,
+            tick=tick,
+        )
+
+    def settle() -> tuple[MoveReply, ...]:
+        positions = {**{r: res.cell for r, res in proposals.items()}, **world.positions}
+        _, granted = settle_tick(positions, proposals)
+        outcomes = []
+        for robot in sorted(proposals):
+            src = world.positions[robot]
+            outcome = world.move(robot, granted.get(robot))
             assert outcome.granted, outcome.reason
-            if msg.dst is not None and msg.dst != msg.src:
-                moves[msg.robot].append((tick, msg.src, msg.dst))
-            cell, obstacles, occupied = world.sense(msg.robot)
-            reply = MoveReply(
-                robot=msg.robot,
-                seq=tick + 2,
-                tick=tick,
-                granted=True,
-                cell=outcome.cell,
-                obstacles=obstacles,
-                occupied=occupied,
+            if outcome.cell != src:
+                moves[robot].append((tick, src, outcome.cell))
+        for robot in sorted(proposals):  # sensed once every move is made, as the world does
+            cell, obstacles, occupied = world.sense(robot)
+            outcomes.append(
+                MoveReply(
+                    robot=robot,
+                    seq=tick + 2,
+                    tick=tick,
+                    granted=True,
+                    cell=cell,
+                    obstacles=obstacles,
+                    occupied=occupied,
+                )
             )
-            moved.add(msg.robot)
-        in_flight.append((msg.robot, reply))
+        proposals.clear()
+        return tuple(outcomes)
+
+    def robot_takes_tick(robot: int, msg: Tick) -> None:
+        brain = brains[robot]
+        if msg.tick > brain.tick_seen:
+            brain.close_tick(float(tick))  # the world settled our tick: so do we
+            send_from(robot)
+        mine = [m for m in msg.moved if m.robot == robot]
+        if mine:
+            brain.handle(mine[0], float(tick))
+        brain.handle(msg, float(tick))
+        send_from(robot)
+
+    def deliverable() -> list[int]:
+        if not causal:
+            return list(range(len(in_flight)))
+        first: dict[int, int] = {}  # each recipient's next message
+        for i, (to, _) in enumerate(in_flight):
+            first.setdefault(to, i)
+        return sorted(first.values())
 
     for r in ids:
         send_from(r)
     for _, msg in [*in_flight]:  # joining: each robot senses before it takes part
-        world_handles(msg)
-    for to, reply in in_flight[len(ids) :]:
-        brains[to].handle(reply, 0.0)
-        send_from(to)
-    del in_flight[: 2 * len(ids)]
-    in_flight.extend((r, Tick(robot=WORLD_ID, seq=1, tick=0, robots=tuple(ids))) for r in ids)
+        assert isinstance(msg, SenseRequest)
+        brains[msg.robot].handle(sensed(msg.robot), 0.0)
+    in_flight.clear()
+    for r in ids:
+        send_from(r)
+    tick0 = Tick(robot=WORLD_ID, seq=1, tick=0, robots=tuple(ids))
+    in_flight.extend((r, tick0) for r in ids)
     while tick < max_ticks and not all(brains[r].finished for r in alive):
         if not in_flight:
             raise AssertionError(f"tick {tick}: nothing in flight and the team is not done")
-        to, msg = in_flight.pop(rng.randrange(len(in_flight)))
+        ready = deliverable()
+        to, msg = in_flight.pop(ready[rng.randrange(len(ready))])
         if to == WORLD_ID:
-            world_handles(msg)
+            assert isinstance(msg, Reserve)
+            if msg.tick == tick and msg.robot in alive:
+                proposals[msg.robot] = msg
         elif to in alive:
-            brains[to].handle(msg, float(tick))
-            send_from(to)
-        if moved >= alive:  # every live robot's move of this tick is in: the world ticks
+            if isinstance(msg, Tick):
+                robot_takes_tick(to, msg)
+            else:
+                brains[to].handle(msg, float(tick))
+                send_from(to)
+        if set(proposals) >= alive:  # every live robot's reservation is in: the world ticks
+            moved = settle()
             world.end_tick()
-            tick, moved = tick + 1, set()
+            tick += 1
             team = tuple(sorted(alive))
-            in_flight.extend(
-                (r, Tick(robot=WORLD_ID, seq=tick + 1, tick=tick, robots=team)) for r in team
-            )
+            msg = Tick(robot=WORLD_ID, seq=tick + 1, tick=tick, robots=team, moved=moved)
+            in_flight.extend((r, msg) for r in team)
     if tick >= max_ticks:
         raise AssertionError(f"the live robots are not done after {max_ticks} ticks")
     return moves

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from types import SimpleNamespace
 
 import pytest
 from hypothesis import given, settings
@@ -45,7 +46,7 @@ from agents.core.following import (
     wrap_angle,
 )
 from agents.core.grid import Cell, CoverageModel, neighbours4, neighbours8
-from agents.core.priority import resolve_claims, resolve_reservations
+from agents.core.priority import resolve_claims, resolve_reservations, settle_tick
 from agents.core.regions import UncoveredRegions, is_worth_joining
 
 # -- drawing helpers -------------------------------------------------------------------------
@@ -1012,3 +1013,38 @@ def test_is_worth_joining_when_the_trip_is_shorter_than_the_servers_share(
     distance: float, size: int, servers: int, worth: bool
 ) -> None:
     assert is_worth_joining(distance, size, servers) is worth
+
+
+# --- settling a lockstep tick (the robots' commit, which the world applies) ---------------
+
+
+def _res(nxt: Cell | None, goal: Cell | None = None, cost: float = 0.0) -> SimpleNamespace:
+    return SimpleNamespace(next=nxt, goal=goal, goal_cost=cost)
+
+
+def test_settle_tick_a_robot_that_loses_its_goal_stays_put() -> None:
+    positions = {1: (0, 0), 2: (0, 4)}
+    winners, granted = settle_tick(
+        positions, {1: _res((1, 0), goal=(5, 5)), 2: _res((1, 4), goal=(5, 5))}
+    )
+    assert winners == {(5, 5): 1} and granted == {1: (1, 0), 2: None}
+
+
+def test_settle_tick_lowest_bid_wins_a_goal_then_lowest_id() -> None:
+    positions = {1: (0, 0), 2: (0, 4), 3: (0, 8)}
+    proposals = {
+        1: _res((1, 0), goal=(5, 5), cost=9.0),
+        2: _res((1, 4), goal=(5, 5), cost=3.0),
+        3: _res((1, 8), goal=(5, 5), cost=3.0),
+    }
+    winners, granted = settle_tick(positions, proposals)
+    assert winners == {(5, 5): 2} and granted == {1: None, 2: (1, 4), 3: None}
+    zero = {r: _res(p.next, p.goal) for r, p in proposals.items()}  # no bids: lowest id
+    assert settle_tick(positions, zero)[0] == {(5, 5): 1}
+
+
+def test_settle_tick_never_enters_an_occupied_cell() -> None:
+    # 2 wants 1's cell as 1 leaves it (a chain), 3 the cell 4 stands on (4 is not proposing)
+    positions = {1: (0, 0), 2: (0, 1), 3: (2, 2), 4: (2, 3)}
+    _, granted = settle_tick(positions, {1: _res((1, 0)), 2: _res((0, 0)), 3: _res((2, 3))})
+    assert granted == {1: (1, 0), 2: None, 3: None}

@@ -263,8 +263,9 @@ def test_bench_quick_writes_every_section(
     assert bus["messages_per_tick_per_robot"] > 0
     sense = bus["sense"]
     assert sense["answered"] > 0 and 0 < sense["p50_ms"] <= sense["p99_ms"]
-    wire = sense["wire"]  # lockstep: per tick, each robot publishes a reserve, a pose, a move
-    for kind in ("reserve", "pose", "move"):
+    wire = sense["wire"]  # lockstep: per tick, each robot publishes a reserve and a pose
+    assert wire["sent_per_tick_per_robot"]["reserve"] >= 0.9, wire
+    for kind in ("reserve", "pose"):
         assert 0.9 <= wire["sent_per_tick_per_robot"][kind] <= 1.2, wire
     assert 1.9 <= wire["received_per_tick_per_robot"] <= 2.4, wire  # the tick, 1 peer's reserve
     assert bus["robot_rss_mb"] > 10 and bus["team_rss_mb"] >= bus["robot_rss_mb"]

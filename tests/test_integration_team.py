@@ -135,7 +135,7 @@ def deadline_misses(team: Team) -> list[str]:
             lines += [
                 line
                 for line in p.log_path.read_text().splitlines()
-                if "phase_timeout" in line or "tick_overrun" in line
+                if any(e in line for e in ("phase_timeout", "tick_closed", "tick_overrun"))
             ]
     lines += [
         line
@@ -145,13 +145,14 @@ def deadline_misses(team: Team) -> list[str]:
     return lines
 
 
-# Every robot loses 5% of its published moves and sends 20% twice: a lost move is published again
-# when the world repeats its tick, a duplicate is applied once, and the paths stay the same.
-MOVE_CHAOS = "drop=0.05,dup=0.2,families=move"
+# Every robot loses 5% of its reservations and sends 20% twice: the world and the peers wait for
+# it to be sent again (every 0.1 s while the tick lasts), a copy counts once, and the paths stay
+# the same.
+RESERVE_CHAOS = "drop=0.05,dup=0.2,families=reserve"
 
 
 @pytest.mark.timeout(120)
-@pytest.mark.parametrize("chaos", [False, True], ids=["clean", "moves lost and duplicated"])
+@pytest.mark.parametrize("chaos", [False, True], ids=["clean", "reservations lost and duplicated"])
 async def test_lockstep_over_zenoh_gives_the_simulation_paths(tmp_path: Path, chaos: bool) -> None:
     scenario = build_scenario("fig6", robots=FIG6_ROBOTS, placement="corners", seed=0)
     sim = simulate(
@@ -162,7 +163,7 @@ async def test_lockstep_over_zenoh_gives_the_simulation_paths(tmp_path: Path, ch
     write_outputs(sim, tmp_path / "sim", free=scenario.grid_map.free, title="fig6 (sim)")
     stats = {k: tmp_path / f"chaos-robot{k}.json" for k in range(1, FIG6_ROBOTS + 1)}
     robot_args = {
-        k: ["--chaos", f"{MOVE_CHAOS},seed={k},stats={path}"] for k, path in stats.items()
+        k: ["--chaos", f"{RESERVE_CHAOS},seed={k},stats={path}"] for k, path in stats.items()
     }
     async with launch_team(
         map="fig6",
@@ -180,7 +181,7 @@ async def test_lockstep_over_zenoh_gives_the_simulation_paths(tmp_path: Path, ch
     ) as team:
         outcome = await team.wait_done(timeout_s=80)
     if chaos:  # the chaos did strike
-        counts = [json.loads(path.read_text())["stats"]["move"] for path in stats.values()]
+        counts = [json.loads(path.read_text())["stats"]["reserve"] for path in stats.values()]
         assert sum(c["dropped"] for c in counts) > 0 and sum(c["duplicated"] for c in counts) > 0
     assert_team_done(outcome)
     missed = deadline_misses(team)

@@ -1,15 +1,18 @@
 """Lockstep runs do not depend on the order in which a tick's messages arrive (DESIGN.md 4).
 
 The in-process simulator delivers messages in one fixed order; a real bus does not. Here every
-message travels on its own and a seeded random pick decides which arrives next (see
-`tests/async_delivery.py`): the granted moves must be exactly those of `simulate`.
+message travels on its own and a seeded random pick decides which arrives next, in the order a
+Zenoh router keeps (see `tests/async_delivery.py`): the granted moves must be exactly those of
+`simulate`. In any order at all, the team must still finish without a collision.
 """
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from deploy.scenario import build_scenario
+from sim_world.maps import reachable_mask
 from sim_world.simulator import SimOptions, simulate
 from tests.async_delivery import run_shuffled
 
@@ -44,3 +47,28 @@ def test_any_delivery_order_gives_the_simulation_moves(
     )
     got = {r: m for r, m in got.items() if m}
     assert got == expected
+
+
+@pytest.mark.parametrize(
+    ("map_name", "robots", "seed", "strategy"),
+    [("fig6", 4, 0, "paper"), ("fig6", 4, 5, "improved"), ("fig5", 8, 1, "paper")],
+)
+@pytest.mark.parametrize("order_seed", [0, 1])
+def test_in_any_order_at_all_the_team_still_covers_everything_with_no_collision(
+    map_name: str, robots: int, seed: int, strategy: str, order_seed: int
+) -> None:
+    """Without one router's order (peers linked directly), a tick may reach a robot before a
+    peer's reservation it was settled from: the robot settles without it (the world had it), so
+    the paths may leave those of `simulate`. The world still refuses nothing (`run_shuffled`
+    asserts every move granted) and the team covers every reachable cell."""
+    scenario = build_scenario(map_name, robots=robots, placement="random", seed=seed)
+    free, starts = scenario.grid_map.free, list(scenario.starts)
+    moves = run_shuffled(free, starts, seed=order_seed, strategy=strategy, causal=False)
+    covered = np.zeros_like(free, dtype=bool)
+    for cell in starts:
+        covered[cell] = True
+    for trace in moves.values():
+        for _, _, dst in trace:
+            covered[dst] = True
+    missed = reachable_mask(free, starts) & ~covered
+    assert not missed.any(), np.argwhere(missed)

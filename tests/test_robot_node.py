@@ -4,6 +4,7 @@ world and monitor: what it does when messages arrive at awkward moments."""
 from __future__ import annotations
 
 import asyncio
+import logging
 
 import numpy as np
 import pytest
@@ -18,6 +19,7 @@ from bus.schemas import (
     ModelRequest,
     MoveReply,
     MoveRequest,
+    Reserve,
     SenseReply,
     SenseRequest,
     Tick,
@@ -37,15 +39,15 @@ async def test_a_restarted_robot_decides_only_once_it_knows_its_surroundings() -
     faults run's restart-robot once got a world refusal this way)."""
     bus, keys, drops = InProcBus(), KeySpace("t"), DropCounter("test")
     world, monitor = bus.join("world"), bus.join("monitor")
-    moves: list[MoveRequest] = []
+    moves: list[Reserve] = []
     snapshot_asked = asyncio.Event()
 
     def on_sense(_key: str, msg: Message) -> Message | None:
         assert isinstance(msg, SenseRequest)
         return SenseReply(robot=msg.robot, seq=1, cell=(1, 1), obstacles=WALL, shape=SHAPE, tick=40)
 
-    def on_move(_key: str, msg: Message) -> None:  # lockstep: moves are published
-        assert isinstance(msg, MoveRequest)
+    def on_reserve(_key: str, msg: Message) -> None:  # lockstep: the world settles reservations
+        assert isinstance(msg, Reserve)
         moves.append(msg)
 
     async def on_model(_key: str, msg: Message) -> Message | None:
@@ -58,7 +60,7 @@ async def test_a_restarted_robot_decides_only_once_it_knows_its_surroundings() -
         return snapshot(0, 1, covered, obstacle, msg.row_from, msg.row_to)
 
     serve_messages(world, keys.world_sense(), on_sense, drops=drops)
-    subscribe_messages(world, keys.all_of_kind("move"), on_move, drops=drops, keys=keys)
+    subscribe_messages(world, keys.all_of_kind("reserve"), on_reserve, drops=drops, keys=keys)
     serve_messages(monitor, keys.monitor_model(), on_model, drops=drops)
     node = RobotNode(bus.join("robot"), keys, RobotOptions(robot=1, start=None))
     stop = asyncio.Event()
@@ -73,66 +75,74 @@ async def test_a_restarted_robot_decides_only_once_it_knows_its_surroundings() -
     stop.set()
     await asyncio.wait_for(run, 5.0)
     assert moves, "the robot never moved"
-    assert moves[0].src == (1, 1) and moves[0].dst == (2, 1), moves[0]
+    assert moves[0].cell == (1, 1) and moves[0].next == (2, 1), moves[0]
     assert node.brain is not None and node.brain.refusals == 0
 
 
-# --- lockstep moves: published, answered in the next tick -------------------------------------
+# --- lockstep: the world settles the reservations, the next tick tells the outcome ---------
 
 OPEN = ((0, 0), (0, 1), (0, 2))  # a wall to the north of (1, 1): the robot sweeps south
 
 
 class ScriptedWorld:
-    """A world that places robot 1 at (1, 1), records its published moves, answers `world/move`
+    """A world that places robot 1 at (1, 1), records its reservations, answers `world/move`
     queries from a script, and publishes the ticks a test asks for."""
 
     def __init__(self, bus: InProcBus, keys: KeySpace) -> None:
         self.keys, self.drops = keys, DropCounter("scripted world")
         self.transport = bus.join("world")
-        self.moves: list[MoveRequest] = []
+        self.reserves: list[Reserve] = []  # as they came, copies included
         self.queries: list[MoveRequest] = []
         self.answer: MoveReply | None = None  # what a `world/move` query gets
         serve_messages(self.transport, keys.world_sense(), self._on_sense, drops=self.drops)
         serve_messages(self.transport, keys.world_move(), self._on_query, drops=self.drops)
         subscribe_messages(
-            self.transport, keys.all_of_kind("move"), self._on_move, drops=self.drops, keys=keys
+            self.transport,
+            keys.all_of_kind("reserve"),
+            self._on_reserve,
+            drops=self.drops,
+            keys=keys,
         )
 
     def _on_sense(self, _key: str, msg: Message) -> Message | None:
         assert isinstance(msg, SenseRequest)
         return SenseReply(robot=msg.robot, seq=1, cell=(1, 1), obstacles=OPEN, shape=SHAPE)
 
-    def _on_move(self, _key: str, msg: Message) -> None:
-        assert isinstance(msg, MoveRequest)
-        self.moves.append(msg)
+    def _on_reserve(self, _key: str, msg: Message) -> None:
+        assert isinstance(msg, Reserve)
+        self.reserves.append(msg)
 
     def _on_query(self, _key: str, msg: Message) -> Message | None:
         assert isinstance(msg, MoveRequest)
         self.queries.append(msg)
         return self.answer
 
-    async def tick(self, tick: int, *moved: MoveReply, inc: int = 0) -> None:
-        msg = Tick(robot=WORLD_ID, seq=tick + 1, inc=inc, tick=tick, robots=(1,), moved=moved)
+    async def tick(
+        self, tick: int, *moved: MoveReply, inc: int = 0, robots: tuple[int, ...] = (1,)
+    ) -> None:
+        msg = Tick(robot=WORLD_ID, seq=tick + 1, inc=inc, tick=tick, robots=robots, moved=moved)
         await publish_message(self.transport, self.keys.world_tick(), msg)
 
-    async def next_move(self, count: int) -> MoveRequest:
-        """The robot's `count`-th published move (1-based), once it has come."""
-        for _ in range(200):
-            if len(self.moves) >= count:
-                return self.moves[count - 1]
+    async def reservation(self, tick: int, copies: int = 1) -> Reserve:
+        """The robot's reservation of `tick`, once `copies` of it have come."""
+        for _ in range(300):
+            mine = [r for r in self.reserves if r.tick == tick]
+            if len(mine) >= copies:
+                assert all(r == mine[0] for r in mine), mine  # copies: the same message
+                return mine[0]
             await asyncio.sleep(0.01)
-        raise AssertionError(f"the robot published {len(self.moves)} moves, not {count}")
+        raise AssertionError(f"reservations: {self.reserves}, none of tick {tick} x{copies}")
 
 
-def granted(move: MoveRequest) -> MoveReply:
-    assert move.dst is not None
-    return MoveReply(robot=move.robot, seq=move.seq, tick=move.tick, granted=True, cell=move.dst)
+def granted(res: Reserve) -> MoveReply:
+    assert res.next is not None
+    return MoveReply(robot=res.robot, seq=res.seq, tick=res.tick, granted=True, cell=res.next)
 
 
-async def _first_move() -> tuple[
-    ScriptedWorld, RobotNode, asyncio.Event, asyncio.Task, MoveRequest
-]:
-    """Robot 1 placed at (1, 1), the world's tick 0, and the move the robot published for it."""
+async def _first_reservation(
+    robots: tuple[int, ...] = (1,),
+) -> tuple[ScriptedWorld, RobotNode, asyncio.Event, asyncio.Task, Reserve]:
+    """Robot 1 placed at (1, 1), the world's tick 0, and the robot's reservation for it."""
     bus, keys = InProcBus(), KeySpace("t")
     world = ScriptedWorld(bus, keys)
     node = RobotNode(bus.join("robot"), keys, RobotOptions(robot=1, start=(1, 1)))
@@ -142,8 +152,8 @@ async def _first_move() -> tuple[
         if node.brain is not None:
             break
         await asyncio.sleep(0.01)
-    await world.tick(0)
-    return world, node, stop, run, await world.next_move(1)
+    await world.tick(0, robots=robots)
+    return world, node, stop, run, await world.reservation(0)
 
 
 async def _stop(stop: asyncio.Event, run: asyncio.Task) -> None:
@@ -151,49 +161,75 @@ async def _stop(stop: asyncio.Event, run: asyncio.Task) -> None:
     await asyncio.wait_for(run, 5.0)
 
 
-async def test_the_next_tick_tells_a_robot_where_its_move_took_it() -> None:
-    world, node, stop, run, first = await _first_move()
-    assert (first.tick, first.src, first.dst) == (0, (1, 1), (2, 1))
+async def test_the_next_tick_tells_a_robot_where_its_reservation_took_it() -> None:
+    world, node, stop, run, first = await _first_reservation()
+    assert (first.tick, first.cell, first.next) == (0, (1, 1), (2, 1))
     await world.tick(1, granted(first))
-    second = await world.next_move(2)
-    assert (second.tick, second.src, second.dst) == (1, (2, 1), (3, 1))
+    second = await world.reservation(1)
+    assert (second.tick, second.cell, second.next) == (1, (2, 1), (3, 1))
     await _stop(stop, run)
     assert node.brain is not None and node.brain.refusals == 0
     assert world.queries == []  # nothing asked: the ticks said it all
 
 
-async def test_a_lost_move_is_published_again_when_the_world_repeats_its_tick() -> None:
-    world, node, stop, run, first = await _first_move()
-    await world.tick(0)  # the world did not get it: it says tick 0 again
-    again = await world.next_move(2)
-    assert again == first  # the same request (same seq): the world applies it once
+async def test_a_reservation_is_sent_again_while_the_tick_lasts() -> None:
+    """A lost reservation must not stall the tick: the world (or a peer) that missed it gets
+    the same message again, which it applies once."""
+    world, node, stop, run, first = await _first_reservation()
+    await world.tick(0)  # the world says tick 0 again: it misses someone's reservation
+    assert await world.reservation(0, copies=3) == first
     await world.tick(1, granted(first))
-    assert (await world.next_move(3)).src == (2, 1)
+    assert (await world.reservation(1)).cell == (2, 1)
     await _stop(stop, run)
 
 
-async def test_a_move_the_next_tick_does_not_answer_was_not_made() -> None:
-    """The world closed tick 0 before the move came: the robot is where it was, and says so."""
-    world, node, stop, run, _ = await _first_move()
+async def test_a_reservation_the_next_tick_does_not_answer_was_not_applied() -> None:
+    """The world closed tick 0 before the reservation came: the robot is where it was."""
+    world, node, stop, run, _ = await _first_reservation()
     await world.tick(1)  # no outcome for robot 1
-    second = await world.next_move(2)
-    assert (second.tick, second.src, second.dst) == (1, (1, 1), (2, 1))
+    second = await world.reservation(1)
+    assert (second.tick, second.cell, second.next) == (1, (1, 1), (2, 1))
     await _stop(stop, run)
     assert world.queries == []
+
+
+async def test_a_tick_that_comes_before_a_peers_reservation_closes_the_robots_tick(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """Robot 2 never reserved (lost, or skipped): the world settled tick 0 without it, so
+    robot 1 commits on what it has, takes the outcome, and goes on at once."""
+    caplog.set_level(logging.WARNING, logger="sweepteam.robot")
+    world, node, stop, run, first = await _first_reservation(robots=(1, 2))
+    await world.tick(1, granted(first), robots=(1,))
+    second = await world.reservation(1)
+    assert (second.cell, second.next) == ((2, 1), (3, 1))
+    await _stop(stop, run)
+    assert node.brain is not None and node.brain.refusals == 0
+    assert "'tick_closed'" in caplog.text and "'missing': [2]" in caplog.text
 
 
 @pytest.mark.parametrize("restarted", [False, True], ids=["tick missed", "world restarted"])
 async def test_a_robot_asks_the_world_when_a_tick_cannot_tell_it(restarted: bool) -> None:
     """A tick missed in between (it carried the outcome), or a restarted world: the robot asks
-    `world/move` with the same request and goes on from the answer, the held tick after it."""
-    world, node, stop, run, first = await _first_move()
+    `world/move` with the move it committed to and goes on from the answer, the held tick
+    after it."""
+    world, node, stop, run, first = await _first_reservation()
     world.answer = granted(first)  # the world remembers: it moved us
+    for _ in range(100):  # the robot has committed (its tick had no peer to wait for)
+        if node._pending_move is not None:
+            break
+        await asyncio.sleep(0.01)
     if restarted:
         await world.tick(0, inc=1)
     else:
         await world.tick(2)  # tick 1, with our outcome, was lost
-    second = await world.next_move(2)
-    assert world.queries == [first]
-    assert second.src == (2, 1), second
+    for _ in range(300):  # it goes on from where the world said it is
+        if any(r.cell == (2, 1) for r in world.reserves):
+            break
+        await asyncio.sleep(0.01)
+    else:
+        raise AssertionError(f"the robot did not go on from (2, 1): {world.reserves}")
+    (query,) = world.queries
+    assert (query.tick, query.src, query.dst) == (0, (1, 1), (2, 1))
     await _stop(stop, run)
     assert node.brain is not None and node.brain.refusals == 0

@@ -589,3 +589,39 @@ def test_a_dead_robots_stale_cell_does_not_block_the_survivor_standing_on_it() -
     assert int(monitor.reachable().sum()) == 6
     monitor.robots[2].cell = (2, 3)  # where the world's log has its body
     assert int(monitor.reachable().sum()) == 5
+
+
+@pytest.mark.parametrize(
+    ("map_name", "robots", "strategy"),
+    [("fig6", 4, "paper"), ("office", 6, "paper"), ("cave", 8, "improved"), ("maze", 3, "greedy")],
+)
+def test_every_robot_settles_each_tick_as_the_world_does(
+    map_name: str, robots: int, strategy: str
+) -> None:
+    """Over Zenoh the world applies `settle_tick` to the tick's reservations and the positions
+    it knows, and never sees the robots' commits: that is only right if every robot settles
+    every tick on exactly those proposals and positions. Checked on every tick of whole runs."""
+    calls: dict[int, list[tuple]] = {}
+    real = brain_module.settle_tick
+
+    def recording(positions, proposals):  # type: ignore[no-untyped-def]
+        out = real(positions, proposals)
+        key = (
+            tuple(sorted(positions.items())),
+            tuple(sorted((r, p.next, p.goal, p.goal_cost) for r, p in proposals.items())),
+            tuple(sorted(out[1].items())),
+        )
+        calls.setdefault(next(iter(proposals.values())).tick, []).append(key)
+        return out
+
+    scenario = build_scenario(map_name, robots=robots, placement="random", seed=3)
+    with mock.patch.object(brain_module, "settle_tick", recording):
+        outcome = simulate(
+            scenario.grid_map, list(scenario.starts), SimOptions(seed=3, strategy=strategy)
+        )
+    assert outcome.complete and outcome.result["collisions"] == 0
+    assert len(calls) == outcome.result["ticks"]
+    for tick, settled in calls.items():
+        assert len(settled) == robots and len(set(settled)) == 1, f"tick {tick}: {settled}"
+        positions, proposals, _ = settled[0]
+        assert {r for r, _ in positions} == {r for r, *_ in proposals}, tick  # all proposed

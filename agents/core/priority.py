@@ -1,11 +1,14 @@
 """Lowest-id priority for contested goals and cells (paper section 3.1, DESIGN.md section 4).
 
-Both functions depend only on the set of proposals, never on the order they arrived in.
+These functions depend only on the set of proposals, never on the order they arrived in. In
+lockstep every robot settles each tick with `settle_tick` on the tick's reservations, and so does
+the world, which applies the result: the same rule on the same proposals gives the same moves.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
+from typing import Protocol
 
 from agents.core.grid import Cell, RobotId
 
@@ -50,3 +53,32 @@ def resolve_reservations(
         taken.add(dst)
         granted[robot] = dst
     return granted
+
+
+class Proposal(Protocol):
+    """What settling a tick reads of a robot's reservation (`bus.schemas.Reserve`)."""
+
+    @property
+    def goal(self) -> Cell | None: ...
+    @property
+    def goal_cost(self) -> float: ...  # its bid for `goal`: 0 for all means lowest id wins
+    @property
+    def next(self) -> Cell | None: ...
+
+
+def settle_tick(
+    positions: Mapping[RobotId, Cell], proposals: Mapping[RobotId, Proposal]
+) -> tuple[dict[Cell, RobotId], dict[RobotId, Cell | None]]:
+    """One lockstep tick: who wins each claimed goal, then who moves where.
+
+    A robot that loses its goal does not move this tick (it re-plans); the others go through
+    `resolve_reservations` from `positions` (every robot's cell now, proposing or not).
+    """
+    winners = resolve_claims(
+        {r: p.goal for r, p in proposals.items()}, {r: p.goal_cost for r, p in proposals.items()}
+    )
+    moves = {
+        r: (None if p.goal is not None and winners.get(p.goal) != r else p.next)
+        for r, p in proposals.items()
+    }
+    return winners, resolve_reservations(positions, moves)
