@@ -263,6 +263,11 @@ class RobotBrain:
                 self._try_commit(now)
 
     @property
+    def settling(self) -> bool:
+        """Lockstep: our reservation of this tick is out and we wait for a peer's."""
+        return self.config.lockstep and self._phase == "reserves" and bool(self._waiting)
+
+    @property
     def tick_seen(self) -> int:
         return self._tick
 

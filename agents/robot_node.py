@@ -100,6 +100,9 @@ class RobotOptions:
     tick_period_s: float = 0.01  # how often the brain sees the clock alone (deadlines, free steps)
     fence_after_s: float = 1.5  # a loop stalled this long fences itself: drops claims and token
     world_silence_s: float = 1.0  # lockstep: no tick for this long -> ping the world (restarted?)
+    # lockstep: a tick that comes before a peer's reservation of the tick it closes waits this
+    # long for it (one router may pass on a reservation just after the tick it caused)
+    late_reserve_s: float = 0.2
     rejoin_after_ticks: int = 3  # left out of this many ticks in a row -> we were presumed dead
     chaos: str | None = None  # seeded message chaos on what we publish (bus.chaos spec)
 
@@ -122,8 +125,10 @@ class RobotNode:
         self.fences = 0
         self.rejoins = 0
         self._last_tick_at = 0.0
-        # lockstep: the move we published, and the incarnation of the world whose tick it is for
+        # lockstep: the move we committed to, and the incarnation of the world whose tick it is for
         self._pending_move: tuple[MoveRequest, int] | None = None
+        # lockstep: a tick held while a peer's reservation of our tick is still on its way
+        self._early_tick: tuple[Tick, float] | None = None
 
     def now(self) -> float:
         return self._loop.time()
@@ -200,16 +205,42 @@ class RobotNode:
             return
         if isinstance(msg, Tick):
             self._last_tick_at = self.now()
-            brain = self.brain
-            if (
-                self.options.lockstep and msg.inc == brain.world_inc and msg.tick > brain.tick_seen
-            ):  # the world settled our tick: so do we, on the reservations we have
-                brain.close_tick(self.now())
-                self._flush()
+            if self._hold_early(msg):
+                return
             if self._pending_move is not None and not self._settle_move(msg):
                 return  # held until the world has told us what became of our move
         self.brain.handle(msg, self.now())
         self._flush()
+        if self._early_tick is not None and not self.brain.settling:
+            self._release_early_tick()  # the reservations it waited for are in
+
+    def _hold_early(self, tick: Tick) -> bool:
+        """Lockstep: a tick of our world that closes the tick our brain is still settling (it
+        misses a peer's reservation) waits for that reservation, `late_reserve_s` at most."""
+        brain = self.brain
+        assert brain is not None
+        if self._early_tick is not None:
+            if tick.inc == self._early_tick[0].inc and tick.tick <= self._early_tick[0].tick:
+                return True  # the held tick again
+            self._release_early_tick()  # a newer one: the world is not waiting for us
+        if not (
+            self.options.lockstep
+            and tick.inc == brain.world_inc
+            and tick.tick > brain.tick_seen
+            and brain.settling
+        ):
+            return False
+        self._early_tick = (tick, self.now())
+        return True
+
+    def _release_early_tick(self) -> None:
+        """Take the held tick in: the world settled our tick, so do we, on the reservations we
+        have (none missing, or `late_reserve_s` passed)."""
+        assert self._early_tick is not None and self.brain is not None
+        tick, self._early_tick = self._early_tick[0], None
+        self.brain.close_tick(self.now())
+        self._flush()
+        self._on_message("", tick)
 
     def _settle_move(self, tick: Tick) -> bool:
         """Lockstep: what `tick` says of the move our brain committed to. False: it says nothing
@@ -320,6 +351,8 @@ class RobotNode:
             elif opts.lockstep and now - max(self._last_tick_at, last_ping) > opts.world_silence_s:
                 last_ping = now
                 await self._ping_world()
+            if self._early_tick is not None and now - self._early_tick[1] >= opts.late_reserve_s:
+                self._release_early_tick()
             self.brain.tick(now)
             self._flush()
             last = self.now()

@@ -8,7 +8,8 @@ the world gets a copy of every reservation, settles tick t once it has all of th
 (`settle_tick`, on the cells where the robots are), and sends tick t+1 with every outcome
 (`Tick.moved`), while poses and reservations may still be on their way to the robots. A robot
 takes a tick as `agents.robot_node` does: it first closes its own tick if a peer's reservation
-is still missing (`RobotBrain.close_tick`), then takes its outcome, then the tick.
+is still missing (`RobotBrain.close_tick`; the node waits `late_reserve_s` for it first, here
+it counts as lost), then takes its outcome, then the tick.
 
 `causal=True` delivers as one Zenoh router does: it takes in every message in one order (here,
 the order they are sent in, which never puts an effect before its cause) and passes each process

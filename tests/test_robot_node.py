@@ -208,6 +208,25 @@ async def test_a_tick_that_comes_before_a_peers_reservation_closes_the_robots_ti
     assert "'tick_closed'" in caplog.text and "'missing': [2]" in caplog.text
 
 
+async def test_a_peers_reservation_just_behind_the_tick_is_still_waited_for(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """One router may pass on a reservation just after the tick it caused (its fan-out is not
+    atomic): the robot holds the tick a moment, settles with the reservation as every peer
+    did, and then takes the tick."""
+    caplog.set_level(logging.WARNING, logger="sweepteam.robot")
+    world, node, stop, run, first = await _first_reservation(robots=(1, 2))
+    await world.tick(1, granted(first), robots=(1, 2))
+    await asyncio.sleep(0.05)
+    assert node.brain is not None and node.brain.tick_seen == 0  # the tick waits
+    peer = Reserve(robot=2, seq=2, tick=0, cell=(4, 4), next=None)
+    await publish_message(world.transport, world.keys.reserve(2), peer)
+    second = await world.reservation(1)
+    assert (second.cell, second.next) == ((2, 1), (3, 1))
+    await _stop(stop, run)
+    assert "tick_closed" not in caplog.text
+
+
 @pytest.mark.parametrize("restarted", [False, True], ids=["tick missed", "world restarted"])
 async def test_a_robot_asks_the_world_when_a_tick_cannot_tell_it(restarted: bool) -> None:
     """A tick missed in between (it carried the outcome), or a restarted world: the robot asks
