@@ -9,10 +9,12 @@ or once the monitor has published the run's result.
 In lockstep a robot's move is not sent at all: the world settles each tick from the robots'
 reservations by the rule each robot applies to them (so it moves us where our own commit says),
 and its next Tick tells every robot's outcome (`Tick.moved`). A Tick that comes while the brain
-still waits for a peer's reservation (a lost one, or a skipped peer) closes the brain's tick
-first. When a tick tells nothing certain of our move (a later tick, after a lost one; a restarted
-world), the node asks `world/move` with the move our brain committed, which the world answers
-from memory without applying it twice, and holds what arrives meanwhile until the brain knows.
+still waits for a peer's reservation is held for it (`late_reserve_s`: the router may pass the
+reservation on just after the tick it caused), then closes the brain's tick on what it has (a
+lost reservation, or a skipped peer). When a tick tells nothing certain of our move (a later
+tick, after a lost one; a restarted world), the node asks `world/move` with the move our brain
+committed, which the world answers from memory without applying it twice, and holds what arrives
+meanwhile until the brain knows.
 """
 
 from __future__ import annotations
