@@ -246,9 +246,7 @@ class RobotBrain:
         """Lockstep: the world has settled this tick without waiting for the reservations we
         still miss (it had them all, or skipped who was silent): commit on those we have, as
         at a phase timeout, so that the world's outcome of our move can be taken in."""
-        for _ in range(2):  # poses, then reserves
-            if not self.config.lockstep or self._phase not in ("poses", "reserves"):
-                return
+        if self.settling:
             self._close_phase(now, "tick_closed")
 
     def _close_phase(self, now: float, why: str) -> None:

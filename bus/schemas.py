@@ -117,8 +117,9 @@ class Status:
 class Tick:
     """The world's clock in lockstep mode: tick `tick` starts; `robots` take part in it.
 
-    `moved` answers the moves the robots published for tick `tick - 1`: one `MoveReply` per
-    robot whose move arrived in time (a robot missing from it was not moved).
+    `moved` tells the outcome of tick `tick - 1`, as the world settled it from the robots'
+    reservations: one `MoveReply` per robot whose `Reserve` came in time (a robot missing from
+    it was not moved).
     """
 
     TAG: ClassVar[str] = "tick"

@@ -168,9 +168,9 @@ class WorldServer:
         if not isinstance(msg, MoveRequest):
             self.drops.count("wrong_message", f"{msg.TAG} on world/move")
             return None
-        cached = self._last_reply.get(msg.robot)
-        if cached is not None and cached[0] == msg.inc and self._answers(cached, msg):
-            return cached[2]  # a retried request: same answer, applied once
+        cached = self._answered(msg.robot, msg.inc, msg.seq, msg.tick)
+        if cached is not None:
+            return cached  # a retried request: same answer, applied once
         granted, reason = self._apply(msg)
         reply = self._reply(msg, granted=granted, reason=reason)
         if self.options.mode == LOCKSTEP:
@@ -206,12 +206,15 @@ class WorldServer:
                 )
         return outcome.granted, outcome.reason
 
-    def _answers(self, cached: tuple[int, int, MoveReply], msg: MoveRequest) -> bool:
-        """Whether `cached` (our last reply to that robot) answers `msg` already: the same
-        request again, or in lockstep a question about a tick that settled its move."""
-        return cached[1] == msg.seq or (
-            self.options.mode == LOCKSTEP and cached[2].tick == msg.tick
-        )
+    def _answered(self, robot: RobotId, inc: int, seq: int, tick: int) -> MoveReply | None:
+        """Our last reply to `robot` if it answers this move already: the same request again
+        (`inc`, `seq`), or in lockstep any move of that robot's in a tick we settled it for."""
+        cached = self._last_reply.get(robot)
+        if cached is None or cached[0] != inc:
+            return None
+        if cached[1] == seq or (self.options.mode == LOCKSTEP and cached[2].tick == tick):
+            return cached[2]
+        return None
 
     def on_reserve(self, _key: str, msg: Message) -> None:
         """Lockstep: a robot's proposal for this tick (a copy of one we have is dropped)."""
@@ -229,9 +232,7 @@ class WorldServer:
         proposals = {
             r: res
             for r, res in self._proposals.items()
-            if (cached := self._last_reply.get(r)) is None
-            or cached[0] != res.inc
-            or cached[2].tick != self.tick
+            if self._answered(r, res.inc, res.seq, res.tick) is None
         }
         self._proposals = {}
         positions = {r: res.cell for r, res in proposals.items()}

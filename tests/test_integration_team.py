@@ -361,6 +361,18 @@ def _ignore_sigint() -> None:  # what a shell script does to the jobs it starts 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
+def _start(argv: list[str], log_path: Path, *, background: bool) -> subprocess.Popen[bytes]:
+    """A sweepteam command, its output in `log_path`; `background`: as a shell script's `&`."""
+    with log_path.open("wb") as log:
+        return subprocess.Popen(
+            argv,
+            stdin=subprocess.DEVNULL,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            preexec_fn=_ignore_sigint if background else None,
+        )
+
+
 @pytest.mark.timeout(90)
 @pytest.mark.parametrize("background", [False, True], ids=["foreground", "SIGINT ignored"])
 def test_sigterm_stops_sweepteam_run_and_every_process_it_started(
@@ -385,14 +397,7 @@ def test_sigterm_stops_sweepteam_run_and_every_process_it_started(
         "--timeout",
         "60",
     ]
-    with (tmp_path / "run.log").open("wb") as log:
-        proc = subprocess.Popen(
-            argv,
-            stdin=subprocess.DEVNULL,
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            preexec_fn=_ignore_sigint if background else None,
-        )
+    proc = _start(argv, tmp_path / "run.log", background=background)
     pids: list[int] = []
     rc: int | None = None
     try:
@@ -424,14 +429,7 @@ def test_sigterm_stops_sweepteam_faults_and_the_team_it_runs(
     argv = [*sweepteam_command(), "faults", "--scenario", "kill-one", "--map", "office"]
     argv += ["--seeds", "1", "--out", str(out), "--quiet"]
     team = out / "baseline" / "seed0"  # the first run of the experiment: a team without faults
-    with (tmp_path / "faults.log").open("wb") as log:
-        proc = subprocess.Popen(
-            argv,
-            stdin=subprocess.DEVNULL,
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            preexec_fn=_ignore_sigint if background else None,
-        )
+    proc = _start(argv, tmp_path / "faults.log", background=background)
     pids: list[int] = []
     rc: int | None = None
     try:
