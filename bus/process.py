@@ -2,7 +2,9 @@
 
 `run_node(args, body)` opens the transport from the flags, runs `body(transport, keys, stop)`
 until it returns or SIGINT/SIGTERM sets `stop`, and closes the session within a bounded time.
-A bad flag or an unusable setting is one line on stderr and exit code 2.
+A bad flag or an unusable setting is one line on stderr and exit code 2. A bug (the body or a
+message handler raised) ends the whole process with one line on stderr and exit code 1: never a
+process that is half alive, and never exit 0 for a body that failed, after a signal too.
 """
 
 from __future__ import annotations
@@ -19,8 +21,10 @@ from collections.abc import Awaitable, Callable
 from pathlib import Path
 
 from bus.keys import KeySpace
+from bus.options import OptionError
 from bus.transport import Transport, TransportError
 
+EXIT_BUG = 1
 EXIT_BAD_INPUT = 2
 CLOSE_TIMEOUT_S = 2.0
 # A client started before its router (any start order must work) retries this long, reporting it.
@@ -134,11 +138,38 @@ def run_node(args: argparse.Namespace, body: NodeBody, *, name: str) -> int:
     try:
         with asyncio.Runner(loop_factory=event_loop_factory()) as runner:
             return runner.run(_main(args, body, keys, name))
-    except NodeError as err:
+    except (NodeError, OptionError) as err:
         print(f"{name}: error: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         return 130
+    except Exception as err:  # a bug of ours: one line, where it happened, and exit 1
+        cause = _first_leaf(err)
+        if isinstance(cause, NodeError | OptionError):
+            print(f"{name}: error: {cause}", file=sys.stderr)
+            return EXIT_BAD_INPUT
+        print(f"{name}: internal error: {describe_bug(cause)}", file=sys.stderr)
+        log.debug("internal error", exc_info=err)
+        return EXIT_BUG
+
+
+def _first_leaf(err: BaseException) -> BaseException:
+    """The first exception inside (nested) exception groups, e.g. from a TaskGroup."""
+    while isinstance(err, BaseExceptionGroup) and err.exceptions:
+        err = err.exceptions[0]
+    return err
+
+
+def describe_bug(err: BaseException) -> str:
+    """`KeyError: 3 (world_core.py:120 in settle)`: the exception and its innermost frame."""
+    tb = err.__traceback__
+    where = ""
+    while tb is not None:
+        frame = tb.tb_frame
+        where = f" ({Path(frame.f_code.co_filename).name}:{tb.tb_lineno} in {frame.f_code.co_name})"
+        tb = tb.tb_next
+    text = str(err).splitlines()[0] if str(err) else ""
+    return f"{type(err).__name__}{': ' + text if text else ''}{where}"
 
 
 async def _main(args: argparse.Namespace, body: NodeBody, keys: KeySpace, name: str) -> int:
@@ -184,18 +215,31 @@ async def _main(args: argparse.Namespace, body: NodeBody, keys: KeySpace, name: 
     if reported:
         log.info("connected to the router after %.1f s", time.monotonic() - started)
     try:
-        work = asyncio.create_task(body(transport, keys, stop))
-        stopper = asyncio.create_task(stop.wait())
-        done, _ = await asyncio.wait({work, stopper}, return_when=asyncio.FIRST_COMPLETED)
-        if work not in done:  # a signal: give the body a moment to finish cleanly
-            try:
-                await asyncio.wait_for(work, CLOSE_TIMEOUT_S)
-            except (TimeoutError, asyncio.CancelledError):
-                pass
-            stopper.cancel()
-            return 0 if not work.done() or work.cancelled() or work.exception() else work.result()
-        stopper.cancel()
-        return work.result()
+        return await _supervise(transport, body(transport, keys, stop), stop)
     finally:
         with contextlib.suppress(Exception):
             await asyncio.wait_for(transport.close(), CLOSE_TIMEOUT_S)
+
+
+async def _supervise(transport: Transport, body: Awaitable[int], stop: asyncio.Event) -> int:
+    """Run the body beside the transport's handler errors: the first handler exception ends the
+    body and is raised (exit 1). After a signal the body gets `CLOSE_TIMEOUT_S` to finish; one
+    that does not is cancelled (exit 0: it was asked to stop), one that raised fails the run."""
+    work = asyncio.ensure_future(body)
+    errors = asyncio.create_task(transport.raise_handler_errors())
+    stopper = asyncio.create_task(stop.wait())
+    try:
+        done, _ = await asyncio.wait({work, errors, stopper}, return_when=asyncio.FIRST_COMPLETED)
+        if errors in done:
+            errors.result()  # raises the handler's exception
+        if work not in done:  # a signal: give the body a moment to finish cleanly
+            done, _ = await asyncio.wait({work, errors}, timeout=CLOSE_TIMEOUT_S)
+            if errors in done:
+                errors.result()
+            if work not in done:
+                return 0
+        return 0 if work.cancelled() else work.result()
+    finally:
+        for task in (work, errors, stopper):
+            task.cancel()
+        await asyncio.gather(work, errors, stopper, return_exceptions=True)

@@ -34,3 +34,88 @@ def test_out_dir_check_names_what_is_in_the_way_and_creates_nothing(tmp_path: Pa
         check_out_dir(blocker / "a" / "b")
     check_out_dir(tmp_path / "new" / "deeper")
     assert not (tmp_path / "new").exists()
+
+
+# -- a bug ends the whole process (bus.process._supervise, run_node) ------------------------
+
+
+async def _supervised(body_factory) -> int:
+    from bus.inproc import InProcBus
+    from bus.process import _supervise
+
+    transport = InProcBus().join("node")
+    stop = asyncio.Event()
+    try:
+        return await _supervise(transport, body_factory(transport, stop), stop)
+    finally:
+        await transport.close()
+
+
+async def test_a_handler_error_ends_the_body_and_is_raised() -> None:
+    async def body(transport, stop: asyncio.Event) -> int:
+        def handler(_key: str, _payload: bytes) -> None:
+            raise KeyError("boom")
+
+        transport.subscribe("ns/**", handler)
+        await transport.publish("ns/x", b"1")
+        await asyncio.sleep(30)  # a half-alive process would sit here
+        return 0
+
+    with pytest.raises(KeyError, match="boom"):
+        await asyncio.wait_for(_supervised(body), 5)
+
+
+async def test_a_body_that_raises_after_a_signal_fails_the_run() -> None:
+    async def body(_transport, stop: asyncio.Event) -> int:
+        stop.set()
+        await asyncio.sleep(0.01)
+        raise RuntimeError("cleanup went wrong")
+
+    with pytest.raises(RuntimeError, match="cleanup went wrong"):
+        await _supervised(body)
+
+
+async def test_a_body_that_stops_on_the_signal_exits_with_its_code() -> None:
+    async def body(_transport, stop: asyncio.Event) -> int:
+        asyncio.get_running_loop().call_later(0.01, stop.set)
+        await stop.wait()
+        return 3
+
+    assert await _supervised(body) == 3
+
+
+def test_an_internal_error_is_one_line_with_where_it_happened() -> None:
+    from bus.process import describe_bug
+
+    def inner() -> None:
+        {}["missing"]
+
+    try:
+        inner()
+    except KeyError as err:
+        text = describe_bug(err)
+    assert text.startswith("KeyError: 'missing' (test_process.py:")
+    assert text.endswith(" in inner)")
+
+
+@pytest.mark.integration
+def test_run_node_exits_1_with_one_line_when_the_body_has_a_bug(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    import argparse
+
+    from bus.process import OneLineParser, add_bus_flags, run_node
+    from bus.router import free_tcp_port
+
+    p = OneLineParser(prog="node")
+    add_bus_flags(p)
+    args = p.parse_args(["--listen", f"tcp/127.0.0.1:{free_tcp_port()}", "--namespace", "t1"])
+    assert isinstance(args, argparse.Namespace)
+
+    async def body(_transport, _keys, _stop: asyncio.Event) -> int:
+        raise ZeroDivisionError("division by zero")
+
+    assert run_node(args, body, name="sweepteam test") == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1
+    assert err[0].startswith("sweepteam test: internal error: ZeroDivisionError: division by zero (")
