@@ -1,0 +1,231 @@
+"""The scenario registry: what each scenario injects and the criterion its run must meet."""
+
+from __future__ import annotations
+
+from deploy.faults.injectors import (
+    chaos_for_all,
+    inject_duplicate_id,
+    inject_garbage,
+    inject_kill_all,
+    inject_kill_all_but_one,
+    inject_kill_one,
+    inject_late_join,
+    inject_partition,
+    inject_pause_long,
+    inject_pause_short,
+    inject_restart_monitor,
+    inject_restart_robot,
+    inject_restart_router,
+    inject_restart_world,
+    no_fault,
+    through_proxy,
+)
+from deploy.faults.judges import (
+    judge_baseline,
+    judge_duplicate,
+    judge_garbage,
+    judge_kill,
+    judge_kill_all,
+    judge_late_join,
+    judge_partition,
+    judge_pause_long,
+    judge_pause_short,
+    judge_restart_robot,
+    judge_restart_role,
+)
+from deploy.faults.model import FaultScenario, FaultsError
+from deploy.faults.timing import (
+    GARBAGE_PERIOD_S,
+    GARBAGE_WINDOW,
+    HANG_BOUND_S,
+    PARTITION_S,
+    PAUSE_LONG_S,
+    PAUSE_SHORT_S,
+    RESTART_DOWN_S,
+)
+
+__all__ = ["SCENARIOS", "format_scenarios", "select_scenarios"]
+
+LATENCY_SPEC = "delay=0.02"  # a fixed 20 ms on every publication: ordered, as TCP latency is
+DROP_SPEC = "drop=0.1,families=pose"
+DUP_REORDER_SPEC = "dup=0.1,reorder=0.1,hold=0.02,families=pose+reserve"
+
+_COMPLETES = (
+    "exit 0 with verdict 'finished' (the team ends the run itself, no monitor timeout), coverage "
+    "1.0 (over the cells the survivors can reach), no world refusal, and the checker finds no "
+    "collision, swap, ungranted move or goal held twice"
+)
+_EARLY = (0.0, 0.2)  # faults that start a process (~3 s to start): early, so it can take part
+
+SCENARIOS: dict[str, FaultScenario] = {
+    s.name: s
+    for s in (
+        FaultScenario("baseline", "no fault", _COMPLETES, no_fault, judge_baseline),
+        FaultScenario(
+            "kill-one",
+            "SIGKILL one robot (chosen by the seed)",
+            f"{_COMPLETES}; the killed robot reported dead",
+            inject_kill_one,
+            judge_kill,
+        ),
+        FaultScenario(
+            "kill-all-but-one",
+            "SIGKILL every robot but one, one after the other",
+            f"{_COMPLETES}; the killed robots reported dead",
+            inject_kill_all_but_one,
+            judge_kill,
+        ),
+        FaultScenario(
+            "kill-all",
+            "SIGKILL every robot at once",
+            f"verdict 'no live robot', exit 1, within {HANG_BOUND_S:.0f} s of the kill "
+            "(no hang); no world refusal; the checker's invariants hold",
+            inject_kill_all,
+            judge_kill_all,
+        ),
+        FaultScenario(
+            "pause-short",
+            f"SIGSTOP one robot for {PAUSE_SHORT_S:g} s, then SIGCONT",
+            f"{_COMPLETES}; nothing reassigned (its token stays, the world never "
+            "leaves it out of a tick)",
+            inject_pause_short,
+            judge_pause_short,
+        ),
+        FaultScenario(
+            "pause-long",
+            f"SIGSTOP one robot for {PAUSE_LONG_S:g} s (past the "
+            "presumed-dead bound of 2 missed ticks x 2 s), then SIGCONT: a zombie",
+            f"{_COMPLETES}; the zombie comes back with a new incarnation and is alive at the end",
+            inject_pause_long,
+            judge_pause_long,
+        ),
+        FaultScenario(
+            "restart-robot",
+            f"SIGKILL one robot, start it again {RESTART_DOWN_S:g} s "
+            "later (same id, no start cell)",
+            f"{_COMPLETES}; the restarted robot is alive at the end",
+            inject_restart_robot,
+            judge_restart_robot,
+            window=_EARLY,
+        ),
+        FaultScenario(
+            "late-join",
+            "start the team one robot short; start the last one mid-run "
+            "(at the corner it would have started from, or the nearest free cell)",
+            f"{_COMPLETES}; the late joiner is alive at the end",
+            inject_late_join,
+            judge_late_join,
+            one_fewer_robot=True,
+            window=_EARLY,
+        ),
+        FaultScenario(
+            "duplicate-id",
+            "start a second process with a running robot's id (and argv)",
+            f"{_COMPLETES}; the duplicate exits with code 2 and a one-line error naming "
+            "the id; the original stays alive",
+            inject_duplicate_id,
+            judge_duplicate,
+            window=_EARLY,
+        ),
+        FaultScenario(
+            "restart-world",
+            "SIGKILL the world and start it again at once",
+            f"{_COMPLETES}; robots move again after the restart",
+            inject_restart_world,
+            judge_restart_role,
+        ),
+        FaultScenario(
+            "restart-monitor",
+            "SIGKILL the monitor and start it again at once",
+            f"{_COMPLETES} (from the new monitor's files); robots keep moving while it "
+            "is down; its token comes back",
+            inject_restart_monitor,
+            judge_restart_role,
+        ),
+        FaultScenario(
+            "restart-router",
+            "SIGKILL the router and start it again at once (same port)",
+            f"{_COMPLETES}; robots move again after the restart",
+            inject_restart_router,
+            judge_restart_role,
+        ),
+        FaultScenario(
+            "partition-robot",
+            "one robot reaches the router through a TCP fault proxy: "
+            f"blackhole {PARTITION_S:g} s, then heal",
+            f"{_COMPLETES}; the cut-off robot is back after the heal and alive at the end",
+            inject_partition,
+            judge_partition,
+            prepare=through_proxy,
+        ),
+        FaultScenario(
+            "latency",
+            f"every robot's publications delayed ({LATENCY_SPEC}, bus.chaos)",
+            _COMPLETES,
+            no_fault,
+            judge_baseline,
+            prepare=chaos_for_all(LATENCY_SPEC),
+        ),
+        FaultScenario(
+            "drop-10",
+            f"10 % of every robot's poses dropped ({DROP_SPEC})",
+            _COMPLETES,
+            no_fault,
+            judge_baseline,
+            prepare=chaos_for_all(DROP_SPEC),
+        ),
+        FaultScenario(
+            "dup-reorder",
+            f"poses and reservations duplicated and reordered ({DUP_REORDER_SPEC})",
+            _COMPLETES,
+            no_fault,
+            judge_baseline,
+            prepare=chaos_for_all(DUP_REORDER_SPEC),
+        ),
+        FaultScenario(
+            "garbage-fuzz",
+            "random, truncated, oversized, unknown-tag, bad-version, "
+            "missing-field, wrong-type and wrong-sender payloads on the team's keys "
+            f"every {GARBAGE_PERIOD_S * 1000:.0f} ms (and garbage queries to the world), "
+            "from the experiment's own Zenoh session",
+            f"{_COMPLETES}; the monitor counted the garbage it dropped",
+            inject_garbage,
+            judge_garbage,
+            window=GARBAGE_WINDOW,
+        ),
+    )
+}
+
+
+def format_scenarios() -> str:
+    lines = []
+    for s in SCENARIOS.values():
+        lo, hi = s.window
+        lines.append(f"{s.name:<17} {s.what}")
+        lines.append(f"{'':<17} faults at {lo:.0%}-{hi:.0%} of the baseline's makespan (wall time)")
+        lines.append(f"{'':<17} pass: {s.criterion}")
+    return "\n".join(lines)
+
+
+def select_scenarios(names: list[str]) -> list[FaultScenario]:
+    """The scenarios `--scenario` names (`all`, names, comma-separated lists), each once."""
+    wanted: list[str] = []
+    for item in names:
+        for name in (part.strip() for part in item.split(",")):
+            if not name:
+                continue
+            if name == "all":
+                wanted.extend(SCENARIOS)
+            elif name in SCENARIOS:
+                wanted.append(name)
+            else:
+                raise FaultsError(
+                    f"unknown scenario {name!r}; expected all or one of {', '.join(SCENARIOS)}"
+                )
+    if not wanted:
+        raise FaultsError("no scenario given")
+    seen: list[str] = []
+    for name in wanted:
+        if name not in seen:
+            seen.append(name)
+    return [SCENARIOS[name] for name in seen]
