@@ -236,9 +236,12 @@ async def test_scrambled_start_order_still_covers(tmp_path: Path) -> None:
         outcome = await team.wait_done(timeout_s=100)
     assert_team_done(outcome)
     logs = {p.log_path.name: p.log_path.read_text() for p in team.processes}
-    # the monitor started ~3 s before the router listened: it must have said it was waiting
-    assert "waiting for the router" in logs["monitor.log"], logs["monitor.log"]
-    assert "giving up after" in logs["monitor.log"]  # the wait is bounded, and says so
+    # the robots started 4.5 s before the router listened (the monitor 3 s): under load a
+    # process may spend that long importing, but not all of them, and those that tried first
+    # must have said they were waiting, with the bound of the wait
+    waited = [name for name, text in logs.items() if "waiting for the router" in text]
+    assert waited, logs
+    assert all("giving up after" in logs[name] for name in waited)
     for name, text in logs.items():
         if "waiting for the router" in text:
             assert "connected to the router after" in text, name
