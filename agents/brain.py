@@ -29,28 +29,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-import numpy as np
-
-from agents.core.backtracking import (
-    RELAXED,
-    exclude_candidates,
-    find_backtracking_points,
-    find_frontier_points,
-)
-from agents.core.boustrophedon import next_boustrophedon_cell, next_greedy_cell, next_tidy_cell
-from agents.core.following import Step, route_steps, segment_distance, segment_heading, wrap_angle
-from agents.core.grid import Cell, CoverageModel, RobotId, neighbours4
+from agents.core.backtracking import RELAXED
+from agents.core.grid import Cell, CoverageModel, RobotId
 from agents.core.priority import settle_tick
-from agents.core.regions import UncoveredRegions, is_worth_joining
-from agents.core.sidestep import find_sidestep
-from agents.core.theta_star import plan_to_nearest
+from agents.planner import NOWHERE, TRAIL, PeerState, Planner
+from agents.states import Mode
 from agents.strategies import STRATEGIES as STRATEGIES  # re-exported
 from bus.schemas import (
-    BACKTRACKING,
-    DONE,
-    IDLE,
-    SWEEPING,
-    YIELDING,
     GoalClaim,
     Message,
     MoveReply,
@@ -62,20 +47,6 @@ from bus.schemas import (
     Status,
     Tick,
 )
-
-_TRAIL = 4
-
-# "improved": a robot leaves goals to nearer sweeping robots, but not for longer than this many
-# idle ticks: helping late beats waiting (measured on office and cave, 3 placements each; with
-# the region rules, 4 robots, 20 placements, overlap / makespan-ideal, 10 -> 3 ticks: office
-# 1.138 / 1.169 -> 1.138 / 1.159, cave 1.134 / 1.157 -> 1.136 / 1.154, warehouse 1.074 / 1.092
-# -> 1.073 / 1.088; 5 and 7 ticks no better)
-IDLE_HELP_TICKS = 3
-# "improved": once an idle robot stops leaving goals to nearer sweepers, it joins a region other
-# robots serve only where none of them is nearer than this to its goal, else it chases a corner
-# that robot is about to sweep (office, 4 robots, 10 placements, overlap / makespan-ideal: no
-# margin 1.150 / 1.182, 10 cells 1.150 / 1.179; 5 cells 1.152 / 1.182, 15 cells 1.148 / 1.183)
-JOIN_MARGIN_CELLS = 10.0
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -96,21 +67,15 @@ class BrainConfig:
     resend_s: float = 0.1  # lockstep: re-publish our message of a phase this often while waiting
 
 
-_NOWHERE: Cell = (-1, -1)  # a peer whose cell we do not know
-
-
 @dataclass(slots=True)
-class PeerState:
-    cell: Cell
-    mode: str = SWEEPING
-    goal: Cell | None = None
-    settled: bool = False
-    pose_tick: int = -1
-    reserve: Reserve | None = None  # the latest one taken into account
-    reserve_at: float = -1e9  # local receive time (free mode)
-    pose_at: float = -1e9
+class _Wire:
+    """What the protocol keeps of a peer's messages: freshness, and (free mode) timing."""
+
     inc: int = 0
     last_seq: dict[str, int] = field(default_factory=dict)
+    reserve: Reserve | None = None  # free mode: its latest reservation
+    reserve_at: float = -1e9  # local receive times (free mode)
+    pose_at: float = -1e9
 
 
 class RobotBrain:
@@ -128,36 +93,27 @@ class RobotBrain:
         self.robot = robot
         self.config = config
         self.inc = incarnation
-        self.model = CoverageModel(config.shape)
-        self.cell: Cell = start
-        self.point: tuple[float, float] = (float(start[0]), float(start[1]))
-        self.heading = heading
-        self.mode = SWEEPING
-        self.goal: Cell | None = None
-        self.route: list[Step] = []
-        self.route_index = 0
-        self.peers: dict[RobotId, PeerState] = {}
-        self.model.mark_covered(start)
-        self.trail: list[Cell] = [start]
-        # counters (reported in Status and result.json)
-        self.path_length = 0.0
-        self.turn_total = 0.0
-        self.regions = 1
-        self.backtracks = 0
-        self.fallbacks = 0
-        self.waits = 0
-        self.yields = 0
-        self.refusals = 0
+        self._events: list[dict] = []
+        self.planner = Planner(
+            robot,
+            shape=config.shape,
+            start=start,
+            strategy=config.strategy,
+            corner_rule=config.corner_rule,
+            patience_ticks=config.patience_ticks,
+            ahead_cells=config.ahead_cells,
+            done_after_settled_steps=0 if config.lockstep else 3,
+            heading=heading,
+            events=self._events,
+        )
+        self._wire: dict[RobotId, _Wire] = {}
         # lockstep phase state
         self._seq = 0
-        self._tick = -1
         self._phase = "wait_tick"  # wait_tick | poses | reserves | moving
         self._phase_since = 0.0
         self._expected: set[RobotId] = set()  # whom we wait for in this phase
-        self._team: set[RobotId] = set()  # the live peers of this tick (the world's Tick.robots)
         self._world_inc = -1
         self.excluded_ticks = 0  # consecutive ticks the world left us out of (presumed dead)
-        self._bodies: set[Cell] = set()  # robot bodies we sensed that no live peer explains
         self._resend: list[Message] = []  # lockstep: this tick's pose and reservation
         self._phase_sent_at = 0.0
         self._waiting: set[RobotId] = set()  # robots whose message of the current phase is due
@@ -165,34 +121,56 @@ class RobotBrain:
         self._next_step_at = -1e9  # free mode
         self._step_started = 0.0
         # free mode: (cell, next) of our reservations and the step that began this run of them
-        self._reserving: tuple[Cell, Cell | None, float] = (_NOWHERE, None, 0.0)
-        self._intent: Step | None = None
+        self._reserving: tuple[Cell, Cell | None, float] = (NOWHERE, None, 0.0)
         self._my_reserve: Reserve | None = None
         # lockstep: the peers' latest reservations, taken into account when we commit their tick
         self._proposals: dict[RobotId, Reserve] = {}
-        self._blocked_ticks = 0
-        self._yield_from: RobotId | None = None
-        self._hold_ticks = 0
-        self._avoid_goals: dict[Cell, int] = {}  # goal -> tick until which it is skipped
-        self._giveups: dict[Cell, int] = {}  # goal -> how often we gave it up, blocked
-        self._goal_cost = 0.0
-        self._idle_since = 0
-        self._left_to_sweepers = False
-        self._last_step: Cell = (-1, 0)  # greedy, improved: keep going the way we went
-        self._settled = False
-        self._was_settled = False  # what Pose(t) said: settled since the previous tick
-        self._settled_steps = 0
-        self._checked_version: tuple = (-1, ())
-        self._goal_announce_needed = False
-        self._claim_path: tuple[Cell, ...] = ()
-        self._waypoints: tuple[Cell, ...] = ()
-        self._new_obstacles: list[Cell] = []
         self._tick_obstacles: tuple[Cell, ...] = ()  # what the last pose told (and Reserve does)
         self._last_status_tick = -(10**9)
-        self._last_mode = self.mode
+        self._last_mode = self.planner.mode
         self._outbox: list[Message] = []
-        self._events: list[dict] = []
         self._send(SenseRequest(robot=robot, seq=self._next_seq(), inc=self.inc))
+
+    @property
+    def _tick(self) -> int:
+        return self.planner.tick
+
+    @_tick.setter
+    def _tick(self, tick: int) -> None:
+        self.planner.tick = tick
+
+    # shortcuts to the planner's state (read by the simulator, the tests and the node)
+    @property
+    def model(self) -> CoverageModel:
+        return self.planner.model
+
+    @property
+    def cell(self) -> Cell:
+        return self.planner.cell
+
+    @property
+    def mode(self) -> str:
+        return self.planner.mode
+
+    @property
+    def goal(self) -> Cell | None:
+        return self.planner.goal
+
+    @property
+    def peers(self) -> dict[RobotId, PeerState]:
+        return self.planner.peers
+
+    @property
+    def refusals(self) -> int:
+        return self.planner.refusals
+
+    @property
+    def waits(self) -> int:
+        return self.planner.waits
+
+    @property
+    def turn_total(self) -> float:
+        return self.planner.turn_total
 
     # -- the sans-I/O interface -----------------------------------------------------------
 
@@ -215,11 +193,11 @@ class RobotBrain:
                 self._on_reserve(msg, now)
         elif isinstance(msg, GoalClaim):
             if not self.config.lockstep and msg.robot != self.robot and self._is_fresh(msg):
-                peer = self._peer(msg.robot, msg.path[0] if msg.path else None)
+                peer = self.planner.peer(msg.robot, msg.path[0] if msg.path else None)
                 peer.goal = msg.goal
         elif isinstance(msg, SenseReply):
             if msg.robot == self.robot:
-                self._on_sensed(msg.cell, msg.obstacles, msg.occupied)
+                self.planner.sensed(msg.cell, msg.obstacles, msg.occupied)
         elif isinstance(msg, MoveReply):
             if msg.robot == self.robot:
                 self._on_moved(msg, now)
@@ -277,30 +255,22 @@ class RobotBrain:
     @property
     def finished(self) -> bool:
         """The team is done as far as this robot knows (Alg. 3, step 3.2 ii)."""
-        return self.mode == DONE
+        return self.planner.finished
 
     def rejoin(self, incarnation: int) -> None:
         """After being presumed dead (or fenced): drop our claim and plans, take a new
         incarnation, and wait for the next tick. What we know of the floor stays valid."""
         self._event("rejoin", inc=incarnation)
         self.inc = incarnation
-        self._release_goal()
+        self.planner.rejoin()
         self._send_claim()
-        self.route, self.route_index = [], 0
-        self._intent = None
-        self._yield_from = None
-        self._set_mode(IDLE)
-        self._checked_version = (-1, ())
         self._phase, self._resend = "wait_tick", []
         self._pending_tick = None
         self.excluded_ticks = 0
 
     def merge_model(self, covered: list[Cell], obstacles: list[Cell]) -> None:
         """Take in a snapshot of M (from the monitor or a peer) when (re)joining a run."""
-        for cell in covered:
-            self.model.mark_covered(cell)
-        for cell in obstacles:
-            self.model.mark_obstacle(cell)
+        self.planner.merge_model(covered, obstacles)
 
     def drain_outbox(self) -> list[Message]:
         out, self._outbox = self._outbox, []
@@ -308,52 +278,56 @@ class RobotBrain:
 
     def drain_events(self) -> list[dict]:
         """Decisions worth an events.jsonl line (claims, conflicts, yields)."""
-        out, self._events = self._events, []
+        out = list(self._events)
+        self._events.clear()  # the planner appends to the same list
         return out
 
     # -- receiving ------------------------------------------------------------------------
 
     def _is_fresh(self, msg: Message) -> bool:
         """Drop duplicates and stale messages idempotently (per sender, incarnation and tag)."""
-        peer = self.peers.get(msg.robot)
-        if peer is None:
+        if msg.robot not in self.peers:
             return True
-        if msg.inc < peer.inc:
+        wire = self._wire_of(msg.robot)
+        if msg.inc < wire.inc:
             return False
-        if msg.inc > peer.inc:
-            peer.inc = msg.inc
-            peer.last_seq.clear()
-        last = peer.last_seq.get(msg.TAG, -1)
+        if msg.inc > wire.inc:
+            wire.inc = msg.inc
+            wire.last_seq.clear()
+        last = wire.last_seq.get(msg.TAG, -1)
         if msg.seq <= last:
             return False
-        peer.last_seq[msg.TAG] = msg.seq
+        wire.last_seq[msg.TAG] = msg.seq
         return True
 
-    def _peer(self, robot: RobotId, cell: Cell | None) -> PeerState:
-        peer = self.peers.get(robot)
-        if peer is None:
-            peer = self.peers[robot] = PeerState(cell=cell or _NOWHERE)
-        return peer
+    def _wire_of(self, robot: RobotId) -> _Wire:
+        wire = self._wire.get(robot)
+        if wire is None:
+            wire = self._wire[robot] = _Wire()
+        return wire
 
     def _on_pose(self, msg: Pose, now: float) -> None:
-        peer = self._peer(msg.robot, msg.cell)
-        if msg.inc >= peer.inc:
-            peer.inc = msg.inc
-        peer.last_seq.setdefault(Pose.TAG, msg.seq)
+        peer = self.planner.peer(msg.robot, msg.cell)
+        wire = self._wire_of(msg.robot)
+        if msg.inc >= wire.inc:
+            wire.inc = msg.inc
+        wire.last_seq.setdefault(Pose.TAG, msg.seq)
         peer.cell = msg.cell
         peer.mode = msg.mode
         peer.goal = msg.goal
         peer.settled = msg.settled
-        peer.pose_at = now
-        self._learn_from(peer, msg.tick, msg.cell, msg.trail, msg.obstacles)
+        wire.pose_at = now
+        self.planner.learn_from(peer, msg.tick, msg.cell, msg.trail, msg.obstacles)
         if self._phase == "poses" and msg.tick >= self._tick:
             self._waiting.discard(msg.robot)
             self._try_decide(now)
 
     def _on_reserve(self, msg: Reserve, now: float) -> None:
         if not self.config.lockstep:
-            peer = self._peer(msg.robot, msg.cell)
-            peer.reserve, peer.reserve_at = msg, now
+            peer = self.planner.peer(msg.robot, msg.cell)
+            wire = self._wire_of(msg.robot)
+            wire.reserve, wire.reserve_at = msg, now
+            peer.ahead, peer.reserved = msg.ahead, (msg.cell, msg.next)
             if msg.tick >= peer.pose_tick:
                 peer.cell = msg.cell  # where it stands now, possibly since after its last pose
             return
@@ -363,62 +337,24 @@ class RobotBrain:
             self._try_commit(now)
         elif msg.tick < self._tick or (msg.tick == self._tick and self._phase != "poses"):
             # late: we settled that tick without it; what it says of the peer still holds
-            self._take_reserve(self._peer(msg.robot, msg.cell), msg, None)
+            self._take_reserve(msg, None)
 
-    def _take_reserve(self, peer: PeerState, res: Reserve, dst: Cell | None) -> None:
-        """Lockstep: a peer's Reserve of tick t, once that tick is settled. What it sensed and
-        covered joins M; it stands where the tick's resolution sent it (`dst`, or stays); its
-        claim, mode and settledness are those it proposed with."""
-        peer.reserve = res
-        self._learn_from(peer, res.tick, res.cell, res.trail, res.obstacles)
-        peer.cell = dst if dst is not None else res.cell
-        peer.mode, peer.goal, peer.settled = res.mode, res.goal, res.settled
-
-    def _learn_from(
-        self,
-        peer: PeerState,
-        tick: int,
-        cell: Cell,
-        trail: tuple[Cell, ...],
-        obstacles: tuple[Cell, ...],
-    ) -> None:
-        """What a peer's message of `tick` tells M: its cell is covered (and its trail, if we
-        missed some of its messages), the obstacles it sensed; a body we sensed there was it."""
-        if tick > peer.pose_tick + 1:
-            for c in trail:
-                self.model.mark_covered(c)
-        peer.pose_tick = max(peer.pose_tick, tick)
-        self.model.mark_covered(cell)
-        self._bodies.discard(cell)
-        self.model.merge_obstacles(obstacles)
-
-    def _on_sensed(
-        self, cell: Cell, obstacles: tuple[Cell, ...], occupied: tuple[Cell, ...] = ()
-    ) -> None:
-        for n in obstacles:
-            if self.model.mark_obstacle(n):
-                self._new_obstacles.append(n)
-        # Robot bodies around us that no live peer explains: a dead robot (perhaps one step further
-        # than its last pose said), or one we never heard of. A live peer explains its cell and
-        # the cell it reserved this tick (it may have just moved there).
-        r, c = cell
-        around = {(r + dr, c + dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1)} - {cell}
-        live = [self.peers[p] for p in self._team if p in self.peers]
-        explained = {p.cell for p in live}
-        for p in live:  # the world may answer us before or after it moves that peer
-            if p.reserve is not None:
-                explained |= {p.reserve.cell, p.reserve.next} - {None}
-        unexplained = {o for o in occupied if o not in explained}
-        self._bodies -= around
-        self._bodies |= unexplained
-        for o in unexplained:  # a robot stands there, so it has been covered
-            self.model.mark_covered(o)
-        # A peer that left the team is not moving; if we see its cell empty, it died before the
-        # move we settled for it (its body is then one of the unexplained ones)
-        seen = set(occupied)
-        for r, p in self.peers.items():
-            if r not in self._team and p.cell in around and p.cell not in seen:
-                p.cell = _NOWHERE
+    def _take_reserve(self, res: Reserve, dst: Cell | None) -> None:
+        """Lockstep: a peer's Reserve of tick t, once that tick is settled (`dst`: where the
+        tick's resolution sent it; None: it stays)."""
+        self.planner.peer_reserved(
+            res.robot,
+            tick=res.tick,
+            cell=res.cell,
+            next_cell=res.next,
+            now_at=dst if dst is not None else res.cell,
+            mode=res.mode,
+            goal=res.goal,
+            settled=res.settled,
+            ahead=res.ahead,
+            trail=res.trail,
+            obstacles=res.obstacles,
+        )
 
     def _on_tick(self, msg: Tick, now: float) -> None:
         if msg.inc < self._world_inc:
@@ -444,7 +380,7 @@ class RobotBrain:
             return
         self.excluded_ticks = 0
         self._expected = {r for r in msg.robots if r != self.robot}
-        self._team = set(self._expected)
+        self.planner.team = set(self._expected)
         self._phase, self._phase_since = "poses", now
         # lockstep: the peers' states of this tick came with their reservations of the last one
         self._waiting = set()
@@ -453,33 +389,30 @@ class RobotBrain:
         self._try_decide(now)
 
     def _publish_pose(self, tick: int) -> Pose:
-        """Pose(tick): where we are and what we sensed, our mode, claim and settledness.
-
-        It goes out with our Reserve of the tick, in one burst: a message sent on its own costs
-        a Zenoh process ~130 us of CPU (its threads wake up for it), one of a burst ~30 us. (In
-        lockstep it used to go out as soon as our move of the previous tick was answered;
-        office x4, 5 interleaved pairs: 168 -> 174 ticks/s, 9.6 -> 9.3 ms CPU per tick.)
-        """
+        """Pose(tick): where we are and what we sensed, our mode, claim and settledness. It goes
+        out with our Reserve of the tick, in one burst (docs/design.md, "messages per tick")."""
+        planner = self.planner
+        settled = planner.settled
+        obstacles = planner.report()
         pose = Pose(
             robot=self.robot,
             seq=self._next_seq(),
             inc=self.inc,
             tick=tick,
-            cell=self.cell,
-            heading=self.heading,
-            mode=self.mode,
-            goal=self.goal,
-            obstacles=tuple(self._new_obstacles),
-            trail=tuple(self.trail[-_TRAIL:]),
-            point=self.point if self.point != (float(self.cell[0]), float(self.cell[1])) else None,
-            path_length=round(self.path_length, 6),
-            settled=self._settled,
+            cell=planner.cell,
+            heading=planner.heading,
+            mode=planner.mode.value,
+            goal=planner.goal,
+            obstacles=obstacles,
+            trail=tuple(planner.trail[-TRAIL:]),
+            point=planner.point
+            if planner.point != (float(planner.cell[0]), float(planner.cell[1]))
+            else None,
+            path_length=round(planner.path_length, 6),
+            settled=settled,
         )
         self._send(pose)
-        self._was_settled = self._settled
-        self._settled_steps = self._settled_steps + 1 if self._settled else 0
-        self._tick_obstacles = pose.obstacles
-        self._new_obstacles = []
+        self._tick_obstacles = obstacles
         return pose
 
     def _try_decide(self, now: float) -> None:
@@ -496,6 +429,33 @@ class RobotBrain:
         }
         self._try_commit(now)
 
+    def _decide(self) -> None:
+        planner = self.planner
+        nxt = planner.decide()
+        if planner.claim_changed:
+            self._send_claim()
+        if (planner.cell, nxt) != self._reserving[:2]:
+            self._reserving = (planner.cell, nxt, self._step_started)
+        self._my_reserve = Reserve(
+            robot=self.robot,
+            seq=self._next_seq(),
+            inc=self.inc,
+            tick=self._tick,
+            cell=planner.cell,
+            next=nxt,
+            goal=planner.goal,
+            mode=planner.mode.value,
+            ahead=planner.ahead(),
+            goal_cost=planner.bid(),
+            obstacles=self._tick_obstacles,
+            trail=tuple(planner.trail[-TRAIL:]),
+            settled=planner.settled,
+        )
+        self._send(self._my_reserve)
+        if self.config.lockstep:
+            self._resend.append(self._my_reserve)
+        self._maybe_status()
+
     def _try_commit(self, now: float) -> None:
         if self._phase != "reserves" or self._waiting:
             return
@@ -505,14 +465,16 @@ class RobotBrain:
         self._commit(now)
         self._phase, self._phase_since = "moving", now
 
-    # -- free mode: each robot on its own clock (DESIGN.md section 4) ----------------------
+    # -- free mode: each robot on its own clock (docs/design.md, "free mode") ---------------
 
     def _free_tick(self, now: float) -> None:
         if self._phase == "wait_tick" and now >= self._next_step_at:
             self._step_started = now
             self._next_step_at = now + self.config.step_period_s
             recent = now - self.config.peer_timeout_s
-            self._expected = {r for r, p in self.peers.items() if p.pose_at >= recent}
+            self._expected = {
+                r for r in self.peers if r in self._wire and self._wire[r].pose_at >= recent
+            }
             self._world_inc = max(self._world_inc, 0)
             self._on_tick(
                 Tick(seq=0, tick=self._tick + 1, robots=(self.robot, *self._expected)), now
@@ -535,497 +497,32 @@ class RobotBrain:
         for r, p in self.peers.items():
             if p.cell == dst:
                 return True
-            res = p.reserve
+            wire = self._wire.get(r)
+            res = wire.reserve if wire is not None else None
             # a reservation holds until a later one replaces it, or a later pose shows that the
             # peer left the cell it reserved from (however slow it is), or the peer falls
             # silent; a later pose from the same cell arrives before the reservation that goes
             # with it as often as after
             live = (
                 not (p.pose_tick > res.tick and p.cell != res.cell)
-                and now - p.reserve_at < self.config.peer_timeout_s
-                if res
+                and now - wire.reserve_at < self.config.peer_timeout_s
+                if res is not None and wire is not None
                 else False
             )
-            if res is not None and res.next == dst and live:
-                waits_for_us = p.reserve_at >= since + self.config.step_period_s
-                if r < self.robot or (p.reserve_at <= mine_at and not waits_for_us):
+            if res is not None and wire is not None and res.next == dst and live:
+                waits_for_us = wire.reserve_at >= since + self.config.step_period_s
+                if r < self.robot or (wire.reserve_at <= mine_at and not waits_for_us):
                     return True
         return False
 
     def _on_moved(self, msg: MoveReply, now: float) -> None:
         if self._phase != "moving" or msg.tick != self._tick:
             return
-        step = self._intent
-        self._intent = None
-        if msg.granted and msg.cell != self.cell:
-            self._enter(msg.cell, step)
-        elif msg.granted and step is not None and step.cell == self.cell:
-            self._advance_in_place(step)
-        elif not msg.granted:
-            self.refusals += 1
-            self._event(
-                "move_refused", cell=self.cell, dst=step.cell if step else None, reason=msg.reason
-            )
-        self._on_sensed(msg.cell, msg.obstacles, msg.occupied)
+        self.planner.moved(msg.granted, msg.cell, msg.reason, msg.obstacles, msg.occupied)
         self._phase = "wait_tick"
         if self._pending_tick is not None:
             pending, self._pending_tick = self._pending_tick, None
             self._on_tick(pending, now)
-
-    # -- moving ---------------------------------------------------------------------------
-
-    def _enter(self, cell: Cell, step: Step | None) -> None:
-        if step is None or step.cell != cell:  # the world moved us somewhere unplanned
-            step = Step(
-                cell=cell,
-                point=(float(cell[0]), float(cell[1])),
-                length=segment_distance(self.cell, cell),
-                waypoint=0,
-            )
-        if self.mode in (BACKTRACKING, YIELDING) and 0 < step.waypoint < len(self._waypoints):
-            beta = segment_heading(
-                self._waypoints[step.waypoint - 1], self._waypoints[step.waypoint]
-            )
-        else:
-            beta = segment_heading(self.cell, cell)
-        self.turn_total += abs(wrap_angle(beta - self.heading))  # Eq. 6
-        self.heading = beta
-        self._last_step = (cell[0] - self.cell[0], cell[1] - self.cell[1])
-        self.cell = cell
-        self.point = step.point
-        self.path_length += step.length
-        self.model.mark_covered(cell)
-        self.trail.append(cell)
-        del self.trail[:-_TRAIL]
-        self._blocked_ticks = 0
-        if self.mode in (BACKTRACKING, YIELDING) and self.route:
-            self.route_index += 1
-
-    def _advance_in_place(self, step: Step) -> None:
-        self.point = step.point
-        self.path_length += step.length
-        self._blocked_ticks = 0
-        self.route_index += 1
-
-    # -- deciding (phase 2) ---------------------------------------------------------------
-
-    def _others(self) -> dict[RobotId, PeerState]:
-        """The live peers: their claims, sweeps and modes count, even when one of them missed
-        this phase (a short freeze is not a death)."""
-        return {r: self.peers[r] for r in sorted(self._team) if r in self.peers}
-
-    def _decide(self) -> None:
-        others = self._others()
-        occupied = {p.cell for p in self.peers.values()} | self._bodies
-        step: Step | None = None
-        for _ in range(4):  # a decision may pass through a few modes (sweep -> plan -> follow)
-            if self.mode == DONE:
-                if self._maybe_yield(others, occupied):
-                    continue
-                if any(not (p.settled or p.mode == DONE) for p in others.values()):
-                    self._set_mode(IDLE)  # someone works again (a late joiner, a slow peer)
-                    self._checked_version = (-1, ())
-                    continue
-                break
-            if self.mode == SWEEPING:
-                if self.config.strategy == "greedy":
-                    nxt = next_greedy_cell(self.model, self.cell, self._last_step, occupied)
-                elif self.config.strategy == "improved":
-                    nxt = next_tidy_cell(self.model, self.cell, occupied, self._last_step)
-                else:
-                    nxt = next_boustrophedon_cell(self.model, self.cell, occupied)
-                if nxt is not None:
-                    step = Step(
-                        cell=nxt, point=(float(nxt[0]), float(nxt[1])), length=1.0, waypoint=0
-                    )
-                    break
-                self._begin_backtrack(others, occupied)  # an ending point (Alg. 3, step 3)
-                continue
-            if self.mode in (BACKTRACKING, YIELDING):
-                step = self._follow(others, occupied)
-                if step is None and self.mode not in (BACKTRACKING, YIELDING):
-                    continue
-                break
-            if self.mode == IDLE:
-                if self._maybe_yield(others, occupied):
-                    continue
-                if self._needs_check(others):
-                    self._begin_backtrack(others, occupied)
-                    if self.mode != IDLE:
-                        continue
-                # Done when everyone, us included, was settled at the start of this tick (so
-                # nobody moved since) and we still are.
-                if (
-                    self._settled
-                    and self._was_settled
-                    and all(p.settled or p.mode == DONE for p in others.values())
-                    and (self.config.lockstep or self._settled_steps >= 3)
-                ):
-                    self._set_mode(DONE)
-                    self._event("done")
-                break
-        if self._goal_announce_needed:
-            self._send_claim()
-        self._intent = step
-        nxt = step.cell if step is not None and step.cell != self.cell else None
-        if (self.cell, nxt) != self._reserving[:2]:
-            self._reserving = (self.cell, nxt, self._step_started)
-        ahead = tuple(
-            s.cell
-            for s in self.route[self.route_index : self.route_index + self.config.ahead_cells]
-        )
-        self._my_reserve = Reserve(
-            robot=self.robot,
-            seq=self._next_seq(),
-            inc=self.inc,
-            tick=self._tick,
-            cell=self.cell,
-            next=nxt,
-            goal=self.goal,
-            mode=self.mode,
-            ahead=ahead if self.mode in (BACKTRACKING, YIELDING) else (),
-            goal_cost=round(self._goal_cost, 6)  # a bid only where the strategy bids with it
-            if self.goal is not None and self.config.strategy == "improved"
-            else 0.0,
-            obstacles=self._tick_obstacles,
-            trail=tuple(self.trail[-_TRAIL:]),
-            settled=self._settled,
-        )
-        self._send(self._my_reserve)
-        if self.config.lockstep:
-            self._resend.append(self._my_reserve)
-        self._maybe_status()
-
-    def _needs_check(self, others: dict[RobotId, PeerState]) -> bool:
-        signature = (
-            self.model.version,
-            tuple((r, p.mode, p.goal, p.cell) for r, p in others.items()),
-            # a goal we skipped for a while comes back when its time is up
-            tuple(sorted(g for g, until in self._avoid_goals.items() if until >= self._tick)),
-        )
-        if signature == self._checked_version:
-            return False
-        self._checked_version = signature
-        return True
-
-    def _candidates(
-        self, others: dict[RobotId, PeerState], occupied: set[Cell]
-    ) -> tuple[list[Cell], list[Cell]]:
-        """Eq. 4's list L, and the completeness fallback's list, both after exclusions."""
-        sweeping = [p.cell for p in others.values() if p.mode == SWEEPING]
-        claimed = [p.goal for p in others.values() if p.goal is not None]
-        claimed += [g for g, until in self._avoid_goals.items() if until >= self._tick]
-        frontier = find_frontier_points(self.model)
-        corners = (
-            frontier
-            if self.config.strategy == "greedy"
-            else find_backtracking_points(self.model, self.config.corner_rule)
-        )
-        points = exclude_candidates(corners, sweeping=sweeping, claimed=claimed, occupied=occupied)
-        fallback = exclude_candidates(
-            frontier, sweeping=sweeping, claimed=claimed, occupied=occupied
-        )
-        self._left_to_sweepers = False
-        waited = self._tick - self._idle_since if self.mode == IDLE else 0
-        if self.config.strategy == "improved" and sweeping and waited < IDLE_HELP_TICKS:
-            # leave a goal to a sweeping robot that is nearer to it than we are: it will most
-            # likely sweep it before we get there (the paper's "goal lost" chases)
-            def mine(g: Cell) -> bool:
-                d = math.dist(self.cell, g)
-                return all(math.dist(s, g) >= d for s in sweeping)
-
-            kept_points, kept_fallback = (
-                [g for g in points if mine(g)],
-                [g for g in fallback if mine(g)],
-            )
-            self._left_to_sweepers = len(kept_fallback) < len(fallback)
-            points, fallback = kept_points, kept_fallback
-        if self.config.strategy == "improved" and fallback:
-            kept_points, kept_fallback = self._leave_served_regions(
-                others, points, fallback, waited
-            )
-            self._left_to_sweepers |= len(kept_fallback) < len(fallback)
-            points, fallback = kept_points, kept_fallback
-        return points, fallback
-
-    def _leave_served_regions(
-        self,
-        others: dict[RobotId, PeerState],
-        points: list[Cell],
-        fallback: list[Cell],
-        waited: int,
-    ) -> tuple[list[Cell], list[Cell]]:
-        """The "improved" team rule for leftover regions (the uncovered parts of M, each a piece of
-        work): a goal that opens onto a region other robots already serve (sweep, or head to) is
-        ours only where we would get to it before any of them, and in time to help
-        (`is_worth_joining`). With no such goal left, after IDLE_HELP_TICKS idle ticks we join a
-        served region where that still helps, away from its robots. A region stays served until
-        its robots leave it: no time limit, so a far robot waits rather than chasing corners."""
-        regions = UncoveredRegions(self.model)
-        # per region: where each serving robot starts from and how far it has to go first
-        servers: dict[int, list[tuple[Cell, float]]] = {}
-        for p in others.values():
-            if p.mode == SWEEPING:
-                anchors, origin, lead = regions.regions_next_to(p.cell), p.cell, 0.0
-            elif p.mode == BACKTRACKING and p.goal is not None:
-                anchors, origin = regions.regions_next_to(p.goal), p.goal
-                lead = math.dist(p.cell, p.goal)
-            else:
-                continue
-            for region in anchors:
-                servers.setdefault(region, []).append((origin, lead))
-        if not servers:
-            return points, fallback
-
-        def is_ours(goal: Cell) -> bool:
-            distance = math.dist(self.cell, goal)
-            for region in regions.regions_next_to(goal):
-                mates = servers.get(region, [])
-                if not mates:
-                    return True
-                if all(
-                    lead + math.dist(origin, goal) > distance for origin, lead in mates
-                ) and is_worth_joining(distance, regions.size(region), len(mates)):
-                    return True
-            return False
-
-        def is_worth(goal: Cell) -> bool:
-            distance = math.dist(self.cell, goal)
-            return any(
-                is_worth_joining(distance, regions.size(region), len(servers.get(region, [])))
-                and all(
-                    lead + math.dist(origin, goal) >= JOIN_MARGIN_CELLS
-                    for origin, lead in servers.get(region, [])
-                )
-                for region in regions.regions_next_to(goal)
-            )
-
-        ours = [g for g in fallback if is_ours(g)]
-        if ours or waited < IDLE_HELP_TICKS:
-            return [g for g in points if is_ours(g)], ours
-        return [g for g in points if is_worth(g)], [g for g in fallback if is_worth(g)]
-
-    def _passable(self, occupied: set[Cell] | None) -> np.ndarray:
-        passable = self.model.covered
-        if occupied:
-            rows, cols = zip(*occupied, strict=True)
-            inside = [
-                (r, c)
-                for r, c in zip(rows, cols, strict=True)
-                if self.model.in_bounds((r, c)) and (r, c) != self.cell
-            ]
-            for cell in inside:
-                passable[cell] = False
-        return passable
-
-    def _begin_backtrack(self, others: dict[RobotId, PeerState], occupied: set[Cell]) -> None:
-        """Alg. 3 step 3: detect L (Eq. 4), plan with Theta* with multi-goals, claim the goal."""
-        points, fallback = self._candidates(others, occupied)
-        plan = None
-        used_fallback = False
-        for goals, is_fallback in ((points, False), (fallback, True)):
-            if not goals:
-                continue
-            # around every robot first; else through live ones (they move or step aside), never
-            # through a dead robot's body
-            bodies = occupied - {p.cell for p in others.values()}
-            for blocked in (occupied, bodies):
-                plan = plan_to_nearest(self._passable(blocked), self.cell, goals)
-                if plan is not None:
-                    break
-            if plan is not None:
-                used_fallback = is_fallback
-                break
-        if plan is None:
-            self._release_goal()
-            self.route, self.route_index = [], 0
-            # Nothing left that we can reach (a goal skipped for a while, or left to a sweeping
-            # robot, is not "nothing").
-            self._settled = not self._left_to_sweepers and not any(
-                u >= self._tick for u in self._avoid_goals.values()
-            )
-            self._set_mode(IDLE)
-            return
-        self._settled = False
-        if used_fallback:
-            self.fallbacks += 1
-        self.backtracks += 1
-        self._event(
-            "backtrack",
-            goal=plan.goal,
-            waypoints=[list(w) for w in plan.waypoints],
-            cost=round(plan.cost, 6),
-            fallback=used_fallback,
-            candidates=len(points) if not used_fallback else len(fallback),
-        )
-        if plan.goal == self.cell:
-            self._release_goal()
-            self.route, self.route_index = [], 0
-            self.regions += 1
-            self._set_mode(SWEEPING)
-            return
-        self._start_route(plan.waypoints, BACKTRACKING)
-        self.goal = plan.goal
-        self._goal_cost = plan.cost
-        self._goal_announce_needed = True
-        self._claim_path = tuple(plan.waypoints)
-
-    def _start_route(self, waypoints: tuple[Cell, ...] | list[Cell], mode: str) -> None:
-        here = (float(self.cell[0]), float(self.cell[1]))
-        if self.point != here:  # re-planned mid-segment: walk back onto the cell centre
-            self.path_length += math.hypot(self.point[0] - here[0], self.point[1] - here[1])
-            self.point = here
-        passable = self.model.covered
-        self._waypoints = tuple(waypoints)
-        self.route = route_steps(
-            self._waypoints, lambda c: self.model.in_bounds(c) and bool(passable[c])
-        )
-        self.route_index = 0
-        self._set_mode(mode)
-
-    def _goal_still_useful(self, others: dict[RobotId, PeerState]) -> bool:
-        goal = self.goal
-        if goal is None:
-            return False
-        if not any(self.model.is_uncovered(n) for n in neighbours4(goal)):
-            return False  # someone swept the region meanwhile
-        return not any(p.goal == goal and r < self.robot for r, p in others.items())
-
-    def _follow(self, others: dict[RobotId, PeerState], occupied: set[Cell]) -> Step | None:
-        if self.mode == BACKTRACKING and not self._goal_still_useful(others):
-            self._event("goal_lost", goal=self.goal)
-            self._release_goal()
-            self._set_mode(IDLE)
-            self._checked_version = (-1, ())
-            return None
-        if self.route_index >= len(self.route):
-            return self._arrive(others)
-        step = self.route[self.route_index]
-        if step.cell == self.cell or step.cell not in occupied:
-            return step
-        self._blocked_ticks += 1
-        self.waits += 1
-        blocker = next((r for r, p in others.items() if p.cell == step.cell), None)
-        self._resolve_block(blocker, others, occupied)
-        return None
-
-    def _arrive(self, others: dict[RobotId, PeerState]) -> Step | None:
-        if self.mode == YIELDING:
-            peer = others.get(self._yield_from) if self._yield_from is not None else None
-            in_way = (
-                peer is not None and peer.reserve is not None and self.cell in peer.reserve.ahead
-            )
-            if in_way:  # the other robot changed its path: step aside again
-                self._yield_from = None
-                self._set_mode(IDLE)
-                return None
-            if (
-                peer is not None
-                and peer.mode in (BACKTRACKING, YIELDING)
-                and self._hold_ticks < 2 * self.config.patience_ticks
-            ):
-                self._hold_ticks += 1
-                return None
-            self._yield_from = None
-            self._set_mode(IDLE)
-            self._checked_version = (-1, ())
-            return None
-        # reached the goal: a new boustrophedon region starts here
-        self._event("arrived", goal=self.goal)
-        self._release_goal()
-        self.route, self.route_index = [], 0
-        self.regions += 1
-        self._set_mode(SWEEPING)
-        return None
-
-    def _resolve_block(
-        self, blocker: RobotId | None, others: dict[RobotId, PeerState], occupied: set[Cell]
-    ) -> None:
-        """Bounded wait, then yield (head-on, higher id) or re-plan around the blocker."""
-        patience = self.config.patience_ticks
-        if self._blocked_ticks < patience:
-            return
-        peer = others.get(blocker) if blocker is not None else None  # None: a body, not a peer
-        head_on = (
-            peer is not None
-            and blocker is not None
-            and peer.mode in (BACKTRACKING, YIELDING)
-            and peer.reserve is not None
-            and self.cell in peer.reserve.ahead[: self.config.ahead_cells]
-        )
-        if head_on and self.robot > blocker:
-            if self._start_yield(blocker, others, occupied):
-                return
-        if self._blocked_ticks >= 2 * patience and self.mode == YIELDING:
-            # blocked while stepping aside (e.g. by another yielding robot): stop and stand
-            self._event("yield_blocked", blocker=blocker)
-            self._yield_from = None
-            self._blocked_ticks = 0
-            self.route, self.route_index = [], 0
-            self._set_mode(IDLE)
-            self._checked_version = (-1, ())
-            return
-        if self._blocked_ticks >= 2 * patience and self.mode == BACKTRACKING:
-            self._event("replan_blocked", blocker=blocker, goal=self.goal)
-            goal = self.goal
-            self._release_goal()
-            if self._blocked_ticks >= 4 * patience and goal is not None:
-                # skip it for a while, longer each time (exponential backoff), so that a robot
-                # that stands nearer (e.g. the one blocking the only corridor) can take it
-                tries = self._giveups[goal] = self._giveups.get(goal, 0) + 1
-                self._avoid_goals[goal] = self._tick + 8 * patience * 2 ** min(tries, 6)
-            self._blocked_ticks = 0 if self._blocked_ticks >= 4 * patience else self._blocked_ticks
-            self._begin_backtrack(others, occupied)
-            if self.mode == BACKTRACKING and self.route and self.route[0].cell in occupied:
-                pass  # still blocked; the counter keeps running until the goal is given up
-
-    def _maybe_yield(self, others: dict[RobotId, PeerState], occupied: set[Cell]) -> bool:
-        """An idle robot on a working robot's path steps aside."""
-        for r, p in others.items():
-            if (
-                # yielding robots give way to each other by id, or two of them circle forever
-                (p.mode == BACKTRACKING or (p.mode == YIELDING and r < self.robot))
-                and p.reserve is not None
-                and self.cell in p.reserve.ahead
-            ):
-                return self._start_yield(r, others, occupied)
-        return False
-
-    def _start_yield(
-        self, blocker: RobotId, others: dict[RobotId, PeerState], occupied: set[Cell]
-    ) -> bool:
-        peer = others[blocker]
-        avoid = {peer.cell, *(peer.reserve.ahead if peer.reserve else ())}
-        cells = find_sidestep(self._passable(occupied), self.cell, avoid)
-        if not cells:
-            return False
-        self.yields += 1
-        self._event("yield", to=blocker, target=cells[-1])
-        self._release_goal()
-        self._yield_from = blocker
-        self._hold_ticks = 0
-        self._blocked_ticks = 0
-        self._start_route([self.cell, *cells], YIELDING)
-        return True
-
-    def _release_goal(self) -> None:
-        if self.goal is not None:
-            self.goal = None
-            self._claim_path = ()
-            self._goal_announce_needed = True
-
-    def _send_claim(self) -> None:
-        self._goal_announce_needed = False
-        self._send(
-            GoalClaim(
-                robot=self.robot,
-                seq=self._next_seq(),
-                inc=self.inc,
-                tick=self._tick,
-                goal=self.goal,
-                path=tuple(self._claim_path) if self.goal is not None else (),
-            )
-        )
 
     # -- committing (phase 3) -------------------------------------------------------------
 
@@ -1034,9 +531,10 @@ class RobotBrain:
         if not self.config.lockstep:
             self._commit_free(now)
             return
+        planner = self.planner
         reserves = {
             r: res
-            for r in sorted(self._team)
+            for r in sorted(planner.team)
             if (res := self._proposals.get(r)) is not None and res.tick == self._tick
         }
         reserves[self.robot] = self._my_reserve
@@ -1045,49 +543,36 @@ class RobotBrain:
         goal_winners, granted = settle_tick(positions, reserves)  # the world settles it alike
         for r, res in reserves.items():
             if r != self.robot:
-                peer = self._peer(r, res.cell)
-                self._take_reserve(peer, res, granted.get(r))
+                self._take_reserve(res, granted.get(r))
                 if res.goal is not None and goal_winners.get(res.goal) != r:
-                    peer.goal, peer.mode = None, IDLE  # it lost its claim: it re-plans
-        if self.goal is not None and goal_winners.get(self.goal) != self.robot:
-            self._event("claim_lost", goal=self.goal, to=goal_winners.get(self.goal))
-            self._release_goal()
-            self._set_mode(IDLE)
-            self._checked_version = (-1, ())
-            self._intent = None
+                    peer = planner.peers[r]
+                    peer.goal, peer.mode = None, Mode.IDLE  # it lost its claim: it re-plans
+        if planner.goal is not None and goal_winners.get(planner.goal) != self.robot:
+            planner.lose_claim(goal_winners.get(planner.goal))
         dst = granted.get(self.robot)
-        if self._intent is not None and dst is None and self._intent.cell != self.cell:
-            self.waits += 1
-            self._event("conflict", cell=self.cell, wanted=self._intent.cell)
-            if self.mode in (BACKTRACKING, YIELDING):
-                self._blocked_ticks += 1
-            self._intent = None
+        intent = planner.intent
+        if intent is not None and dst is None and intent.cell != planner.cell:
+            planner.drop_step()
         self._send_move(dst)
 
     def _commit_free(self, now: float) -> None:
         """Free mode: claims are settled when they are seen (a lower id's claim on our goal makes
         us re-plan at the next step); the cell is ours unless `_free_blocked` says otherwise."""
+        planner = self.planner
         for r, p in self.peers.items():
-            if self.goal is not None and p.goal == self.goal and r < self.robot:
-                self._event("claim_lost", goal=self.goal, to=r)
-                self._release_goal()
-                self._set_mode(IDLE)
-                self._checked_version = (-1, ())
-                self._intent = None
+            if planner.goal is not None and p.goal == planner.goal and r < self.robot:
+                planner.lose_claim(r)
         dst = None
-        if self._intent is not None and self._intent.cell != self.cell:
-            if self._free_blocked(self._intent.cell, now):
-                self.waits += 1
-                self._event("conflict", cell=self.cell, wanted=self._intent.cell)
-                if self.mode in (BACKTRACKING, YIELDING):
-                    self._blocked_ticks += 1
-                self._intent = None
+        intent = planner.intent
+        if intent is not None and intent.cell != planner.cell:
+            if self._free_blocked(intent.cell, now):
+                planner.drop_step()
             else:
-                dst = self._intent.cell
+                dst = intent.cell
         self._send_move(dst)
 
     def _send_move(self, dst: Cell | None) -> None:
-        if self._goal_announce_needed:
+        if self.planner.claim_changed:
             self._send_claim()
         self._send(
             MoveRequest(
@@ -1095,46 +580,52 @@ class RobotBrain:
                 seq=self._next_seq(),
                 inc=self.inc,
                 tick=self._tick,
-                src=self.cell,
+                src=self.planner.cell,
                 dst=dst,
+            )
+        )
+
+    def _send_claim(self) -> None:
+        planner = self.planner
+        planner.claim_changed = False
+        self._send(
+            GoalClaim(
+                robot=self.robot,
+                seq=self._next_seq(),
+                inc=self.inc,
+                tick=self._tick,
+                goal=planner.goal,
+                path=tuple(planner.claim_path) if planner.goal is not None else (),
             )
         )
 
     # -- bookkeeping ----------------------------------------------------------------------
 
-    def _set_mode(self, mode: str) -> None:
-        if mode != self.mode:
-            self._event("mode", frm=self.mode, to=mode)
-            self.mode = mode
-            if mode == IDLE:
-                self._idle_since = self._tick
-            if mode != IDLE:
-                self._settled = False
-
     def _maybe_status(self) -> None:
         if (
-            self.mode != self._last_mode
+            self.planner.mode != self._last_mode
             or self._tick - self._last_status_tick >= self.config.status_every
             or self.finished
         ):
-            self._last_mode = self.mode
+            self._last_mode = self.planner.mode
             self._last_status_tick = self._tick
             self._send(self.status())
 
     def status(self) -> Status:
+        planner = self.planner
         return Status(
             robot=self.robot,
             seq=self._next_seq(),
             inc=self.inc,
             tick=self._tick,
-            mode=self.mode,
-            cell=self.cell,
-            path_length=round(self.path_length, 6),
-            regions=self.regions,
-            backtracks=self.backtracks,
-            fallbacks=self.fallbacks,
-            waits=self.waits,
-            yields=self.yields,
+            mode=planner.mode.value,
+            cell=planner.cell,
+            path_length=round(planner.path_length, 6),
+            regions=planner.regions,
+            backtracks=planner.backtracks,
+            fallbacks=planner.fallbacks,
+            waits=planner.waits,
+            yields=planner.yields,
             finished=self.finished,
         )
 

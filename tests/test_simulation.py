@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 import agents.brain as brain_module
+import agents.planner_backtrack as backtrack_module
 from agents.brain import RobotBrain
 from agents.core.line_of_sight import has_line_of_sight
 from agents.core.theta_star import astar_8_connected_cost
@@ -28,7 +29,7 @@ from sim_world.maps import GridMap, largest_component_mask, parse_ascii_map, rea
 from sim_world.simulator import SimOptions, SimOutcome, simulate
 
 Cell = tuple[int, int]
-# Events that end a robot's hold on its goal (agents/brain.py); a new "backtrack" replaces it.
+# Events that end a robot's hold on its goal (agents/planner.py); a new "backtrack" replaces it.
 HOLD_ENDS = frozenset({"arrived", "goal_lost", "claim_lost", "yield", "replan_blocked"})
 
 
@@ -55,7 +56,7 @@ class Probe:
 @contextmanager
 def probing() -> Iterator[Probe]:
     probe = Probe()
-    real_plan = brain_module.plan_to_nearest
+    real_plan = backtrack_module.plan_to_nearest
 
     def make_brain(*args: object, **kwargs: object) -> RobotBrain:
         brain = RobotBrain(*args, **kwargs)
@@ -70,7 +71,7 @@ def probing() -> Iterator[Probe]:
 
     with (
         mock.patch.object(simulator, "RobotBrain", make_brain),
-        mock.patch.object(brain_module, "plan_to_nearest", record_plan),
+        mock.patch.object(backtrack_module, "plan_to_nearest", record_plan),
     ):
         yield probe
 

@@ -1,0 +1,106 @@
+"""Backtracking (paper Alg. 3, step 3): at an ending point, detect the list L of backtracking
+points in M (Eq. 2-4), plan to the nearest with Theta* with multi-goals, and claim the goal.
+
+Functions of the `agents.planner.Planner` they are given; the strategy picks the points and
+which of them are this robot's to take.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from agents.core.backtracking import exclude_candidates, find_frontier_points
+from agents.core.grid import Cell, RobotId
+from agents.core.theta_star import plan_to_nearest
+from agents.states import Mode
+
+if TYPE_CHECKING:
+    from agents.planner import PeerState, Planner
+
+
+def needs_check(planner: Planner, others: dict[RobotId, PeerState]) -> bool:
+    """Whether an idle robot should look for a goal again: M, a peer's mode, goal or cell, or the
+    goals it skips have changed since it last looked."""
+    signature = (
+        planner.model.version,
+        tuple((r, p.mode, p.goal, p.cell) for r, p in others.items()),
+        # a goal we skipped for a while comes back when its time is up
+        tuple(sorted(g for g, until in planner.avoid_goals.items() if until >= planner.tick)),
+    )
+    if signature == planner.checked_version:
+        return False
+    planner.checked_version = signature
+    return True
+
+
+def candidates(
+    planner: Planner, others: dict[RobotId, PeerState], occupied: set[Cell]
+) -> tuple[list[Cell], list[Cell]]:
+    """Eq. 4's list L, and the completeness fallback's list, both after exclusions."""
+    sweeping = [p.cell for p in others.values() if p.mode == Mode.SWEEPING]
+    claimed = [p.goal for p in others.values() if p.goal is not None]
+    claimed += [g for g, until in planner.avoid_goals.items() if until >= planner.tick]
+    frontier = find_frontier_points(planner.model)
+    corners = planner.strategy.corner_points(planner.model, planner.corner_rule, frontier)
+    points = exclude_candidates(corners, sweeping=sweeping, claimed=claimed, occupied=occupied)
+    fallback = exclude_candidates(frontier, sweeping=sweeping, claimed=claimed, occupied=occupied)
+    idle_ticks = planner.tick - planner.idle_since if planner.mode == Mode.IDLE else 0
+    points, fallback, planner.left_to_sweepers = planner.strategy.keep_candidates(
+        planner.model, planner.cell, others, points, fallback, idle_ticks
+    )
+    return points, fallback
+
+
+def begin_backtrack(
+    planner: Planner, others: dict[RobotId, PeerState], occupied: set[Cell]
+) -> None:
+    """Alg. 3 step 3: detect L (Eq. 4), plan with Theta* with multi-goals, claim the goal."""
+    points, fallback = candidates(planner, others, occupied)
+    plan = None
+    used_fallback = False
+    for goals, is_fallback in ((points, False), (fallback, True)):
+        if not goals:
+            continue
+        # around every robot first; else through live ones (they move or step aside), never
+        # through a dead robot's body
+        bodies = occupied - {p.cell for p in others.values()}
+        for blocked in (occupied, bodies):
+            plan = plan_to_nearest(planner.passable(blocked), planner.cell, goals)
+            if plan is not None:
+                break
+        if plan is not None:
+            used_fallback = is_fallback
+            break
+    if plan is None:
+        planner.release_goal()
+        planner.route, planner.route_index = [], 0
+        # Nothing left that we can reach (a goal skipped for a while, or left to a sweeping
+        # robot, is not "nothing").
+        planner.settled = not planner.left_to_sweepers and not any(
+            u >= planner.tick for u in planner.avoid_goals.values()
+        )
+        planner.set_mode(Mode.IDLE)
+        return
+    planner.settled = False
+    if used_fallback:
+        planner.fallbacks += 1
+    planner.backtracks += 1
+    planner.event(
+        "backtrack",
+        goal=plan.goal,
+        waypoints=[list(w) for w in plan.waypoints],
+        cost=round(plan.cost, 6),
+        fallback=used_fallback,
+        candidates=len(points) if not used_fallback else len(fallback),
+    )
+    if plan.goal == planner.cell:
+        planner.release_goal()
+        planner.route, planner.route_index = [], 0
+        planner.regions += 1
+        planner.set_mode(Mode.SWEEPING)
+        return
+    planner.start_route(plan.waypoints, Mode.BACKTRACKING)
+    planner.goal = plan.goal
+    planner.goal_cost = plan.cost
+    planner.claim_changed = True
+    planner.claim_path = tuple(plan.waypoints)
