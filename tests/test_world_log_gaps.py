@@ -21,7 +21,7 @@ from bus.transport import publish_message, serve_messages
 from sim_world.maps import load_map
 from sim_world.monitor import TeamMonitor
 from sim_world.monitor_node import MonitorOptions, MonitorServer
-from sim_world.world_node import WorldOptions, WorldServer
+from sim_world.world_core import WorldCore, WorldOptions
 
 INC = 7
 
@@ -37,15 +37,14 @@ def _log(tick: int) -> WorldLog:
     )
 
 
-async def test_the_world_serves_a_log_it_kept_and_only_that() -> None:
-    bus = InProcBus()
-    world = WorldServer(bus.join(), KeySpace("t"), load_map("fig5"), WorldOptions())
-    for tick in range(3):
-        world.tick = tick
-        world._log_entry()
-    assert world.on_log_request("", LogRequest(seq=1, tick=1)).tick == 1
-    assert world.on_log_request("", LogRequest(seq=1, tick=3)) is None
-    assert world.on_log_request("", _log(1)) is None  # not a request
+def test_the_world_serves_a_log_it_kept_and_only_that() -> None:
+    world = WorldCore(load_map("fig5"), WorldOptions(mode="free", log_period_s=1.0), inc=1, now=0)
+    for now in (1.0, 2.0, 3.0):
+        world.poll(now)  # free mode: one log a period, ticks 1, 2, 3
+    assert [e.tick for e in world.drain_outbox()] == [1, 2, 3]
+    assert world.handle(LogRequest(seq=1, tick=2), 3.0).tick == 2
+    assert world.handle(LogRequest(seq=1, tick=4), 3.0) is None
+    assert world.handle(_log(1), 3.0) is None  # not a request
 
 
 async def test_a_monitor_fills_a_gap_in_the_log_in_tick_order(tmp_path: Path) -> None:

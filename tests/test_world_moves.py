@@ -22,7 +22,8 @@ from bus.schemas import (
 )
 from bus.transport import publish_message, query_messages, subscribe_messages
 from sim_world.maps import load_map
-from sim_world.world_node import MAX_LOCKSTEP_TEAM, MAX_REASON, WorldOptions, WorldServer
+from sim_world.world_core import MAX_LOCKSTEP_TEAM, MAX_REASON, WorldCore, WorldOptions
+from sim_world.world_node import WorldNode
 
 KEYS = KeySpace("t")
 # fig5's open top-left corner: robot 1 at (1, 1), robot 2 at (1, 3); (1, 2) between them and
@@ -43,7 +44,8 @@ class Team:
             tick_resend_s=0.05,
             tick_timeout_s=tick_timeout_s,
         )
-        self.server = WorldServer(bus.join("world"), KEYS, load_map("fig5"), options)
+        core = WorldCore(load_map("fig5"), options, inc=1, now=asyncio.get_running_loop().time())
+        self.server = WorldNode(bus.join("world"), KEYS, core)
         self.robots = robots
         self.robot = bus.join("robot")
         self.ticks: list[Tick] = []
@@ -112,9 +114,9 @@ async def test_the_next_tick_carries_the_outcome_of_a_reservation() -> None:
     (outcome,) = second.moved
     assert (outcome.robot, outcome.tick, outcome.granted, outcome.cell) == (1, 0, True, (2, 1))
     await team.close()
-    assert (outcome.obstacles, outcome.occupied) == team.server.world.sense(1)[1:]
-    assert team.server.world.positions[1] == (2, 1)
-    assert team.server.world.collisions == 0
+    assert (outcome.obstacles, outcome.occupied) == team.server.core.world.sense(1)[1:]
+    assert team.server.core.world.positions[1] == (2, 1)
+    assert team.server.core.world.collisions == 0
 
 
 @pytest.mark.asyncio
@@ -129,7 +131,7 @@ async def test_the_world_settles_a_contested_cell_as_the_robots_do() -> None:
     # the lowest id enters; the other stays where it is, and nothing was refused
     assert _outcomes(second) == {1: (True, between), 2: (True, STARTS[2])}
     await team.close()
-    assert team.server.world.collisions == 0
+    assert team.server.core.world.collisions == 0
 
 
 @pytest.mark.asyncio
@@ -153,7 +155,7 @@ async def test_a_reservation_after_its_tick_closed_is_not_applied_and_a_query_sa
     await team.tick(1)  # robot 1 was silent in tick 0: it closed after its deadline
     await team.reserve(_reserve(0, 2, START, (2, 1)))
     await asyncio.sleep(0.05)
-    assert team.server.world.positions[1] == START
+    assert team.server.core.world.positions[1] == START
     late = MoveRequest(robot=1, seq=3, tick=0, src=START, dst=(2, 1))
     replies = await query_messages(
         team.robot, KEYS.world_move(), late, timeout_s=1.0, drops=team.drops
@@ -181,7 +183,7 @@ async def test_a_repeated_reservation_is_applied_once_and_a_query_answered_alike
     )
     assert replies == list(second.moved)
     await team.close()
-    assert team.server.world.positions[1] == (2, 1)
+    assert team.server.core.world.positions[1] == (2, 1)
 
 
 def test_the_largest_lockstep_teams_tick_fits_the_payload_cap() -> None:
@@ -205,11 +207,10 @@ def test_the_largest_lockstep_teams_tick_fits_the_payload_cap() -> None:
     assert len(encode(tick)) <= MAX_PAYLOAD_BYTES
 
 
-@pytest.mark.asyncio
-async def test_a_lockstep_world_refuses_a_robot_beyond_its_team_size() -> None:
-    server = WorldServer(InProcBus().join(), KEYS, load_map("fig5"), WorldOptions(monitor_wait_s=0))
+def test_a_lockstep_world_refuses_a_robot_beyond_its_team_size() -> None:
+    core = WorldCore(load_map("fig5"), WorldOptions(monitor_wait_s=0), inc=1, now=0.0)
     for robot in range(1, MAX_LOCKSTEP_TEAM + 1):
-        server.world.positions[robot] = (robot, 0)  # bodies need not fit fig5 for this
-    reply = server.on_sense("", SenseRequest(robot=999, seq=1, start=START))
+        core.world.positions[robot] = (robot, 0)  # bodies need not fit fig5 for this
+    reply = core.handle(SenseRequest(robot=999, seq=1, start=START), 0.0)
     assert isinstance(reply, SenseReply)
     assert reply.error == f"a lockstep world takes at most {MAX_LOCKSTEP_TEAM} robots"

@@ -1,0 +1,557 @@
+"""The world's side of the team protocol as a pure state machine: `WorldCore`.
+
+Ground truth (a `World`: the map and every robot's body) behind the world's services, with no
+I/O, clock or randomness: messages and a clock value go in (`handle`, `on_alive`, `poll`),
+publications come out (`drain_outbox`: `Tick` and `WorldLog`), and `handle` returns a query's
+answer. The world process (`sim_world.world_node`) and the in-process scheduler
+(`sim_world.scheduler`) run this same code.
+
+- `world/sense` (`SenseRequest`): the 8 neighbours of the robot's cell; a robot's first query
+  places its body at its start, once the monitor watches (its liveliness token, id 0).
+- `world/move` (`MoveRequest`): one validated move; a retry is answered from memory, never
+  applied twice. Free mode moves this way; a lockstep robot asks when a tick did not tell it.
+- Lockstep, the clock (paper section 3.1, docs/design.md): once the team has joined, `Tick(t)`
+  goes out for the robots taking part, again every `tick_resend_s`, until each one's `Reserve`
+  of tick t is in or `tick_timeout_s` has passed (the silent are skipped; after
+  `presume_dead_after` such ticks in a row a robot is left out). The world then settles the
+  tick by the rule every robot applies to the same reservations (`settle_tick`), applies the
+  moves, publishes `Tick(t+1)` with every outcome (`Tick.moved`), then tick t's `WorldLog`.
+
+The clock's phases and their transitions are `WorldPhase` and `TRANSITIONS`.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import deque
+from dataclasses import dataclass
+from enum import Enum
+
+from agents.core.grid import Cell, RobotId
+from agents.core.priority import settle_tick
+from bus.options import option
+from bus.schemas import (
+    WORLD_ID,
+    LogRequest,
+    Message,
+    MoveReply,
+    MoveRequest,
+    Reserve,
+    RunResult,
+    SenseReply,
+    SenseRequest,
+    Tick,
+    WorldInfo,
+    WorldLog,
+)
+from sim_world.maps import GridMap
+from sim_world.world import World
+
+log = logging.getLogger("sweepteam.world")
+
+LOCKSTEP, FREE = "lockstep", "free"
+LOG_HISTORY = 4096  # ticks of `worldlog` kept for a monitor that missed some
+# Every Tick carries the outcome of each robot's move (at most ~260 bytes, reasons cut to
+# MAX_REASON characters): this many fit within the codec's 64 KiB cap.
+MAX_LOCKSTEP_TEAM = 200
+MAX_REASON = 64
+JOIN_POLL_S = 0.01  # while the team joins, the clock looks at it this often
+IDLE_POLL_S = 0.05  # with nobody to tick for, the clock looks again this often
+SOLO_START_S = 1.0  # no team size given: start this long after the wait began, once one joined
+REPORT_EVERY_S = 5.0  # "waiting for robots" at most this often
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class WorldOptions:
+    """The world's options, with their flags (`sweepteam world --help`)."""
+
+    mode: str = option(LOCKSTEP, "--mode", "how robots move", choices=(LOCKSTEP, FREE))
+    expected_robots: int = option(
+        0,
+        "--robots",
+        "lockstep: wait for this many robots before tick 0 (0: any)",
+        minimum=0,
+        metavar="N",
+    )
+    join_timeout_s: float = option(
+        60.0,
+        "--join-timeout",
+        "lockstep: longest wait for the team (s)",
+        positive=True,
+        metavar="S",
+    )
+    tick_timeout_s: float = option(
+        2.0,
+        "--tick-timeout",
+        "lockstep: skip a robot silent this long in a tick (s)",
+        positive=True,
+        metavar="S",
+    )
+    tick_resend_s: float = option(
+        0.25,
+        "--tick-resend",
+        "lockstep: re-publish the tick this often while waiting (s)",
+        positive=True,
+        metavar="S",
+    )
+    presume_dead_after: int = option(
+        2,
+        "--presume-dead-after",
+        "lockstep: ticks missed in a row before a robot is left out",
+        minimum=1,
+        metavar="N",
+    )
+    quiet_start_s: float = option(
+        3.0,
+        "--quiet-start",
+        "lockstep: start without the missing robots after this quiet (s)",
+        positive=True,
+        metavar="S",
+    )
+    max_ticks: int = option(
+        0, "--max-ticks", "stop the clock after this many ticks (0: never)", minimum=0, metavar="N"
+    )
+    log_period_s: float = option(
+        0.1,
+        "--log-period",
+        "free mode: publish the world's log this often (s)",
+        positive=True,
+        metavar="S",
+    )
+    # Robots are placed only once the monitor is watching, so that it sees every move from the
+    # first; after this long without a monitor they are placed anyway (0: do not wait).
+    monitor_wait_s: float = option(
+        60.0,
+        "--monitor-wait",
+        "place robots once a monitor watches; wait at most this (s)",
+        minimum=0,
+        metavar="S",
+    )
+
+
+class WorldPhase(Enum):
+    JOINING = "joining"  # lockstep: robots join; tick 0 waits for the team
+    TICKING = "ticking"  # lockstep: Tick t is out, the world waits for the reservations
+    IDLE = "idle"  # lockstep: nobody to tick for (all presumed dead, or our link is down)
+    FREE = "free"  # free mode: moves are queries; a WorldLog every log_period_s
+    DONE = "done"  # the run is over (a RunResult, max_ticks, the process stops): queries only
+
+
+# What the clock may go to from each phase (TICKING -> TICKING: the next tick).
+TRANSITIONS: dict[WorldPhase, frozenset[WorldPhase]] = {
+    WorldPhase.JOINING: frozenset({WorldPhase.TICKING, WorldPhase.IDLE, WorldPhase.DONE}),
+    WorldPhase.TICKING: frozenset({WorldPhase.TICKING, WorldPhase.IDLE, WorldPhase.DONE}),
+    WorldPhase.IDLE: frozenset({WorldPhase.TICKING, WorldPhase.IDLE, WorldPhase.DONE}),
+    WorldPhase.FREE: frozenset({WorldPhase.DONE}),
+    WorldPhase.DONE: frozenset(),
+}
+
+
+class WorldCore:
+    """The world of one run: `handle(msg, now)`, `on_alive`, `poll(now)`, `drain_outbox()`."""
+
+    def __init__(self, grid_map: GridMap, options: WorldOptions, *, inc: int, now: float) -> None:
+        self.grid_map = grid_map
+        self.options = options
+        self.lockstep = options.mode == LOCKSTEP
+        self.world = World(grid_map.free, {}, lockstep=self.lockstep)
+        self.inc = inc  # a restarted world's ticks are told apart by it
+        self.phase = WorldPhase.JOINING if self.lockstep else WorldPhase.FREE
+        self.tick = 0
+        self.starts: dict[RobotId, Cell] = {}
+        self.dead: set[RobotId] = set()
+        self.ticks_per_s = 0.0
+        self._seq = 0
+        self._outbox: list[Message] = []
+        # the answered-request memory: robot -> (inc, seq, our reply) of its last move
+        self._last_reply: dict[RobotId, tuple[int, int, MoveReply]] = {}
+        self._missed: dict[RobotId, int] = {}  # lockstep: ticks missed in a row
+        # this tick's reservations, who we still wait for, the outcomes for the next Tick
+        self._proposals: dict[RobotId, Reserve] = {}
+        self._waiting: set[RobotId] = set()
+        self._moved: dict[RobotId, MoveReply] = {}
+        # this tick's log, and the logs kept for `logreq`
+        self._moves: list[tuple[int, int, int, int, int]] = []
+        self._refused: list[tuple[int, int, int, int, int]] = []
+        self._reasons: list[str] = []
+        self._logged: deque[WorldLog] = deque(maxlen=LOG_HISTORY)
+        # the clock (all in the `now` values passed in)
+        self._created = self._join_started = self._last_join = self._last_report = now
+        self._clock_start = now
+        self._clock_started = False
+        self._first_tick = 0
+        self._tick_msg: Tick | None = None
+        self._tick_deadline = self._resend_at = 0.0
+        self._due = now if self.lockstep else now + options.log_period_s
+        self._monitor_seen = False  # latched: a monitor's liveliness token appeared once
+        self._monitor_wait_reported = False
+
+    # -- the interface --------------------------------------------------------------------------
+
+    def handle(self, msg: Message, now: float) -> Message | None:
+        """Take one message in; a query's answer (None: no answer, or not a query)."""
+        if isinstance(msg, Reserve):
+            self._on_reserve(msg, now)
+        elif isinstance(msg, MoveRequest):
+            return self._on_move(msg, now)
+        elif isinstance(msg, SenseRequest):
+            return self._on_sense(msg, now)
+        elif isinstance(msg, LogRequest):
+            return next((e for e in reversed(self._logged) if e.tick == msg.tick), None)
+        elif isinstance(msg, RunResult):
+            self._finish()
+        return None
+
+    def on_alive(self, robot: RobotId, alive: bool, now: float) -> None:
+        """A liveliness token appeared or vanished (robot id 0 is the monitor's)."""
+        if robot == WORLD_ID:
+            if alive and not self._monitor_seen:
+                self._monitor_seen = True
+                log.info("the monitor is watching: robots may join")
+            return
+        log.info("liveliness: robot %d %s", robot, "alive" if alive else "gone")
+        if alive:
+            self.dead.discard(robot)
+        else:
+            self.dead.add(robot)
+            self._waiting.discard(robot)
+            self._maybe_close_tick(now)
+
+    def poll(self, now: float) -> None:
+        """Advance on the clock alone: start the clock, re-send a Tick, skip the silent."""
+        if self.phase is WorldPhase.JOINING:
+            self._poll_joining(now)
+        elif self.phase is WorldPhase.TICKING:
+            if now >= self._tick_deadline:
+                self._skip_silent()
+                self._close_tick(now)
+            elif now >= self._resend_at and self._tick_msg is not None:
+                self._outbox.append(self._tick_msg)
+                self._resend_at = now + self.options.tick_resend_s
+        elif self.phase is WorldPhase.IDLE:
+            if now >= self._due:
+                self._start_tick(now)
+        elif self.phase is WorldPhase.FREE and now >= self._due:
+            self.tick += 1
+            self._outbox.append(self._log_entry(now))
+            self._due = now + self.options.log_period_s
+
+    def next_deadline(self) -> float | None:
+        """When `poll` has something to do next (None: only a message can change anything)."""
+        if self.phase is WorldPhase.TICKING:
+            return min(self._resend_at, self._tick_deadline)
+        return None if self.phase is WorldPhase.DONE else self._due
+
+    def drain_outbox(self) -> list[Message]:
+        """What to publish, in order: `Tick` on world/tick, `WorldLog` on world/log."""
+        out, self._outbox = self._outbox, []
+        return out
+
+    def close(self) -> None:
+        """The process stops: so does the clock."""
+        self._finish()
+
+    def participants(self) -> tuple[RobotId, ...]:
+        return tuple(sorted(r for r in self.world.positions if r not in self.dead))
+
+    def info(self) -> WorldInfo:
+        """What the world is (`world/info`), never the map itself."""
+        return WorldInfo(
+            seq=self._next_seq(),
+            map_name=self.grid_map.name,
+            map_source=self.grid_map.source,
+            shape=self.world.shape,
+            mode=self.options.mode,
+            tick=self.tick,
+            robots=tuple(sorted(self.world.positions)),
+            expected_robots=self.options.expected_robots,
+            starts=tuple((r, c[0], c[1]) for r, c in sorted(self.starts.items())),
+        )
+
+    # -- phases ---------------------------------------------------------------------------------
+
+    def _enter(self, phase: WorldPhase) -> None:
+        if phase not in TRANSITIONS[self.phase]:
+            raise AssertionError(f"world clock: no transition {self.phase} -> {phase}")
+        self.phase = phase
+
+    def _finish(self) -> None:
+        if self.phase is not WorldPhase.DONE:
+            self._enter(WorldPhase.DONE)
+            self._waiting.clear()
+
+    def _poll_joining(self, now: float) -> None:
+        joined, expected = len(self.world.positions), self.options.expected_robots
+        start = False
+        if expected and joined >= expected:
+            start = True
+        elif expected and joined and now - self._last_join > self.options.quiet_start_s:
+            log.warning(
+                "starting with %d of %d robots (no one joined for %.0f s)",
+                joined,
+                expected,
+                self.options.quiet_start_s,
+            )
+            start = True
+        elif not expected and joined and now - self._join_started > SOLO_START_S:
+            start = True
+        elif now - self._join_started > self.options.join_timeout_s:
+            log.warning(
+                "starting with %d robots: join wait of %.0f s is over",
+                joined,
+                self.options.join_timeout_s,
+            )
+            start = joined > 0
+            self._join_started = now  # nobody: wait (and report) again
+        if start:
+            self._clock_started = True
+            self._clock_start = now
+            self._first_tick = self.tick
+            self._start_tick(now)
+            return
+        if now - self._last_report > REPORT_EVERY_S:
+            self._last_report = now
+            log.info("waiting for robots: %d of %s joined", joined, expected or "?")
+        self._due = now + JOIN_POLL_S
+
+    def _start_tick(self, now: float, last_log: WorldLog | None = None) -> None:
+        """Publish Tick(tick) for the robots taking part, then `last_log`: the robots are on
+        their way before the monitor's log goes out."""
+        if self.options.max_ticks and self.tick >= self.options.max_ticks:
+            self._outbox.extend([last_log] if last_log else [])
+            self._finish()
+            return
+        robots = self.participants()
+        if not robots:  # nobody to tick for: look again later, do not spin
+            self._outbox.extend([last_log] if last_log else [])
+            self._enter(WorldPhase.IDLE)
+            self._due = now + IDLE_POLL_S
+            return
+        self._enter(WorldPhase.TICKING)
+        self._waiting = set(robots)
+        self._tick_msg = Tick(
+            robot=WORLD_ID,
+            seq=self._next_seq(),
+            inc=self.inc,
+            tick=self.tick,
+            robots=robots,
+            moved=tuple(reply for _, reply in sorted(self._moved.items())),
+        )
+        self._moved = {}
+        self._outbox.append(self._tick_msg)
+        self._outbox.extend([last_log] if last_log else [])
+        self._tick_deadline = now + self.options.tick_timeout_s
+        self._resend_at = now + self.options.tick_resend_s
+
+    def _maybe_close_tick(self, now: float) -> None:
+        if self.phase is WorldPhase.TICKING and not self._waiting:
+            self._close_tick(now)
+
+    def _skip_silent(self) -> None:
+        """The tick's deadline: the silent are skipped; an application heartbeat is missed."""
+        log.warning("tick %d: skipping silent robots %s", self.tick, sorted(self._waiting))
+        for robot in self._waiting:
+            self._missed[robot] = self._missed.get(robot, 0) + 1
+            if self._missed[robot] >= self.options.presume_dead_after:
+                log.warning("robot %d missed %d ticks: presumed dead", robot, self._missed[robot])
+                self.dead.add(robot)
+        self._waiting.clear()
+
+    def _close_tick(self, now: float) -> None:
+        self._settle_tick()
+        last_log = self._log_entry(now)
+        self.world.end_tick()
+        self.tick += 1
+        elapsed = now - self._clock_start
+        self.ticks_per_s = (self.tick - self._first_tick) / elapsed if elapsed > 0 else 0.0
+        self._start_tick(now, last_log)
+
+    # -- sensing and placing --------------------------------------------------------------------
+
+    def _on_sense(self, msg: SenseRequest, now: float) -> SenseReply | None:
+        if not self._clock_started and msg.tick >= self.tick:
+            self.tick = msg.tick + 1  # a restarted world continues the team's clock
+        placed = msg.robot in self.world.positions
+        if not placed and not self._monitor_ready(now):
+            return None  # no answer yet: the robot asks again (a bounded, reported wait)
+        error = "" if placed else self._place(msg, now)
+        if error:
+            return SenseReply(
+                robot=msg.robot,
+                seq=self._next_seq(),
+                cell=msg.start or (0, 0),
+                obstacles=(),
+                shape=self.world.shape,
+                tick=self.tick,
+                error=error,
+            )
+        if msg.robot in self.dead:
+            log.info("robot %d is back", msg.robot)
+        self.dead.discard(msg.robot)
+        self._missed.pop(msg.robot, None)
+        cell, obstacles, occupied = self.world.sense(msg.robot)
+        return SenseReply(
+            robot=msg.robot,
+            seq=self._next_seq(),
+            cell=cell,
+            obstacles=obstacles,
+            occupied=occupied,
+            shape=self.world.shape,
+            tick=self.tick,
+        )
+
+    def _place(self, msg: SenseRequest, now: float) -> str:
+        """Put a joining robot's body at its start; why not, in one line ("" when placed)."""
+        if msg.start is None:
+            return f"robot {msg.robot} is unknown to the world and gave no start cell"
+        if self.lockstep and len(self.world.positions) >= MAX_LOCKSTEP_TEAM:
+            return f"a lockstep world takes at most {MAX_LOCKSTEP_TEAM} robots"
+        try:
+            self.world.place(msg.robot, msg.start)
+        except ValueError as err:
+            return str(err)
+        self.starts.setdefault(msg.robot, msg.start)
+        log.info("robot %d joined at %s", msg.robot, msg.start)
+        self._last_join = now
+        return ""
+
+    def _monitor_ready(self, now: float) -> bool:
+        """May robots be placed? Once a monitor watches, or its wait is over (both latch)."""
+        if self._monitor_seen:
+            return True
+        wait_s = self.options.monitor_wait_s
+        if wait_s > 0 and now - self._created <= wait_s:
+            if not self._monitor_wait_reported:
+                self._monitor_wait_reported = True
+                log.warning("a robot asks to join: waiting for the monitor (up to %.0f s)", wait_s)
+            return False
+        if wait_s > 0:
+            log.warning("no monitor after %.0f s: placing robots anyway", wait_s)
+        self._monitor_seen = True
+        return True
+
+    # -- moving ---------------------------------------------------------------------------------
+
+    def _on_move(self, msg: MoveRequest, now: float) -> MoveReply:
+        cached = self._answered(msg.robot, msg.inc, msg.seq, msg.tick)
+        if cached is not None:
+            return cached  # a retried request: same answer, applied once
+        granted, reason = self._apply(msg)
+        reply = self._reply(msg, granted=granted, reason=reason)
+        if self.lockstep:
+            self._waiting.discard(msg.robot)
+            self._maybe_close_tick(now)
+        return reply
+
+    def _on_reserve(self, msg: Reserve, now: float) -> None:
+        """Lockstep: a robot's proposal for this tick (a copy of one we have is dropped)."""
+        if msg.tick == self.tick and msg.robot in self._waiting:
+            self._proposals[msg.robot] = msg
+            self._waiting.discard(msg.robot)
+            self._maybe_close_tick(now)
+
+    def _answered(self, robot: RobotId, inc: int, seq: int, tick: int) -> MoveReply | None:
+        """Our last reply to `robot` if it answers this move already: the same request again
+        (`inc`, `seq`), or in lockstep any move of that robot's in a tick we settled it for."""
+        cached = self._last_reply.get(robot)
+        if cached is None or cached[0] != inc:
+            return None
+        if cached[1] == seq or (self.lockstep and cached[2].tick == tick):
+            return cached[2]
+        return None
+
+    def _settle_tick(self) -> None:
+        """Apply the tick's moves as the robots settle them: the same rule on the same
+        reservations (robots that were silent stand where they are). Each outcome is sensed once
+        every move is made, so what a robot senses does not depend on the order they were made
+        in. A robot whose move of this tick was already asked for by query keeps that answer."""
+        proposals = {
+            r: res
+            for r, res in self._proposals.items()
+            if self._answered(r, res.inc, res.seq, res.tick) is None
+        }
+        self._proposals = {}
+        positions = {r: res.cell for r, res in proposals.items()}
+        positions.update(self.world.positions)  # where they are, not where they say
+        _, granted = settle_tick(positions, proposals)
+        moves = [
+            MoveRequest(
+                robot=robot,
+                seq=res.seq,
+                inc=res.inc,
+                tick=res.tick,
+                src=res.cell,
+                dst=granted.get(robot),
+            )
+            for robot, res in sorted(proposals.items())
+        ]
+        verdicts = [self._apply(move) for move in moves]
+        for move, (ok, reason) in zip(moves, verdicts, strict=True):
+            self._moved[move.robot] = self._reply(move, granted=ok, reason=reason)
+
+    def _apply(self, msg: MoveRequest) -> tuple[bool, str]:
+        """Check and make one move: (granted, why not)."""
+        if msg.robot not in self.world.positions:  # world restarted: take the robot's word
+            try:
+                self.world.place(msg.robot, msg.src)
+                self.starts.setdefault(msg.robot, msg.src)
+            except ValueError as err:
+                return False, f"unknown robot: {err}"
+        if self.lockstep and msg.tick != self.tick:
+            return False, f"stale tick {msg.tick} (now {self.tick})"
+        if self.lockstep and msg.robot in self.dead:
+            return False, "presumed dead: rejoin first"
+        self._missed.pop(msg.robot, None)
+        src = self.world.positions[msg.robot]
+        outcome = self.world.move(msg.robot, msg.dst)
+        if msg.dst is not None and msg.dst != src:
+            entry = (msg.robot, src[0], src[1], msg.dst[0], msg.dst[1])
+            if outcome.granted:
+                self._moves.append(entry)
+            else:
+                self._refused.append(entry)
+                self._reasons.append(outcome.reason)
+                log.warning(
+                    "refused move of robot %d %s -> %s: %s", msg.robot, src, msg.dst, outcome.reason
+                )
+        return outcome.granted, outcome.reason
+
+    def _reply(self, msg: MoveRequest, *, granted: bool, reason: str) -> MoveReply:
+        cell, obstacles, occupied = (
+            self.world.sense(msg.robot) if msg.robot in self.world.positions else (msg.src, (), ())
+        )
+        reply = MoveReply(
+            robot=msg.robot,
+            seq=self._next_seq(),
+            tick=msg.tick,
+            granted=granted,
+            cell=cell,
+            reason=reason[:MAX_REASON],
+            obstacles=obstacles,
+            occupied=occupied,
+        )
+        self._last_reply[msg.robot] = (msg.inc, msg.seq, reply)
+        return reply
+
+    # -- the log --------------------------------------------------------------------------------
+
+    def _log_entry(self, now: float) -> WorldLog:
+        """This tick's moves (applied and refused) and the positions after them."""
+        entry = WorldLog(
+            seq=self._next_seq(),
+            inc=self.inc,
+            tick=self.tick,
+            moves=tuple(self._moves),
+            refused=tuple(self._refused),
+            reasons=tuple(self._reasons),
+            refusals=self.world.collisions,
+            positions=tuple((r, c[0], c[1]) for r, c in sorted(self.world.positions.items())),
+            elapsed_s=round(now - self._clock_start, 6),
+        )
+        self._moves, self._refused, self._reasons = [], [], []
+        self._logged.append(entry)
+        return entry
+
+    def _next_seq(self) -> int:
+        self._seq += 1
+        return self._seq
