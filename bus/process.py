@@ -23,6 +23,16 @@ from pathlib import Path
 from bus.keys import KeySpace
 from bus.options import OptionError
 from bus.transport import Transport, TransportError
+from bus.zenoh_security import (
+    MTLS,
+    NONE,
+    SECURITY_MODES,
+    Security,
+    SecurityError,
+    client_tls,
+    common_name,
+    security_notes,
+)
 
 EXIT_BUG = 1
 EXIT_BAD_INPUT = 2
@@ -77,7 +87,45 @@ def add_bus_flags(p: argparse.ArgumentParser) -> None:
         default=None,
         help="default: client when --connect is given, else peer",
     )
+    p.add_argument(
+        "--security",
+        choices=SECURITY_MODES,
+        default=NONE,
+        help="none (default; plain connections, for loopback) or mtls (TLS, a certificate per "
+        "process, the router's access control; docs/security.md)",
+    )
+    p.add_argument(
+        "--pki",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="with --security mtls: the team's certificates (`sweepteam pki init`)",
+    )
     p.add_argument("--log-level", default="WARNING", help="DEBUG, INFO, WARNING (default), ERROR")
+
+
+def bus_security(args: argparse.Namespace, name: str) -> Security:
+    """The process's `Security` from --security and --pki, checked against its endpoints; with
+    mtls its certificate is the one of its role (the last word of `name`), or robot-<--id>.
+
+    Raises NodeError (one line) when it cannot work."""
+    mode = getattr(args, "security", NONE)
+    zenoh_mode = args.zenoh_mode or ("client" if args.connect else "peer")
+    try:
+        cert = ""
+        if mode == MTLS:
+            robot = getattr(args, "id", None)
+            cert = (
+                common_name("robot", robot) if robot is not None else common_name(name.split()[-1])
+            )
+        security = Security(mode, getattr(args, "pki", None), cert)
+        security.check_endpoints([*args.connect, *args.listen], zenoh_mode=zenoh_mode)
+        security.check_files()
+    except SecurityError as err:
+        raise NodeError(str(err)) from None
+    for line in security_notes(security, listen=args.listen, zenoh_mode=zenoh_mode):
+        print(f"{name}: {line}", file=sys.stderr, flush=True)
+    return security
 
 
 def parse_cell(text: str, what: str) -> tuple[int, int]:
@@ -180,6 +228,7 @@ async def _main(args: argparse.Namespace, body: NodeBody, keys: KeySpace, name: 
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
     mode = args.zenoh_mode or ("client" if args.connect else "peer")
+    security = bus_security(args, name)
     started = time.monotonic()
     reported = 0.0
     while True:
@@ -190,6 +239,7 @@ async def _main(args: argparse.Namespace, body: NodeBody, keys: KeySpace, name: 
                 listen=args.listen,
                 config_file=args.zenoh_config,
                 name=name,
+                settings=client_tls(security),
             )
             break
         except ValueError as err:

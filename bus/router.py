@@ -7,8 +7,12 @@ In production a real ``zenohd`` can take its place; nothing else changes.
 Run it on its own::
 
     python -m bus.router --listen tcp/127.0.0.1:7447 [--listen ...] [--config router.json5]
+    python -m bus.router --listen tls/0.0.0.0:7447 --security mtls --pki pki/ [--namespace NS]
 
 It prints ``router listening on <endpoints>`` once ready and exits cleanly on SIGINT/SIGTERM.
+With ``--security mtls`` it accepts only clients with a certificate of the team's CA and applies
+the access control generated from the PKI's roster for the team `--namespace`
+(bus/zenoh_security.py).
 """
 
 from __future__ import annotations
@@ -19,17 +23,28 @@ import contextlib
 import signal
 import socket
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import zenoh
 
 from bus.transport import TransportError
+from bus.zenoh_security import (
+    MTLS,
+    NONE,
+    SECURITY_MODES,
+    Security,
+    SecurityError,
+    router_tls,
+    security_notes,
+)
 from bus.zenoh_transport import build_config, open_session
 
 __all__ = ["DEFAULT_LISTEN", "free_tcp_port", "main", "open_router", "run_router"]
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+DEFAULT_LISTEN_TLS = "tls/127.0.0.1:7447"
 
 
 def free_tcp_port(host: str = "127.0.0.1") -> int:
@@ -44,15 +59,21 @@ def open_router(
     *,
     config_file: str | Path | None = None,
     scouting_multicast: bool | None = False,
+    settings: Mapping[str, Any] | None = None,
 ) -> zenoh.Session:
-    """A Zenoh session in router mode listening on `listen` (blocking; close it when done).
+    """A Zenoh session in router mode listening on `listen` (blocking; close it when done);
+    `settings` as in `build_config` (TLS and access control: `bus.zenoh_security.router_tls`).
 
     Raises TransportError when Zenoh cannot listen (e.g. the port is taken).
     """
     if not listen and config_file is None:
         raise ValueError("a router needs at least one listen endpoint")
     config = build_config(
-        mode="router", listen=listen, config_file=config_file, scouting_multicast=scouting_multicast
+        mode="router",
+        listen=listen,
+        config_file=config_file,
+        scouting_multicast=scouting_multicast,
+        settings=settings,
     )
     return open_session(config, what=f"router listening on {list(listen)}")
 
@@ -63,9 +84,12 @@ async def run_router(
     stop: asyncio.Event,
     config_file: str | Path | None = None,
     on_ready: Callable[[zenoh.Session], None] | None = None,
+    settings: Mapping[str, Any] | None = None,
 ) -> None:
     """Run a router until `stop` is set; open and close happen in worker threads."""
-    session = await asyncio.to_thread(open_router, listen, config_file=config_file)
+    session = await asyncio.to_thread(
+        open_router, listen, config_file=config_file, settings=settings
+    )
     try:
         if on_ready is not None:
             on_ready(session)
@@ -85,10 +109,38 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         help=f"endpoint to listen on, repeatable (default {DEFAULT_LISTEN})",
     )
     parser.add_argument("--config", metavar="FILE", help="a zenoh json5 config file")
+    parser.add_argument(
+        "--security",
+        choices=SECURITY_MODES,
+        default=NONE,
+        help="none (default; plain connections, for loopback) or mtls (clients need a "
+        "certificate of the team CA; access control from the roster)",
+    )
+    parser.add_argument(
+        "--pki", type=Path, default=None, metavar="DIR", help="with --security mtls: the team's PKI"
+    )
+    parser.add_argument(
+        "--namespace",
+        default="sweepteam",
+        help="with --security mtls: the team whose keys the access control covers",
+    )
     return parser.parse_args(argv)
 
 
-async def _serve(listen: list[str], config_file: str | None) -> None:
+def router_security(args: argparse.Namespace, listen: Sequence[str]) -> dict[str, Any]:
+    """The router's TLS and access control settings from its flags (empty with none), after
+    printing the start notes; SecurityError (one line) when they cannot work."""
+    security = Security(args.security, args.pki, "router" if args.security == MTLS else "")
+    security.check_endpoints(listen, zenoh_mode="router")
+    security.check_files()
+    for line in security_notes(security, listen=listen, zenoh_mode="router"):
+        print(f"router: {line}", file=sys.stderr, flush=True)
+    return router_tls(security, args.namespace)
+
+
+async def _serve(
+    listen: list[str], config_file: str | None, settings: Mapping[str, Any] | None = None
+) -> None:
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -98,15 +150,17 @@ async def _serve(listen: list[str], config_file: str | None) -> None:
         where = " ".join(listen) if listen else f"the endpoints of {config_file}"
         print(f"router listening on {where}", flush=True)
 
-    await run_router(listen, stop=stop, config_file=config_file, on_ready=ready)
+    await run_router(listen, stop=stop, config_file=config_file, on_ready=ready, settings=settings)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parse_args(argv)
-    listen = args.listen or ([] if args.config else [DEFAULT_LISTEN])
+    default = DEFAULT_LISTEN_TLS if args.security == MTLS else DEFAULT_LISTEN
+    listen = args.listen or ([] if args.config else [default])
     try:
-        asyncio.run(_serve(listen, args.config))
-    except (TransportError, ValueError) as exc:
+        settings = router_security(args, listen)
+        asyncio.run(_serve(listen, args.config, settings))
+    except (TransportError, SecurityError, ValueError) as exc:
         print(f"router: {exc}", file=sys.stderr)
         return 2
     return 0

@@ -35,7 +35,7 @@ import asyncio
 import inspect
 import json
 import logging
-from collections.abc import Awaitable, Sequence
+from collections.abc import Awaitable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal, NoReturn
 
@@ -71,8 +71,10 @@ def build_config(
     listen: Sequence[str] = (),
     config_file: str | Path | None = None,
     scouting_multicast: bool | None = False,
+    settings: Mapping[str, Any] | None = None,
 ) -> zenoh.Config:
-    """A Zenoh config: `config_file` (json5) if given, then our overrides (module docstring)."""
+    """A Zenoh config: `config_file` (json5) if given, then our overrides (module docstring),
+    then `settings` (config key -> value, e.g. TLS and access control from bus.zenoh_security)."""
     if mode is not None and mode not in _MODES:
         raise ValueError(f"zenoh mode must be one of {_MODES}, not {mode!r}")
     for what, endpoints in (("connect", connect), ("listen", listen)):
@@ -105,6 +107,8 @@ def build_config(
         insert("scouting/multicast/enabled", scouting_multicast)
     if not scouting_multicast and not is_set("scouting/delay"):
         insert("scouting/delay", 0)
+    for key, value in (settings or {}).items():
+        insert(key, value)
     return config
 
 
@@ -133,6 +137,7 @@ async def open_zenoh(
     config_file: str | Path | None = None,
     scouting_multicast: bool | None = False,
     name: str | None = None,
+    settings: Mapping[str, Any] | None = None,
 ) -> ZenohTransport:
     """Open a Zenoh session (in a worker thread) bound to the running loop.
 
@@ -147,6 +152,7 @@ async def open_zenoh(
         listen=listen,
         config_file=config_file,
         scouting_multicast=scouting_multicast,
+        settings=settings,
     )
     loop = asyncio.get_running_loop()
     what = f"mode={mode or 'from config'}, connect={list(connect)}, listen={list(listen)}"

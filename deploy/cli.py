@@ -82,7 +82,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="how world, monitor and robots join the router (default client: all traffic via it)",
     )
     p.add_argument("--timeout", type=float, default=600.0, help="give up after this many seconds")
+    p.add_argument(
+        "--security",
+        choices=("none", "mtls"),
+        default="none",
+        help="mtls: a throw-away PKI in OUT/pki, TLS and the router's access control",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress and no summary line")
+    _add_pki_parser(sub)
 
     for name, what in NODE_COMMANDS.items():
         sub.add_parser(name, help=what, add_help=False)
@@ -137,6 +144,49 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     _add_experiment_parser(sub)
     return parser
+
+
+def _add_pki_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("pki", help="the team's certificates for --security mtls")
+    pki = p.add_subparsers(dest="pki_command", required=True, parser_class=_Parser)
+    q = pki.add_parser("init", help="a team CA and one key + certificate per process")
+    q.add_argument("--robots", type=int, required=True, help="robots 1..N get a certificate")
+    q.add_argument("--out", type=Path, default=Path("pki"), help="directory (default pki/)")
+    q.add_argument(
+        "--router-host",
+        action="append",
+        default=[],
+        metavar="HOST",
+        help="a name or IP clients reach the router by, besides localhost (repeatable)",
+    )
+    q.add_argument("--days", type=int, default=365, help="validity (default 365 days)")
+    q.add_argument("--force", action="store_true", help="replace a PKI already in --out")
+
+
+def _cmd_pki(args: argparse.Namespace) -> int:
+    from deploy.pki import PkiError, issue_pki
+
+    if args.robots < 1:
+        raise UsageError(
+            f"sweepteam pki init: error: --robots must be at least 1, got {args.robots}"
+        )
+    try:
+        issued = issue_pki(
+            args.out,
+            range(1, args.robots + 1),
+            router_hosts=args.router_host,
+            days=args.days,
+            force=args.force,
+        )
+    except PkiError as err:
+        print(f"sweepteam pki init: error: {err}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    robots = f"robot-1..robot-{args.robots}" if args.robots > 1 else "robot-1"
+    print(
+        f"pki: a team CA and {len(issued.names) - 1} certificates (router, world, monitor, "
+        f"{robots}, observer) in {issued.out}; keep {issued.out / 'ca.key'} off the team's machines"
+    )
+    return EXIT_COMPLETE
 
 
 def _add_experiment_parser(sub: argparse._SubParsersAction) -> None:
@@ -433,6 +483,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         strategy=args.strategy,
         zenoh_config=args.zenoh_config,
         zenoh_mode=args.zenoh_mode,
+        security=args.security,
     )
     if args.namespace:
         config.namespace = args.namespace
@@ -527,6 +578,7 @@ _COMMANDS = {
     "check": _cmd_check,
     "faults": _cmd_faults,
     "experiment": _cmd_experiment,
+    "pki": _cmd_pki,
 }
 
 if __name__ == "__main__":

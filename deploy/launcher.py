@@ -45,17 +45,19 @@ from sim_world.world_node import MAX_LOCKSTEP_TEAM
 STOP_GRACE_S = 2.0
 
 
-def check_listen(endpoint: str) -> str:
+def check_listen(endpoint: str, security: str = "none") -> str:
     """`endpoint` if the router can listen there and we can tell when it does: `tcp/HOST:PORT`
-    or `unixsock-stream/PATH`; else ConfigError naming what is wrong."""
+    or `unixsock-stream/PATH`, `tls/HOST:PORT` with mtls; else ConfigError naming the problem."""
     protocol, _, address = endpoint.partition("/")
-    if protocol == "unixsock-stream" and address:
+    mtls = security == "mtls"
+    if protocol == "unixsock-stream" and address and not mtls:
         return endpoint
-    if protocol == "tcp":
+    if protocol == ("tls" if mtls else "tcp"):
         host, _, port = address.rpartition(":")
         if host and port.isdigit() and 0 < int(port) < 65536:
             return endpoint
-    raise ConfigError(f"--listen {endpoint!r}: expected tcp/HOST:PORT or unixsock-stream/PATH")
+    shown = "tls/HOST:PORT" if mtls else "tcp/HOST:PORT or unixsock-stream/PATH"
+    raise ConfigError(f"--listen {endpoint!r}: expected {shown}")
 
 
 @dataclass(slots=True)
@@ -118,10 +120,16 @@ class TeamConfig:
     robot_args: dict[int, list[str]] = field(default_factory=dict)
     robot_connect: dict[int, str] = field(default_factory=dict)
     start_gap_s: float = 0.0  # pause between starting one role and the next (a late router, say)
+    # none, or mtls: a throw-away PKI in <out>/pki, TLS and the router's access control
+    security: str = "none"
 
     def __post_init__(self) -> None:
+        if self.security not in ("none", "mtls"):
+            raise ConfigError(f"--security must be none or mtls, not {self.security!r}")
+        if self.security == "mtls" and self.zenoh_mode == "peer":
+            raise ConfigError("--security mtls needs client mode: peers talk past the router's ACL")
         if self.listen is not None:
-            check_listen(self.listen)
+            check_listen(self.listen, self.security)
         robots = len(self.scenario.starts)
         if self.mode == "lockstep" and robots > MAX_LOCKSTEP_TEAM:
             raise ConfigError(
@@ -136,7 +144,10 @@ class Team:
     def __init__(self, config: TeamConfig) -> None:
         self.config = config
         self.out_dir = config.out_dir
-        self.listen = config.listen or f"tcp/127.0.0.1:{free_tcp_port()}"
+        protocol = "tls" if config.security == "mtls" else "tcp"
+        self.listen = config.listen or f"{protocol}/127.0.0.1:{free_tcp_port()}"
+        self.pki = config.out_dir / "pki" if config.security == "mtls" else None
+        self.pki_issue_s = 0.0  # how long issuing the throw-away PKI took
         self.keys = KeySpace(config.namespace)
         self.processes: list[ProcessInfo] = []
         self._observer: Transport | None = None
@@ -159,7 +170,28 @@ class Team:
             args += ["--zenoh-config", self.config.zenoh_config]
         if self.config.zenoh_mode:
             args += ["--zenoh-mode", self.config.zenoh_mode]
-        return args
+        return args + self._security_args()
+
+    def _security_args(self) -> list[str]:
+        return [] if self.pki is None else ["--security", "mtls", "--pki", str(self.pki)]
+
+    def client_settings(self, name: str = "observer") -> dict:
+        """Zenoh settings for a client of this team holding certificate `name` (with mtls;
+        empty otherwise): pass them to `open_zenoh(settings=...)`."""
+        from bus.zenoh_security import Security, client_tls
+
+        return {} if self.pki is None else client_tls(Security("mtls", self.pki, name))
+
+    def issue_pki(self) -> None:
+        """With mtls: a throw-away PKI for this team in <out>/pki (replacing an earlier one)."""
+        if self.pki is None:
+            return
+        from deploy.pki import issue_pki
+
+        started = time.perf_counter()
+        robots = range(1, len(self.config.scenario.starts) + 1)
+        issue_pki(self.pki, robots, days=2, force=True)
+        self.pki_issue_s = time.perf_counter() - started
 
     def _robot_argv(self, robot: int, start: tuple[int, int] | None) -> list[str]:
         c = self.config
@@ -196,6 +228,8 @@ class Team:
         router = [c.python, "-m", "bus.router", "--listen", self.listen]
         if c.zenoh_config:
             router += ["--config", c.zenoh_config]
+        if self.pki is not None:
+            router += [*self._security_args(), "--namespace", c.namespace]
         world = [
             c.python,
             "-m",
@@ -280,6 +314,7 @@ class Team:
     async def start(self, order: list[str] | None = None) -> None:
         """Start every process; `order` (roles, e.g. ["robot", "monitor", "world", "router"])
         scrambles the start order to prove that nobody depends on it."""
+        self.issue_pki()
         plan = self.planned()
         roles = order or ["router", "world", "monitor", "robot"]
         for i, role in enumerate(roles):
@@ -319,7 +354,10 @@ class Team:
         for _ in range(100):
             try:
                 self._observer = await open_zenoh(
-                    mode="client", connect=[self.listen], name="launcher"
+                    mode="client",
+                    connect=[self.listen],
+                    name="launcher",
+                    settings=self.client_settings("observer"),
                 )
                 break
             except Exception:  # the router may still be coming up (scrambled order)

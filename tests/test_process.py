@@ -117,5 +117,9 @@ def test_run_node_exits_1_with_one_line_when_the_body_has_a_bug(
 
     assert run_node(args, body, name="sweepteam test") == 1
     err = capsys.readouterr().err.strip().splitlines()
+    assert err[0].startswith("sweepteam test: security none:")  # said once at start
+    err = err[1:]
     assert len(err) == 1
-    assert err[0].startswith("sweepteam test: internal error: ZeroDivisionError: division by zero (")
+    assert err[0].startswith(
+        "sweepteam test: internal error: ZeroDivisionError: division by zero ("
+    )
