@@ -1,31 +1,36 @@
-"""The wire codec: messages of `bus.schemas` to msgpack bytes and back (DESIGN.md section 5).
+"""The wire codec: messages of `bus.schemas` to msgpack bytes and back, with msgspec.
 
-This is the only module that imports msgpack.
-
-Wire format
------------
-A payload is one msgpack map with string keys:
-
-- ``t``: the message class's ``TAG`` (never renamed);
-- ``v``: the schema version, an int; this codec writes ``SCHEMA_VERSION`` (1);
-- one entry per dataclass field, by field name. Cells are 2-element int arrays, tuples are
-  arrays, ``None`` is nil, floats are floats (an int is accepted where a float is expected).
-  A message inside a message (a Tick's `moved` outcomes) is the same map it would be on its
-  own, ``t`` and ``v`` included. No numpy scalars, no bin, no ext types.
+Wire format (README, "Wire contract")
+-------------------------------------
+A payload is one msgpack map with string keys: ``t``, the message class's ``TAG`` (never
+renamed); ``v``, the schema version (this codec writes ``SCHEMA_VERSION``, 1); then one entry
+per field, by name, in the order of the class. Cells are 2-element int arrays, tuples are
+arrays, ``None`` is nil, floats are float64 (an int is accepted where a float is expected). A
+message inside a message (a Tick's `moved` outcomes) is the same map it would be on its own,
+``t`` and ``v`` included. No numpy scalars, no bin, no ext types. msgspec writes a tagged Struct
+as exactly this map.
 
 Decoding is strict and never returns garbage: anything wrong raises `DecodeError`, whose
 ``reason`` is one of `DROP_REASONS`. Two deliberate leniencies, both for schema evolution
 ("add fields with defaults; never rename a tag; a new meaning is a new message"):
 
 - unknown extra keys in the map are ignored (a newer sender may carry fields we do not know);
-- any version ``v >= 1`` is accepted: since versions only ever add fields with defaults, a newer
-  payload is a superset of what we understand. ``v`` missing, not an int, or < 1 is
-  ``bad_version``. A field that this codec knows but the payload lacks takes its default;
-  lacking a field without a default is ``missing_field``.
+- any version ``v >= 1`` is accepted (a newer payload is a superset of what we understand) and
+  the decoded message carries ``v == SCHEMA_VERSION``. ``v`` missing, not an int, or < 1 is
+  ``bad_version``. A field the payload lacks takes its default; lacking a field without a
+  default is ``missing_field``.
 
-Encoding is just as strict about shapes (our own bug: raises `EncodeError`) but converts
-numeric types defensively: numpy integers become ints, numpy floats become floats, numpy bools
-become bools, and cells may be given as any 2-element sequence (tuple, list, ndarray).
+A payload that msgspec decodes into the `Message` union and that is canonical (encoding the
+message gives back the same bytes, as for every payload this codec wrote) meets every rule
+above already; any other payload takes `_decode_checked`, which applies the rules one by one to
+name the reason of a drop, or accepts it (an older or newer sender, another client's encoder).
+A payload msgspec cannot read to its end (truncated, garbled) is ``malformed``, whatever sizes
+its headers announce.
+
+Encoding is just as strict about shapes (our own bug: raises `EncodeError`): the bytes are
+decoded back strictly before they go out. Numbers are converted defensively: numpy integers
+become ints, numpy floats and ints given for floats become floats, numpy bools become bools,
+and cells may be given as any 2-element sequence (tuple, list, ndarray).
 
 Receivers never let a `DecodeError` escape into their loop: `DropCounter.decode` counts it per
 reason, logs the first of each reason once, and returns None.
@@ -33,21 +38,16 @@ reason, logs the first of each reason once, and returns None.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
-import math
 import numbers
-import types
 import typing
 from collections import Counter
-from collections.abc import Callable, Mapping
 from typing import Any
 
-import msgpack
+import msgspec
 import numpy as np
 
-from bus import schemas
-from bus.schemas import MESSAGE_TYPES, TAGS, Message
+from bus.schemas import MESSAGE_TYPES, SCHEMA_VERSION, TAGS, Message, MessageBase
 
 __all__ = [
     "DROP_REASONS",
@@ -63,13 +63,12 @@ __all__ = [
 
 _log = logging.getLogger(__name__)
 
-SCHEMA_VERSION = 1
 MAX_PAYLOAD_BYTES = 64 * 1024  # a pose is < 1 KiB; anything this big is an attack or a bug
-MAX_LIST_LEN = 16_384  # per array, checked while parsing, so absurd lengths never get allocated
-_MAX_MAP_LEN = 64  # fields per message (ours have <= 14), plus room for newer senders' extras
+MAX_LIST_LEN = 16_384  # per array: a payload of at most this many bytes cannot hold a longer one
+_MAX_MAP_LEN = 64  # fields per message (ours have <= 16), plus room for newer senders' extras
 
 # Reasons a payload is dropped; DropCounter counts by these.
-OVERSIZE = "oversize"  # over the size cap, or an array over MAX_LIST_LEN
+OVERSIZE = "oversize"  # over the size cap, or an array over MAX_LIST_LEN, or a map over 64
 MALFORMED = "malformed"  # not msgpack, truncated, trailing bytes, not a map with str keys
 UNKNOWN_TAG = "unknown_tag"  # `t` missing or not a tag we know
 BAD_VERSION = "bad_version"  # `v` missing, not an int, or < 1
@@ -85,7 +84,6 @@ DROP_REASONS = (
     WRONG_TYPE,
     SENDER_MISMATCH,
 )
-_RESERVED = ("t", "v")
 
 
 class DecodeError(ValueError):
@@ -101,276 +99,50 @@ class EncodeError(ValueError):
     """We were asked to send something that does not fit its schema (our bug: raise)."""
 
 
-class _FieldError(Exception):
-    """Internal: a field value of the wrong shape; becomes WRONG_TYPE or an EncodeError."""
+# --- the msgspec machinery, built once at import ------------------------------------------
 
 
-class _TooLong(_FieldError):
-    """Internal: an array over MAX_LIST_LEN."""
-
-
-# --- per-type converters -------------------------------------------------------------------
-# One converter per annotation, built once at import time. A converter takes a value (from the
-# wire when decoding, from the program when encoding) and returns the canonical Python value
-# (decode) or the wire value (encode), raising _FieldError on a wrong shape.
-
-_Conv = Callable[[Any], Any]
-
-
-def _is_bool(x: Any) -> bool:
-    return isinstance(x, bool | np.bool_)
-
-
-def _dec_int(x: Any) -> int:
-    if type(x) is not int:  # msgpack gives exactly int; bool is not an int here
-        raise _FieldError(f"expected int, got {type(x).__name__}")
-    return x
-
-
-def _enc_int(x: Any) -> int:
-    if type(x) is int:  # the common case, without the slow ABC checks below
-        return x
-    if _is_bool(x) or not isinstance(x, numbers.Integral):
-        raise _FieldError(f"expected int, got {type(x).__name__}")
-    return int(x)
-
-
-def _dec_float(x: Any) -> float:
-    if type(x) is not float and type(x) is not int:
-        raise _FieldError(f"expected float, got {type(x).__name__}")
-    value = float(x)
-    if not math.isfinite(value):
-        raise _FieldError(f"expected a finite float, got {value!r}")
-    return value
-
-
-def _enc_float(x: Any) -> float:
-    if type(x) is float and math.isfinite(x):
-        return x
-    if type(x) is int:
+def _plain(x: Any) -> Any:
+    """msgspec's enc_hook: numpy scalars and arrays (and other numbers) as plain Python."""
+    if isinstance(x, np.bool_):
+        return bool(x)
+    if isinstance(x, numbers.Integral):
+        return int(x)
+    if isinstance(x, numbers.Real):
         return float(x)
-    if _is_bool(x) or not isinstance(x, numbers.Real):
-        raise _FieldError(f"expected float, got {type(x).__name__}")
-    value = float(x)
-    if not math.isfinite(value):
-        raise _FieldError(f"expected a finite float, got {value!r}")
-    return value
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    raise TypeError(f"cannot put {type(x).__name__} on the wire")
 
 
-def _dec_bool(x: Any) -> bool:
-    if type(x) is not bool:
-        raise _FieldError(f"expected bool, got {type(x).__name__}")
-    return x
+def _nested_fields(cls: type[MessageBase]) -> tuple[tuple[str, str], ...]:
+    """(field, tag) of each field of `cls` that holds messages: a tuple of one message class."""
+    hints = typing.get_type_hints(cls)
+    found = []
+    for name in cls.__struct_fields__:
+        hint = hints[name]
+        args = typing.get_args(hint)
+        if typing.get_origin(hint) is tuple and len(args) == 2 and args[1] is Ellipsis:
+            if args[0] in MESSAGE_TYPES:
+                found.append((name, args[0].TAG))
+                continue
+        if _mentions_message(hint):
+            raise TypeError(f"bus.codec cannot check {cls.__name__}.{name}: extend it first")
+    return tuple(found)
 
 
-def _enc_bool(x: Any) -> bool:
-    if x is True or x is False:
-        return x
-    if not _is_bool(x):
-        raise _FieldError(f"expected bool, got {type(x).__name__}")
-    return bool(x)
+def _mentions_message(hint: Any) -> bool:
+    return hint in MESSAGE_TYPES or any(_mentions_message(a) for a in typing.get_args(hint))
 
 
-def _dec_str(x: Any) -> str:
-    if type(x) is not str:
-        raise _FieldError(f"expected str, got {type(x).__name__}")
-    return x
-
-
-def _enc_str(x: Any) -> str:
-    if not isinstance(x, str):
-        raise _FieldError(f"expected str, got {type(x).__name__}")
-    return str(x)
-
-
-def _is_sequence(x: Any, *, decoding: bool) -> bool:
-    if decoding:
-        return type(x) is list  # msgpack arrays decode as lists (use_list=True)
-    return type(x) is tuple or isinstance(x, list | tuple | np.ndarray)
-
-
-def _fixed_tuple(items: tuple[_Conv, ...], *, decoding: bool) -> _Conv:
-    def convert(x: Any) -> Any:
-        if not _is_sequence(x, decoding=decoding) or len(x) != len(items):
-            raise _FieldError(f"expected an array of {len(items)}, got {_describe(x)}")
-        values = [conv(v) for conv, v in zip(items, x, strict=True)]
-        return tuple(values) if decoding else values
-
-    return convert
-
-
-def _var_tuple(item: _Conv, *, decoding: bool) -> _Conv:
-    def convert(x: Any) -> Any:
-        if not _is_sequence(x, decoding=decoding):
-            raise _FieldError(f"expected an array, got {_describe(x)}")
-        if len(x) > MAX_LIST_LEN:
-            raise _TooLong(f"array of {len(x)} > {MAX_LIST_LEN}")
-        values = [item(v) for v in x]
-        return tuple(values) if decoding else values
-
-    return convert
-
-
-def _optional(inner: _Conv) -> _Conv:
-    def convert(x: Any) -> Any:
-        return None if x is None else inner(x)
-
-    return convert
-
-
-def _describe(x: Any) -> str:
-    if isinstance(x, list | tuple | np.ndarray):
-        return f"{type(x).__name__} of {len(x)}"
-    return type(x).__name__
-
-
-_SCALARS: dict[type, tuple[_Conv, _Conv]] = {
-    int: (_dec_int, _enc_int),
-    float: (_dec_float, _enc_float),
-    bool: (_dec_bool, _enc_bool),
-    str: (_dec_str, _enc_str),
+_ENCODER = msgspec.msgpack.Encoder(enc_hook=_plain)
+_DECODER = msgspec.msgpack.Decoder(Message)  # the fast path: the whole union at once
+_ANY = msgspec.msgpack.Decoder()  # the checked path: plain maps, arrays and scalars first
+_DECODERS = {cls: msgspec.msgpack.Decoder(cls) for cls in MESSAGE_TYPES}
+_REQUIRED = {
+    cls: tuple(f.name for f in msgspec.structs.fields(cls) if f.required) for cls in MESSAGE_TYPES
 }
-
-
-def _dec_cell(x: Any) -> tuple[int, int]:
-    """tuple[int, int] from the wire: the commonest field (cells), so checked inline."""
-    if type(x) is list and len(x) == 2:
-        a, b = x
-        if type(a) is int and type(b) is int:
-            return (a, b)
-    return _GENERIC_CELL(x)  # raises the generic converter's error
-
-
-def _dec_cells(x: Any) -> tuple[tuple[int, int], ...]:
-    """tuple[tuple[int, int], ...] from the wire (obstacles, trails, paths)."""
-    if type(x) is list and len(x) <= MAX_LIST_LEN:
-        cells = []
-        for c in x:
-            if type(c) is not list or len(c) != 2:
-                break
-            a, b = c
-            if type(a) is not int or type(b) is not int:
-                break
-            cells.append((a, b))
-        else:
-            return tuple(cells)
-    return _GENERIC_CELLS(x)  # raises the generic converter's error
-
-
-def _enc_cell(x: Any) -> Any:
-    if type(x) is tuple and len(x) == 2 and type(x[0]) is int and type(x[1]) is int:
-        return x  # msgpack packs a tuple as an array
-    return _GENERIC_ENC_CELL(x)
-
-
-def _enc_cells(x: Any) -> Any:
-    if type(x) is tuple and len(x) <= MAX_LIST_LEN:
-        for c in x:
-            if (
-                type(c) is not tuple
-                or len(c) != 2
-                or type(c[0]) is not int
-                or type(c[1]) is not int
-            ):
-                break
-        else:
-            return x
-    return _GENERIC_ENC_CELLS(x)
-
-
-def _converter(hint: Any, *, decoding: bool) -> _Conv:
-    """The converter for one field annotation; unsupported annotations fail at import."""
-    if hint in _SCALARS:
-        return _SCALARS[hint][0 if decoding else 1]
-    if hint == _CELL:
-        return _dec_cell if decoding else _enc_cell
-    if hint == tuple[_CELL, ...]:
-        return _dec_cells if decoding else _enc_cells
-    if hint in MESSAGE_TYPES:
-        return _nested(hint, decoding=decoding)
-    origin = typing.get_origin(hint)
-    args = typing.get_args(hint)
-    if origin in (types.UnionType, typing.Union):
-        rest = [a for a in args if a is not type(None)]
-        if len(rest) == 1 and len(args) == 2:
-            return _optional(_converter(rest[0], decoding=decoding))
-    if origin is tuple:
-        if len(args) == 2 and args[1] is Ellipsis:
-            return _var_tuple(_converter(args[0], decoding=decoding), decoding=decoding)
-        return _fixed_tuple(
-            tuple(_converter(a, decoding=decoding) for a in args), decoding=decoding
-        )
-    raise TypeError(f"bus.codec cannot put {hint!r} on the wire; extend the codec first")
-
-
-def _nested(cls: type, *, decoding: bool) -> _Conv:
-    """A message inside a message (a Tick's move outcomes): the same map as on its own."""
-    tag = cls.TAG  # type: ignore[attr-defined]
-
-    def convert(x: Any) -> Any:
-        if decoding:
-            if type(x) is not dict or not all(type(k) is str for k in x) or x.get("t") != tag:
-                raise _FieldError(f"expected a {tag} map, got {_describe(x)}")
-            try:
-                return _decode_body(x, None)
-            except DecodeError as exc:
-                raise _FieldError(f"{tag} inside: {exc}") from None
-        if type(x) is not cls:
-            raise _FieldError(f"expected {cls.__name__}, got {type(x).__name__}")
-        try:
-            return _encode_body(x)
-        except EncodeError as exc:
-            raise _FieldError(str(exc)) from None
-
-    return convert
-
-
-_CELL = tuple[int, int]
-# What the fast cell decoders fall back on to name a wrong shape, with the generic message.
-_GENERIC_CELL = _fixed_tuple((_dec_int, _dec_int), decoding=True)
-_GENERIC_CELLS = _var_tuple(_GENERIC_CELL, decoding=True)
-_GENERIC_ENC_CELL = _fixed_tuple((_enc_int, _enc_int), decoding=False)
-_GENERIC_ENC_CELLS = _var_tuple(_GENERIC_ENC_CELL, decoding=False)
-
-
-@dataclasses.dataclass(frozen=True, slots=True)
-class _Field:
-    name: str
-    required: bool
-    decode: _Conv
-    encode: _Conv
-
-
-@dataclasses.dataclass(frozen=True, slots=True)
-class _Schema:
-    cls: type
-    fields: tuple[_Field, ...]
-
-
-def _build_schema(cls: type) -> _Schema:
-    hints = typing.get_type_hints(cls, vars(schemas))
-    fields = []
-    for f in dataclasses.fields(cls):
-        if f.name in _RESERVED:
-            raise TypeError(f"{cls.__name__}.{f.name}: field names t and v are reserved")
-        required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
-        hint = hints[f.name]
-        fields.append(
-            _Field(
-                name=f.name,
-                required=required,
-                decode=_converter(hint, decoding=True),
-                encode=_converter(hint, decoding=False),
-            )
-        )
-    return _Schema(cls=cls, fields=tuple(fields))
-
-
-_SCHEMAS: dict[str, _Schema] = {tag: _build_schema(cls) for tag, cls in TAGS.items()}
-_BY_TYPE: dict[type, tuple[str, _Schema]] = {
-    cls: (cls.TAG, _SCHEMAS[cls.TAG])  # type: ignore[attr-defined]
-    for cls in MESSAGE_TYPES
-}
+_NESTED = {cls: _nested_fields(cls) for cls in MESSAGE_TYPES}
 
 
 # --- encode / decode -------------------------------------------------------------------------
@@ -378,28 +150,25 @@ _BY_TYPE: dict[type, tuple[str, _Schema]] = {
 
 def encode(msg: Message, *, max_bytes: int = MAX_PAYLOAD_BYTES) -> bytes:
     """The wire bytes of `msg`. Raises EncodeError if it does not fit its schema or the cap."""
-    entry = _BY_TYPE.get(type(msg))
-    if entry is None:
+    check = _DECODERS.get(type(msg))
+    if check is None:
         raise EncodeError(f"not a bus.schemas message: {type(msg).__name__}")
-    body = _encode_body(msg)
+    name = type(msg).__name__
     try:
-        raw = msgpack.packb(body, use_bin_type=True)
-    except (OverflowError, ValueError, TypeError) as exc:  # e.g. an int beyond 64 bits
-        raise EncodeError(f"{type(msg).__name__}: {exc}") from None
+        # Decoding our bytes back checks every field; encoding the checked copy writes ints
+        # given for floats as floats, as the contract says.
+        raw = _ENCODER.encode(check.decode(_ENCODER.encode(msg)))
+    except msgspec.ValidationError as exc:
+        raise EncodeError(f"{name}: {exc}") from None
+    except (TypeError, OverflowError, ValueError) as exc:  # e.g. an int beyond 64 bits
+        raise EncodeError(f"{name}: {exc}") from None
+    if len(raw) > MAX_LIST_LEN:  # only then can it hold a longer array
+        problem = _size_problem(_ANY.decode(raw))
+        if problem is not None:
+            raise EncodeError(f"{name}: {problem[1]}")
     if len(raw) > max_bytes:
-        raise EncodeError(f"{type(msg).__name__} is {len(raw)} bytes > cap {max_bytes}")
+        raise EncodeError(f"{name} is {len(raw)} bytes > cap {max_bytes}")
     return raw
-
-
-def _encode_body(msg: Message) -> dict[str, Any]:
-    tag, schema = _BY_TYPE[type(msg)]
-    body: dict[str, Any] = {"t": tag, "v": SCHEMA_VERSION}
-    for f in schema.fields:
-        try:
-            body[f.name] = f.encode(getattr(msg, f.name))
-        except _FieldError as exc:
-            raise EncodeError(f"{type(msg).__name__}.{f.name}: {exc}") from None
-    return body
 
 
 def decode(
@@ -410,62 +179,107 @@ def decode(
     `expect_robot`: the robot id named by the key the payload arrived on; a payload whose
     `robot` differs is rejected (``sender_mismatch``).
     """
-    if not isinstance(raw, bytes | bytearray | memoryview):
+    if type(raw) is not bytes and not isinstance(raw, bytearray | memoryview):
         raise DecodeError(MALFORMED, f"payload is {type(raw).__name__}, not bytes")
     if len(raw) > max_bytes:
         raise DecodeError(OVERSIZE, f"{len(raw)} bytes > cap {max_bytes}")
     try:
-        body = msgpack.unpackb(
-            raw,
-            raw=False,
-            use_list=True,
-            strict_map_key=True,
-            max_str_len=max_bytes,
-            max_bin_len=max_bytes,
-            max_array_len=MAX_LIST_LEN,
-            max_map_len=_MAX_MAP_LEN,
-            max_ext_len=max_bytes,
+        msg = _DECODER.decode(raw)
+    except (msgspec.MsgspecError, RecursionError):  # the checked path says which rule broke
+        msg = None
+    if msg is None or not _is_canonical(msg, raw):
+        msg = _decode_checked(raw)
+    if expect_robot is not None and msg.robot != expect_robot:
+        raise DecodeError(
+            SENDER_MISMATCH, f"{msg.TAG} from robot {msg.robot} on robot {expect_robot}'s key"
         )
-    except ValueError as exc:
-        # msgpack reports array/map limits as ValueError("... exceeds max_..._len(...)")
-        if "exceeds max_" in str(exc):
-            raise DecodeError(OVERSIZE, str(exc)) from None
+    return msg
+
+
+def _is_canonical(msg: MessageBase, raw: bytes) -> bool:
+    """Whether `raw` is what `encode(msg)` writes: then no rule of the contract is broken."""
+    if msg.v != SCHEMA_VERSION or len(raw) > MAX_LIST_LEN:
+        return False
+    if _NESTED[type(msg)] and not _at_current_version(msg):
+        return False
+    return _ENCODER.encode(msg) == raw
+
+
+def _at_current_version(msg: MessageBase) -> bool:
+    """Whether `msg` and every message inside it carry v == SCHEMA_VERSION."""
+    if msg.v != SCHEMA_VERSION:
+        return False
+    for name, _tag in _NESTED[type(msg)]:
+        for inner in getattr(msg, name):
+            if inner.v != SCHEMA_VERSION:
+                return False
+    return True
+
+
+def _decode_checked(raw: bytes) -> Message:
+    """The rules one at a time, in the contract's order: the first one broken names the drop."""
+    try:
+        body = _ANY.decode(raw)
+    except (msgspec.MsgspecError, TypeError, RecursionError) as exc:
         raise DecodeError(MALFORMED, f"not one msgpack value: {exc}") from None
-    except Exception as exc:  # msgpack raises several unrelated types on garbage
-        raise DecodeError(MALFORMED, f"not one msgpack value: {type(exc).__name__}") from None
+    problem = _size_problem(body)
+    if problem is not None:
+        raise DecodeError(*problem)
     if type(body) is not dict:
         raise DecodeError(MALFORMED, f"top level is {type(body).__name__}, not a map")
     if not all(type(k) is str for k in body):
         raise DecodeError(MALFORMED, "map keys must be strings")
-    return _decode_body(body, expect_robot)
-
-
-def _decode_body(body: Mapping[str, Any], expect_robot: int | None) -> Message:
     tag = body.get("t")
-    schema = _SCHEMAS.get(tag) if type(tag) is str else None
-    if schema is None:
+    cls = TAGS.get(tag) if type(tag) is str else None
+    if cls is None:
         raise DecodeError(UNKNOWN_TAG, f"tag {tag!r}")
-    version = body.get("v")
-    if type(version) is not int or version < 1:
-        raise DecodeError(BAD_VERSION, f"{tag}: version {version!r}")
-    kwargs: dict[str, Any] = {}
-    for f in schema.fields:
-        if f.name not in body:
-            if f.required:
-                raise DecodeError(MISSING_FIELD, f"{tag}.{f.name}")
-            continue  # the dataclass default applies (an older sender)
-        try:
-            kwargs[f.name] = f.decode(body[f.name])
-        except _TooLong as exc:
-            raise DecodeError(OVERSIZE, f"{tag}.{f.name}: {exc}") from None
-        except _FieldError as exc:
-            raise DecodeError(WRONG_TYPE, f"{tag}.{f.name}: {exc}") from None
-    msg = schema.cls(**kwargs)
-    if expect_robot is not None and msg.robot != expect_robot:
-        raise DecodeError(
-            SENDER_MISMATCH, f"{tag} from robot {msg.robot} on robot {expect_robot}'s key"
-        )
-    return msg  # type: ignore[no-any-return]
+    if not _good_version(body.get("v")):
+        raise DecodeError(BAD_VERSION, f"{tag}: version {body.get('v')!r}")
+    for name in _REQUIRED[cls]:
+        if name not in body:
+            raise DecodeError(MISSING_FIELD, f"{tag}.{name}")
+    for name, inner_tag in _NESTED[cls]:
+        inners = body.get(name)
+        for inner in inners if type(inners) is list else ():
+            # msgspec takes a nested map without `t`; the contract wants `t` and `v` there too
+            if type(inner) is dict and not (
+                inner.get("t") == inner_tag and _good_version(inner.get("v"))
+            ):
+                raise DecodeError(WRONG_TYPE, f"{tag}.{name}: expected a {inner_tag} map")
+    try:
+        msg = _DECODERS[cls].decode(raw)
+    except msgspec.ValidationError as exc:
+        raise DecodeError(WRONG_TYPE, f"{tag}: {exc}") from None
+    if not _at_current_version(msg):
+        nested = {
+            name: tuple(msgspec.structs.replace(m, v=SCHEMA_VERSION) for m in getattr(msg, name))
+            for name, _tag in _NESTED[cls]
+        }
+        msg = msgspec.structs.replace(msg, v=SCHEMA_VERSION, **nested)
+    return msg
+
+
+def _good_version(version: Any) -> bool:
+    return type(version) is int and version >= 1
+
+
+def _size_problem(body: Any) -> tuple[str, str] | None:
+    """(reason, detail) for an array or map over its cap, or a key neither str nor bin."""
+    todo = [body]
+    while todo:
+        value = todo.pop()
+        if type(value) is list:
+            if len(value) > MAX_LIST_LEN:
+                return OVERSIZE, f"array of {len(value)} > {MAX_LIST_LEN}"
+            todo.extend(value)
+        elif type(value) is dict:
+            if len(value) > _MAX_MAP_LEN:
+                return OVERSIZE, f"map of {len(value)} > {_MAX_MAP_LEN}"
+            for key, item in value.items():
+                if type(key) is not str and type(key) is not bytes:
+                    return MALFORMED, f"a map key is {type(key).__name__}"
+                todo.append(item)
+    return None
 
 
 # --- counting drops --------------------------------------------------------------------------

@@ -1,7 +1,8 @@
-"""Every message of the system: frozen, keyword-only dataclasses and one `Message` union.
+"""Every message of the system: frozen, keyword-only msgspec Structs and one `Message` union.
 
 Plain data only (ints, floats, str, bools, tuples of cells); no bytes and no keys here. The codec
-(`bus.codec`) is the only module that turns these into bytes. Evolve a schema by adding fields
+(`bus.codec`) is the only module that turns these into bytes: each Struct is one msgpack map,
+tagged by its `TAG` in the key `t` (README, "Wire contract"). Evolve a schema by adding fields
 with defaults; never rename a `TAG`; a new meaning is a new message.
 
 Every message names its sender's robot id in `robot` (0 for the world and the monitor), a
@@ -11,11 +12,17 @@ so receivers drop stale and duplicate messages idempotently.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import ClassVar
+import sys
+import typing
+from typing import Annotated, Any, ClassVar
+
+import msgspec
 
 Cell = tuple[int, int]
 WORLD_ID = 0  # sender id of world and monitor messages
+SCHEMA_VERSION = 1  # the wire's `v`; versions only ever add fields with defaults
+# A float that is finite: NaN and the infinities fail both bounds when decoded.
+Finite = Annotated[float, msgspec.Meta(ge=-sys.float_info.max, le=sys.float_info.max)]
 
 # Robot modes, as published in Pose.mode.
 SWEEPING = "sweeping"  # boustrophedon motion (Alg. 2)
@@ -25,9 +32,30 @@ IDLE = "idle"  # no candidate; waits while anyone works (Alg. 3, step 3.2 i)
 DONE = "done"  # the team has finished (Alg. 3, step 3.2 ii)
 MODES = (SWEEPING, BACKTRACKING, YIELDING, IDLE, DONE)
 
+_REGISTRY: list[type[MessageBase]] = []  # every message class, in definition order
 
-@dataclass(frozen=True, slots=True, kw_only=True)
-class Pose:
+
+class MessageBase(msgspec.Struct, frozen=True, kw_only=True, gc=False, tag_field="t"):
+    """What every message carries; a subclass names its `tag` (its `TAG`, the wire's `t`).
+
+    `v` is the schema version, on the wire right after `t`; decoding sets it to
+    SCHEMA_VERSION whatever version the sender wrote (README, "Wire contract": Versioning).
+    The world's messages give `robot` the default WORLD_ID; it keeps its place on the wire.
+    gc=False: a message holds immutable values only, so it cannot be part of a reference cycle.
+    """
+
+    TAG: ClassVar[str]
+    v: int = SCHEMA_VERSION
+    robot: int
+    seq: int
+    inc: int = 0
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        _REGISTRY.append(cls)
+
+
+class Pose(MessageBase, tag="pose", kw_only=True):
     """Robot `robot` is at `cell` at tick `tick` (its position joins M, Eq. 1).
 
     `obstacles` are the obstacle cells it sensed around `cell`; `trail` repeats its last few
@@ -35,40 +63,30 @@ class Pose:
     (row, col) when it is between cell centres on a backtracking segment.
     """
 
-    TAG: ClassVar[str] = "pose"
-    robot: int
-    seq: int
-    inc: int = 0
     tick: int
     cell: Cell
-    heading: float = 0.0
+    heading: Finite = 0.0
     mode: str = SWEEPING
     goal: Cell | None = None
     obstacles: tuple[Cell, ...] = ()
     trail: tuple[Cell, ...] = ()
-    point: tuple[float, float] | None = None  # exact position on a backtracking segment
-    path_length: float = 0.0
+    point: tuple[Finite, Finite] | None = None  # exact position on a backtracking segment
+    path_length: Finite = 0.0
     settled: bool = False  # idle, and no candidate is left in what it knows now
 
 
-@dataclass(frozen=True, slots=True, kw_only=True)
-class GoalClaim:
+class GoalClaim(MessageBase, tag="claim", kw_only=True):
     """Robot `robot` will cover from `goal` (None: it releases its claim); lowest id wins a tie.
 
     `path` is the backtracking path's waypoints, start .. goal (paper section 3.1).
     """
 
-    TAG: ClassVar[str] = "claim"
-    robot: int
-    seq: int
-    inc: int = 0
     tick: int
     goal: Cell | None
     path: tuple[Cell, ...] = ()
 
 
-@dataclass(frozen=True, slots=True, kw_only=True)
-class Reserve:
+class Reserve(MessageBase, tag="reserve", kw_only=True):
     """Robot `robot`, now at `cell`, proposes to enter `next` at tick `tick` (None: it stays).
 
     `goal` repeats its current claim and `ahead` the next cells of its path, so that one message
@@ -77,34 +95,25 @@ class Reserve:
     robot decides on its peers' reservations alone.
     """
 
-    TAG: ClassVar[str] = "reserve"
-    robot: int
-    seq: int
-    inc: int = 0
     tick: int
     cell: Cell
     next: Cell | None
     goal: Cell | None = None
     mode: str = SWEEPING
     ahead: tuple[Cell, ...] = ()
-    goal_cost: float = 0.0  # its bid for `goal`: the "improved" strategy's path length, else 0
+    goal_cost: Finite = 0.0  # its bid for `goal`: the "improved" strategy's path length, else 0
     obstacles: tuple[Cell, ...] = ()  # as in its Pose of this tick
     trail: tuple[Cell, ...] = ()
     settled: bool = False
 
 
-@dataclass(frozen=True, slots=True, kw_only=True)
-class Status:
+class Status(MessageBase, tag="status", kw_only=True):
     """Robot `robot`'s progress counters (for the monitor; brains ignore it)."""
 
-    TAG: ClassVar[str] = "status"
-    robot: int
-    seq: int
-    inc: int = 0
     tick: int
     mode: str
     cell: Cell
-    path_length: float
+    path_length: Finite
     regions: int
     backtracks: int
     fallbacks: int = 0
@@ -113,8 +122,7 @@ class Status:
     finished: bool = False
 
 
-@dataclass(frozen=True, slots=True, kw_only=True)
-class Tick:
+class Tick(MessageBase, tag="tick", kw_only=True):
     """The world's clock in lockstep mode: tick `tick` starts; `robots` take part in it.
 
     `moved` tells the outcome of tick `tick - 1`, as the world settled it from the robots'
@@ -122,43 +130,30 @@ class Tick:
     it was not moved).
     """
 
-    TAG: ClassVar[str] = "tick"
     robot: int = WORLD_ID
-    seq: int
-    inc: int = 0
     tick: int
     robots: tuple[int, ...]
     moved: tuple[MoveReply, ...] = ()
 
 
-@dataclass(frozen=True, slots=True, kw_only=True)
-class SenseRequest:
+class SenseRequest(MessageBase, tag="sense", kw_only=True):
     """Robot `robot` asks the world what surrounds it.
 
     `start` is where the robot says it stands when it first joins; the world places its body
     there (or answers with an error). A robot the world already knows keeps its position.
     """
 
-    TAG: ClassVar[str] = "sense"
-    robot: int
-    seq: int
-    inc: int = 0
     start: Cell | None = None
     tick: int = -1  # the last tick the robot saw (a restarted world continues the clock from it)
 
 
-@dataclass(frozen=True, slots=True, kw_only=True)
-class SenseReply:
+class SenseReply(MessageBase, tag="sensed", kw_only=True):
     """Where the world has robot `robot` and which of its 8 neighbours are obstacles.
 
     `occupied` lists neighbour cells where some robot's body is (alive or not); `shape` is the
     workspace's bounding box (the floor is closed; outside it is wall).
     """
 
-    TAG: ClassVar[str] = "sensed"
-    robot: int
-    seq: int
-    inc: int = 0
     cell: Cell
     obstacles: tuple[Cell, ...]
     occupied: tuple[Cell, ...] = ()
@@ -167,27 +162,17 @@ class SenseReply:
     error: str = ""  # non-empty: the world refused to place the robot (why, in one line)
 
 
-@dataclass(frozen=True, slots=True, kw_only=True)
-class MoveRequest:
+class MoveRequest(MessageBase, tag="move", kw_only=True):
     """Robot `robot` moves from `src` to `dst` in tick `tick` (dst None: it stays this tick)."""
 
-    TAG: ClassVar[str] = "move"
-    robot: int
-    seq: int
-    inc: int = 0
     tick: int
     src: Cell
     dst: Cell | None
 
 
-@dataclass(frozen=True, slots=True, kw_only=True)
-class MoveReply:
+class MoveReply(MessageBase, tag="moved", kw_only=True):
     """The world's answer: where robot `robot` now is, and what it senses there."""
 
-    TAG: ClassVar[str] = "moved"
-    robot: int
-    seq: int
-    inc: int = 0
     tick: int
     granted: bool
     cell: Cell
@@ -196,14 +181,10 @@ class MoveReply:
     occupied: tuple[Cell, ...] = ()
 
 
-@dataclass(frozen=True, slots=True, kw_only=True)
-class WorldInfo:
+class WorldInfo(MessageBase, tag="world", kw_only=True):
     """What the world says about itself (not the map: robots never learn the map)."""
 
-    TAG: ClassVar[str] = "world"
     robot: int = WORLD_ID
-    seq: int
-    inc: int = 0
     map_name: str
     map_source: str
     shape: tuple[int, int]
@@ -214,75 +195,53 @@ class WorldInfo:
     starts: tuple[tuple[int, int, int], ...] = ()  # (robot, row, col) where each robot joined
 
 
-@dataclass(frozen=True, slots=True, kw_only=True)
-class WorldLog:
+class WorldLog(MessageBase, tag="worldlog", kw_only=True):
     """The moves the world applied (and refused) in tick `tick`, for the monitor's events.
 
     Each move is (robot, src_row, src_col, dst_row, dst_col); `refusals` counts all so far.
     """
 
-    TAG: ClassVar[str] = "worldlog"
     robot: int = WORLD_ID
-    seq: int
-    inc: int = 0
     tick: int
     moves: tuple[tuple[int, int, int, int, int], ...] = ()
     refused: tuple[tuple[int, int, int, int, int], ...] = ()
     reasons: tuple[str, ...] = ()  # one per refused move
     refusals: int = 0
     positions: tuple[tuple[int, int, int], ...] = ()  # (robot, row, col) after the tick
-    elapsed_s: float = 0.0  # seconds since tick 0 (lockstep) or since the world started (free)
+    elapsed_s: Finite = 0.0  # seconds since tick 0 (lockstep) or since the world started (free)
 
 
-@dataclass(frozen=True, slots=True, kw_only=True)
-class RunResult:
+class RunResult(MessageBase, tag="result", kw_only=True):
     """The monitor's verdict, published once the run is over."""
 
-    TAG: ClassVar[str] = "result"
     robot: int = WORLD_ID
-    seq: int
-    inc: int = 0
-    coverage: float
+    coverage: Finite
     complete: bool
     finished: bool
     reason: str
     out: str = ""
 
 
-@dataclass(frozen=True, slots=True, kw_only=True)
-class LogRequest:
+class LogRequest(MessageBase, tag="logreq", kw_only=True):
     """Someone (the monitor, id 0) missed tick `tick`'s `worldlog`: the world sends it again."""
 
-    TAG: ClassVar[str] = "logreq"
     robot: int = WORLD_ID
-    seq: int
-    inc: int = 0
     tick: int
 
 
-@dataclass(frozen=True, slots=True, kw_only=True)
-class ModelRequest:
+class ModelRequest(MessageBase, tag="modelreq", kw_only=True):
     """Robot `robot` asks for the rows [row_from, row_to) of someone's model M."""
 
-    TAG: ClassVar[str] = "modelreq"
-    robot: int
-    seq: int
-    inc: int = 0
     row_from: int = 0
     row_to: int = 0
 
 
-@dataclass(frozen=True, slots=True, kw_only=True)
-class ModelSnapshot:
+class ModelSnapshot(MessageBase, tag="model", kw_only=True):
     """Rows [row_from, row_to) of a model M, run-length encoded row-major (see bus.snapshot).
 
     `covered` and `obstacles` are run lengths alternating absent/present, starting with absent.
     """
 
-    TAG: ClassVar[str] = "model"
-    robot: int
-    seq: int
-    inc: int = 0
     shape: tuple[int, int]
     row_from: int
     row_to: int
@@ -290,37 +249,15 @@ class ModelSnapshot:
     obstacles: tuple[int, ...] = ()
 
 
-Message = (
-    Pose
-    | GoalClaim
-    | Reserve
-    | Status
-    | Tick
-    | SenseRequest
-    | SenseReply
-    | MoveRequest
-    | MoveReply
-    | WorldInfo
-    | WorldLog
-    | RunResult
-    | ModelRequest
-    | ModelSnapshot
-)
-MESSAGE_TYPES: tuple[type, ...] = (
-    Pose,
-    GoalClaim,
-    Reserve,
-    Status,
-    Tick,
-    SenseRequest,
-    SenseReply,
-    MoveRequest,
-    MoveReply,
-    WorldInfo,
-    WorldLog,
-    LogRequest,
-    RunResult,
-    ModelRequest,
-    ModelSnapshot,
-)
-TAGS: dict[str, type] = {t.TAG: t for t in MESSAGE_TYPES}  # type: ignore[attr-defined]
+MESSAGE_TYPES: tuple[type[MessageBase], ...] = tuple(_REGISTRY)
+for _cls in MESSAGE_TYPES:
+    _cls.TAG = _cls.__struct_config__.tag  # msgspec knows it only once the class is made
+del _cls
+# The union the codec decodes into, derived from the classes above so that it cannot drift.
+Message = typing.Union[MESSAGE_TYPES]  # type: ignore[valid-type]  # noqa: UP007
+TAGS: dict[str, type[MessageBase]] = {cls.TAG: cls for cls in MESSAGE_TYPES}
+
+
+def message_fields(cls: type[MessageBase]) -> tuple[msgspec.structs.FieldInfo, ...]:
+    """The fields of message class `cls` in wire order, without the version `v`."""
+    return tuple(f for f in msgspec.structs.fields(cls) if f.name != "v")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 import types
@@ -10,6 +9,7 @@ import typing
 from typing import Any
 
 import msgpack
+import msgspec
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -27,7 +27,16 @@ from bus.codec import (
     decode,
     encode,
 )
-from bus.schemas import MESSAGE_TYPES, GoalClaim, MoveReply, Pose, SenseReply, Status, Tick
+from bus.schemas import (
+    MESSAGE_TYPES,
+    GoalClaim,
+    MoveReply,
+    Pose,
+    SenseReply,
+    Status,
+    Tick,
+    message_fields,
+)
 
 HYPOTHESIS = settings(max_examples=60, deadline=None, database=None)
 
@@ -59,7 +68,7 @@ def _strategy(hint: Any) -> st.SearchStrategy[Any]:
 
 def _message_strategy(cls: type) -> st.SearchStrategy[Any]:
     hints = typing.get_type_hints(cls, vars(schemas))
-    fields = {f.name: _strategy(hints[f.name]) for f in dataclasses.fields(cls)}
+    fields = {f.name: _strategy(hints[f.name]) for f in message_fields(cls)}
     return st.builds(cls, **fields)
 
 
@@ -71,8 +80,8 @@ def _minimal(cls: type) -> Any:
     hints = typing.get_type_hints(cls, vars(schemas))
     simple = {int: 1, float: 0.5, bool: True, str: "s"}
     kwargs: dict[str, Any] = {}
-    for f in dataclasses.fields(cls):
-        if f.default is not dataclasses.MISSING:
+    for f in message_fields(cls):
+        if not f.required:
             continue
         hint = hints[f.name]
         if hint in simple:
@@ -357,7 +366,58 @@ def test_a_bad_message_inside_is_wrong_type(inner: Any) -> None:
 
 def test_encode_refuses_another_message_inside() -> None:
     with pytest.raises(EncodeError, match="moved"):
-        encode(dataclasses.replace(TICK, moved=(POSE,)))
+        encode(msgspec.structs.replace(TICK, moved=(POSE,)))
+
+
+def test_the_union_holds_every_message_class() -> None:
+    assert set(typing.get_args(schemas.Message)) == set(MESSAGE_TYPES)
+    assert schemas.LogRequest in MESSAGE_TYPES
+    assert set(schemas.TAGS.values()) == set(MESSAGE_TYPES)
+
+
+def test_messages_are_frozen_and_hashable() -> None:
+    with pytest.raises(AttributeError):
+        POSE.cell = (0, 0)  # type: ignore[misc]
+    assert hash(POSE) == hash(decode(encode(POSE)))
+    assert len({POSE, decode(encode(POSE))}) == 1
+
+
+def test_an_int_given_for_a_float_goes_out_as_a_float() -> None:
+    body = _body(Pose(robot=1, seq=1, tick=1, cell=(0, 0), heading=2, point=(1, 2)))
+    assert type(body["heading"]) is float and [type(x) for x in body["point"]] == [float] * 2
+
+
+def test_another_writer_s_payload_is_read_like_ours() -> None:
+    """Keys in another order, float32, a field left out: not our bytes, the same message."""
+    body = _body(POSE)
+    reordered = dict(reversed(list(body.items())))
+    assert decode(_pack(reordered)) == POSE
+    assert decode(msgpack.packb(body, use_single_float=True)) == POSE
+    del body["settled"]
+    assert decode(_pack(body)) == POSE
+
+
+def test_a_missing_field_does_not_hide_an_oversize_extra() -> None:
+    body = _body(POSE)
+    del body["trail"]
+    body["x"] = [0] * (MAX_LIST_LEN + 1)  # as many keys as our own payload has
+    assert _reason(_pack(body)) == "oversize"
+    assert _reason(_pack(_body(POSE) | {"x": {str(i): i for i in range(65)}})) == "oversize"
+
+
+def test_a_message_inside_needs_its_tag_and_version() -> None:
+    inner = _body(MOVED)
+    for key in ("t", "v"):
+        without = {k: v for k, v in inner.items() if k != key}
+        assert _reason(_pack(_body(TICK) | {"moved": [without]})) == "wrong_type"
+
+
+def test_a_newer_version_inside_is_read_as_ours() -> None:
+    body = _body(TICK) | {"v": 3}
+    body["moved"] = [_body(MOVED) | {"v": 2, "battery": 0.5}]
+    back = decode(_pack(body))
+    assert back == TICK and back.v == back.moved[0].v == SCHEMA_VERSION
+    assert encode(back) == encode(TICK)
 
 
 # --- DropCounter -----------------------------------------------------------------------------

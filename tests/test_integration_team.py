@@ -573,16 +573,14 @@ def test_readme_shows_watch_positions_in_full_and_it_needs_no_sweepteam() -> Non
 
 def test_readme_wire_contract_names_every_message_field() -> None:
     """The wire contract lists every tag and every field (tags and fields are the contract)."""
-    import dataclasses
-
-    from bus.schemas import MESSAGE_TYPES
+    from bus.schemas import MESSAGE_TYPES, message_fields
 
     section = readme_section("## Wire contract")
     for cls in MESSAGE_TYPES:
         tag = cls.TAG  # type: ignore[attr-defined]
         row = re.search(rf"^\| `{tag}` \|.*$", section, re.MULTILINE)
         assert row, f"no row for tag {tag!r} ({cls.__name__})"
-        for f in dataclasses.fields(cls):
+        for f in message_fields(cls):
             assert f"`{f.name}`" in row.group(0), f"{tag}: field {f.name} is not documented"
 
 
