@@ -48,7 +48,8 @@ def test_defaults_come_from_the_dataclass_and_only_flagged_fields_are_flags() ->
 
 
 def test_flags_parse_into_typed_values() -> None:
-    args = _parse(["--timeout", "0.5", "--retries", "2", "--mode", "free", "--chaos", "x", "--quiet"])
+    argv = ["--timeout", "0.5", "--retries", "2", "--mode", "free", "--chaos", "x", "--quiet"]
+    args = _parse(argv)
     opts = options_from_args(_Opts, args)
     assert opts == _Opts(timeout_s=0.5, retries=2, mode="free", chaos="x", quiet=True)
 

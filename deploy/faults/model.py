@@ -52,7 +52,6 @@ class Settings:
     quiet: bool = False
 
 
-
 @dataclass(slots=True)
 class Fault:
     """One fault the experiment injected, when (seconds since the run started) and on what."""
@@ -103,7 +102,6 @@ class FaultRun:
         if delay > 0:
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self.stop.wait(), delay)
-
 
 
 @dataclass(slots=True)
