@@ -25,12 +25,12 @@ from bus.options import OptionError
 from bus.transport import Transport, TransportError
 from bus.zenoh_security import (
     MTLS,
-    NONE,
     SECURITY_MODES,
     Security,
     SecurityError,
     client_tls,
     common_name,
+    security_mode,
     security_notes,
 )
 
@@ -90,9 +90,10 @@ def add_bus_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--security",
         choices=SECURITY_MODES,
-        default=NONE,
-        help="none (default; plain connections, for loopback) or mtls (TLS, a certificate per "
-        "process, the router's access control; docs/security.md)",
+        default=None,
+        help="none (default without --pki; plain connections, for loopback) or mtls (default "
+        "with --pki: TLS, a certificate per process, the router's access control; "
+        "docs/security.md)",
     )
     p.add_argument(
         "--pki",
@@ -109,7 +110,7 @@ def bus_security(args: argparse.Namespace, name: str) -> Security:
     mtls its certificate is the one of its role (the last word of `name`), or robot-<--id>.
 
     Raises NodeError (one line) when it cannot work."""
-    mode = getattr(args, "security", NONE)
+    mode = security_mode(getattr(args, "security", None), getattr(args, "pki", None))
     zenoh_mode = args.zenoh_mode or ("client" if args.connect else "peer")
     try:
         cert = ""

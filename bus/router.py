@@ -32,11 +32,11 @@ import zenoh
 from bus.transport import TransportError
 from bus.zenoh_security import (
     MTLS,
-    NONE,
     SECURITY_MODES,
     Security,
     SecurityError,
     router_tls,
+    security_mode,
     security_notes,
 )
 from bus.zenoh_transport import build_config, open_session
@@ -112,9 +112,9 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument(
         "--security",
         choices=SECURITY_MODES,
-        default=NONE,
-        help="none (default; plain connections, for loopback) or mtls (clients need a "
-        "certificate of the team CA; access control from the roster)",
+        default=None,
+        help="none (default without --pki; plain connections, for loopback) or mtls (default "
+        "with --pki: clients need a certificate of the team CA; access control from the roster)",
     )
     parser.add_argument(
         "--pki", type=Path, default=None, metavar="DIR", help="with --security mtls: the team's PKI"
@@ -155,6 +155,7 @@ async def _serve(
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parse_args(argv)
+    args.security = security_mode(args.security, args.pki)
     default = DEFAULT_LISTEN_TLS if args.security == MTLS else DEFAULT_LISTEN
     listen = args.listen or ([] if args.config else [default])
     try:

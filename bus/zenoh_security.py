@@ -45,6 +45,7 @@ __all__ = [
     "roster_file",
     "router_access_control",
     "router_tls",
+    "security_mode",
     "security_notes",
 ]
 
@@ -184,6 +185,13 @@ class Security:
         for path in self.files():
             if not path.is_file():
                 raise SecurityError(f"--pki {self.pki}: no {path.name} for {self.name}")
+
+
+def security_mode(security: str | None, pki: Path | None) -> str:
+    """The mode `--security` and `--pki` ask for: as given, else mtls when a PKI is given."""
+    if security is None:
+        return MTLS if pki is not None else NONE
+    return security
 
 
 def security_notes(

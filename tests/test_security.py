@@ -339,6 +339,8 @@ def test_a_node_refuses_mtls_flags_that_cannot_work(
             ["--connect", "tls/127.0.0.1:9", "--security", "mtls", "--pki", str(pki), "--id", "9"],
             "no robot-9.pem",
         ),
+        (["--connect", "tcp/127.0.0.1:9", "--pki", str(pki)], "tls/HOST"),  # --pki means mtls
+        (["--connect", "tcp/127.0.0.1:9", "--security", "none", "--pki", str(pki)], "only for"),
     ]
 
     async def body(*_: object) -> int:
