@@ -1,8 +1,9 @@
-"""The global model of a run, built only from what the robots publish (DESIGN.md sections 1, 6).
+"""The team's global model, built only from what the robots publish (docs/design.md).
 
-`TeamMonitor` takes every robot's Pose / GoalClaim / Status and keeps the covered cells, each
-robot's trace and counters, and the makespan; `result()` gives `result.json`. The in-process
-simulator and the monitor process feed it the same messages, so both write the same files.
+`GlobalModel` takes a robot's Pose / GoalClaim / Status and keeps the covered cells, each
+robot's trace and counters, and what the team can still reach. It is the model half of
+`sim_world.monitor_core.MonitorCore`, which owns it, decides which messages reach it, and
+builds `result.json` from it (the simulator and the monitor process alike).
 """
 
 from __future__ import annotations
@@ -58,8 +59,8 @@ class RobotRecord:
     length_now: float = 0.0
 
 
-class TeamMonitor:
-    """Global model + metrics of one run."""
+class GlobalModel:
+    """Covered cells, sensed obstacles and one `RobotRecord` per robot of one run."""
 
     def __init__(self, free: np.ndarray, starts: dict[RobotId, Cell]) -> None:
         self.free = np.asarray(free, dtype=bool)
@@ -69,7 +70,6 @@ class TeamMonitor:
         self.starts = dict(starts)
         for robot, cell in sorted(starts.items()):
             self.add_robot(robot, cell)
-        self.messages: dict[str, int] = {}
 
     def add_robot(self, robot: RobotId, start: Cell) -> RobotRecord:
         rec = self.robots.get(robot)
@@ -86,8 +86,8 @@ class TeamMonitor:
         if 0 <= r < self.covered.shape[0] and 0 <= c < self.covered.shape[1]:
             self.covered[r, c] = True
 
-    def handle(self, msg: Message) -> None:
-        self.messages[msg.TAG] = self.messages.get(msg.TAG, 0) + 1
+    def apply(self, msg: Message) -> None:
+        """A robot's Pose, Status or GoalClaim (the core has checked that it is current)."""
         if isinstance(msg, Pose):
             self._on_pose(msg)
         elif isinstance(msg, Status):
@@ -179,48 +179,3 @@ class TeamMonitor:
             )
             for robot, rec in sorted(self.robots.items())
         ]
-
-    def result(self, **extra: object) -> dict:
-        """`result.json` (DESIGN.md section 6); `extra` adds map, seed, mode, wall_time_s, ..."""
-        reachable = self.reachable()
-        reachable_cells = int(reachable.sum())
-        covered_cells = int((self.covered & reachable).sum())
-        n = len(self.robots)
-        total = sum(rec.path_length for rec in self.robots.values())
-        lower_bound = max(reachable_cells - n, 1)
-        if (
-            not reachable_cells and self.robots
-        ):  # nobody left to cover anything: report what was done
-            everything = reachable_mask(self.free, [rec.start for rec in self.robots.values()])
-            reachable_cells = int(everything.sum())
-            covered_cells = int((self.covered & everything).sum())
-            lower_bound = max(reachable_cells - n, 1)
-            reachable = everything
-        return {
-            "coverage": round(covered_cells / reachable_cells, 6) if reachable_cells else 1.0,
-            "reachable_cells": reachable_cells,
-            "covered_cells": covered_cells,
-            "unreachable_cells": int((self.free & ~reachable).sum()),
-            "total_path_length": round(total, 4),
-            "lower_bound": lower_bound,
-            "overlap": round(total / lower_bound, 4),
-            "makespan": self.makespan,
-            "robots": [
-                {
-                    "id": robot,
-                    "start": list(rec.start),
-                    "end": list(rec.cell),
-                    "path_length": round(rec.path_length, 4),
-                    "regions": rec.regions,
-                    "backtracks": rec.backtracks,
-                    "fallbacks": rec.fallbacks,
-                    "waits": rec.waits,
-                    "yields": rec.yields,
-                    "alive": rec.alive,
-                    "finished": rec.finished,
-                }
-                for robot, rec in sorted(self.robots.items())
-            ],
-            "messages": dict(sorted(self.messages.items())),
-            **extra,
-        }

@@ -1,20 +1,22 @@
-"""The monitor process: the global model, metrics, the verdict and the result files.
+"""The monitor process: `MonitorCore` behind Zenoh, and the result files.
 
-It subscribes to everything the robots publish and to the world's move log, keeps a
-`TeamMonitor` (the same model `sweepteam sim` uses), and decides when the run is over: every
-live robot has finished (Alg. 3), no robot is alive any more, or the timeout passed. Then it
-writes `result.json`, `events.jsonl` and `coverage.png` and publishes a `RunResult`, which tells
-the robots and the world that they may stop.
+The core (`sim_world.monitor_core`) decides everything: the global model, who is alive, the
+gaps in the world's log, the verdict (every live robot finished, no robot alive any more, or the
+timeout) and `result.json`. This shell moves messages between it and the bus, runs its queries,
+calls `poll` on a timer, and at the end writes `result.json`, `events.jsonl` and `coverage.png`
+and publishes the core's `RunResult`, which tells the robots and the world that they may stop.
+Transport, timers and queries run in one TaskGroup: a handler that raises ends the process.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import logging
 import sys
 import time
-from dataclasses import dataclass, field
+from collections.abc import Callable
 from pathlib import Path
 
 from bus.codec import DropCounter
@@ -27,46 +29,33 @@ from bus.process import (
     check_out_dir,
     run_node,
 )
-from bus.schemas import (
-    DONE,
-    WORLD_ID,
-    GoalClaim,
-    LogRequest,
-    Message,
-    Pose,
-    RunResult,
-    Status,
-    WorldInfo,
-    WorldLog,
-)
+from bus.schemas import WORLD_ID, LogRequest, Message, ModelRequest, WorldInfo
 from bus.snapshot import fetch_model, serve_model
-from bus.transport import Transport, publish_message, query_messages, subscribe_messages
+from bus.transport import (
+    Closeable,
+    Transport,
+    publish_message,
+    query_messages,
+    subscribe_messages,
+)
 from sim_world.maps import GridMap, MapError, load_map
-from sim_world.monitor import TeamMonitor, move_event
+from sim_world.monitor_core import (
+    STOPPED,
+    Ask,
+    MonitorCore,
+    MonitorOptions,
+    MonitorStartError,
+    Phase,
+    Publish,
+)
 from sim_world.progress import Progress
 from sim_world.render import render_coverage
 
-MAX_REFETCH = 512  # ticks of the world's log asked for again at most, per gap
 log = logging.getLogger("sweepteam.monitor")
 
 
-class MonitorStartError(Exception):
-    """The monitor cannot start (no world, no map); one line."""
-
-
-@dataclass(frozen=True, slots=True, kw_only=True)
-class MonitorOptions:
-    out_dir: Path
-    map_spec: str | None = None  # default: the map the world names in world/info
-    timeout_s: float = 0.0  # 0: no limit
-    join_timeout_s: float = 60.0
-    expected_robots: int = 0  # 0: what the world expects
-    progress: bool | None = None  # None: only on a terminal
-    extra: dict = field(default_factory=dict)  # recorded in result.json (seed, placement, ...)
-    dead_grace_s: float = 5.0  # "no live robot" must hold this long (a router restart is not it)
-
-
 def map_of(info: WorldInfo, spec: str | None) -> GridMap:
+    """The map `spec` names, else the one the world names in its info."""
     source = spec or info.map_source
     if source.startswith("builtin:"):
         source = source.removeprefix("builtin:")
@@ -76,377 +65,170 @@ def map_of(info: WorldInfo, spec: str | None) -> GridMap:
         raise MonitorStartError(f"cannot load the world's map ({err}); pass --map") from None
 
 
-class MonitorServer:
-    def __init__(self, transport: Transport, keys: KeySpace, options: MonitorOptions) -> None:
+class MonitorNode:
+    """One monitor on one transport: `run(stop)` until the verdict or a signal."""
+
+    def __init__(
+        self,
+        transport: Transport,
+        keys: KeySpace,
+        options: MonitorOptions,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self.transport = transport
         self.keys = keys
         self.options = options
+        self.clock = clock
         self.drops = DropCounter("monitor")
-        self.model: TeamMonitor | None = None
-        self.info: WorldInfo | None = None
-        self.events: list[dict] = []
-        self.collisions = 0
-        self.refusals: dict[str, int] = {}
-        self.last_tick = 0
-        self.world_elapsed_s = 0.0
-        self.alive: dict[int, bool] = {}
-        self._modes: dict[int, str] = {}
-        self._started = time.monotonic()
-        self._seq = 0
-        self._all_dead_since: float | None = None
-        self._world_inc: int | None = None
-        # a gap in the world's log being filled (`logreq`): the logs that came meanwhile
-        self._held: list[WorldLog] | None = None
-        self._filling: asyncio.Task[None] | None = None
-        self.refetched_logs = 0
-        self._world_answers = True
+        self.core = MonitorCore(
+            options, clock(), grid_of=lambda info: map_of(info, options.map_spec)
+        )
+        self._tasks: asyncio.TaskGroup | None = None
+        self._queries: set[asyncio.Task[None]] = set()
+        self._regs: list[Closeable] = []
 
-    async def fetch_info(self, stop: asyncio.Event) -> WorldInfo:
-        started = time.monotonic()
-        while not stop.is_set():
-            replies = await query_messages(
-                self.transport,
-                self.keys.world_info(),
-                WorldInfo(
-                    seq=0, map_name="", map_source="", shape=(0, 0), mode="", tick=0, robots=()
-                ),
-                timeout_s=1.0,
-                drops=self.drops,
-            )
-            for reply in replies:
-                if isinstance(reply, WorldInfo):
-                    return reply
-            if time.monotonic() - started > self.options.join_timeout_s:
-                raise MonitorStartError(f"no world answered in {self.options.join_timeout_s:.0f} s")
-            await asyncio.sleep(0.2)
-        raise MonitorStartError("stopped before the world answered")
+    # -- between the core and the bus -------------------------------------------------------
 
-    # -- what arrives -----------------------------------------------------------------------
-
-    def _on_robot(self, _key: str, msg: Message) -> None:
-        assert self.model is not None
-        self.model.handle(msg)
-        if isinstance(msg, Pose):
-            if self._modes.get(msg.robot) != msg.mode:
-                self._modes[msg.robot] = msg.mode
-                self.events.append(
-                    {"tick": msg.tick, "robot": msg.robot, "event": "mode", "to": msg.mode}
-                )
-        elif isinstance(msg, GoalClaim):
-            self.events.append(
-                {
-                    "tick": msg.tick,
-                    "robot": msg.robot,
-                    "event": "claim" if msg.goal else "release",
-                    "goal": list(msg.goal) if msg.goal else None,
-                    "waypoints": [list(w) for w in msg.path],
-                    "seq": msg.seq,
-                    "inc": msg.inc,
-                    "t_s": self._t(),
-                }
-            )
-        elif isinstance(msg, Status) and msg.robot not in self.alive:
-            self.alive[msg.robot] = True
-
-    def _t(self) -> float:
-        """Seconds since the monitor started (wall time on events, for detection times)."""
-        return round(time.monotonic() - self._started, 3)
-
-    def _on_world(self, _key: str, msg: Message) -> None:
-        if not isinstance(msg, WorldLog):
-            return
-        if self._held is not None:  # a gap is being filled: the events stay in tick order
-            self._held.append(msg)
-            return
-        if (
-            self._world_inc in (None, msg.inc)
-            and msg.tick > self.last_tick + 1
-            and self.model is not None
-        ):
-            self._world_inc = msg.inc
-            # we missed some (a router restart, a dropped sample): ask the world for them
-            self._held = [msg]
-            self._filling = asyncio.ensure_future(self._fill_gap(self.last_tick + 1, msg.tick))
-            return
-        self._apply_world(msg)
-
-    async def _fill_gap(self, first: int, end: int) -> None:
-        try:
-            for tick in range(max(first, end - MAX_REFETCH), end):
-                replies = await query_messages(
-                    self.transport,
-                    self.keys.world_log(),
-                    LogRequest(seq=tick, tick=tick),
-                    timeout_s=0.5,
-                    drops=self.drops,
-                )
-                log_of = [r for r in replies if isinstance(r, WorldLog) and r.tick == tick]
-                if not log_of or log_of[0].inc != self._world_inc:
-                    # the world no longer has it (or is gone): later ones would wait as long
-                    log.warning("monitor: the world's log of ticks %d-%d is lost", tick, end - 1)
-                    break
-                self.refetched_logs += 1
-                self._apply_world(log_of[0])
-        finally:
-            self._release_held()
-
-    def _release_held(self) -> None:
-        """The logs held back while a gap was filled (or the model rebuilt), in order."""
-        held, self._held = self._held or [], None
-        for msg in held:
-            self._on_world("", msg)
-
-    def _apply_world(self, msg: WorldLog) -> None:
-        if self._world_inc is not None and msg.inc != self._world_inc and msg.inc > 0:
-            # a restarted world: where it found the robots, before this tick's moves (the old
-            # world's last tick is lost)
-            before = {r: (row, col) for r, row, col in msg.positions}
-            for robot, sr, sc, _dr, _dc in msg.moves:
-                before[robot] = (sr, sc)
-            self.events.append(
-                {
-                    "tick": msg.tick,
-                    "robot": 0,
-                    "event": "world_restarted",
-                    "t_s": self._t(),
-                    "positions": [[r, *cell] for r, cell in sorted(before.items())],
-                }
-            )
-        if msg.inc > 0:
-            self._world_inc = msg.inc
-        if msg.tick >= self.last_tick:
-            self.world_elapsed_s = msg.elapsed_s
-        self.last_tick = max(self.last_tick, msg.tick)
-        self.collisions = max(self.collisions, msg.refusals)
-        for robot, sr, sc, dr, dc in msg.moves:
-            self.events.append(move_event(msg.tick, robot, (sr, sc), (dr, dc), granted=True))
-            if self.model is not None:  # the world's word: covered, whatever poses were lost
-                self.model.cover((dr, dc))
-        if self.model is not None and msg.tick >= self.last_tick:
-            # a dead robot's body is where the world has it (it may have made one move more
-            # than its last pose told)
-            for robot, row, col in msg.positions:
-                rec = self.model.robots.get(robot)
-                if rec is not None and not rec.alive:
-                    rec.cell = (row, col)
-        for (robot, sr, sc, dr, dc), reason in zip(msg.refused, msg.reasons, strict=False):
-            self.refusals[reason] = self.refusals.get(reason, 0) + 1
-            self.events.append(
-                move_event(msg.tick, robot, (sr, sc), (dr, dc), granted=False, reason=reason)
-            )
+    def _on_message(self, _key: str, msg: Message) -> None:
+        self.core.handle(msg, self.clock())
+        self._dispatch()
 
     def _on_alive(self, key: str, alive: bool) -> None:
         parsed = self.keys.parse_alive_key(key)
-        if parsed is None:
+        if parsed is not None:
+            self.core.on_alive(parsed[0], parsed[1], alive, self.clock())
+            self._dispatch()
+
+    def _dispatch(self) -> None:
+        """Start the queries the core asks for (its RunResult waits for `run`, and the files)."""
+        for note in self.core.drain_notes():
+            log.warning("monitor: %s", note)
+        if self._tasks is None or self.core.phase is Phase.FINISHED:  # `run` sends the rest
             return
-        robot, zid = parsed
-        if robot == WORLD_ID:  # a monitor's own token (ours or another's)
-            return
-        self.alive[robot] = alive
-        if self.model is not None and robot in self.model.robots:
-            self.model.robots[robot].alive = alive
-        self.events.append(
-            {
-                "tick": self.last_tick,
-                "robot": robot,
-                "event": "alive" if alive else "lost",
-                "zid": zid,
-                "t_s": self._t(),
-            }
-        )
+        for out in self.core.drain_outbox():
+            if isinstance(out, Ask):
+                task = self._tasks.create_task(self._ask(out))
+                self._queries.add(task)
+                task.add_done_callback(self._queries.discard)
 
-    # -- the verdict ------------------------------------------------------------------------
+    async def _ask(self, ask: Ask) -> None:
+        if isinstance(ask.msg, ModelRequest):
+            model = await fetch_model(
+                self.transport,
+                self.keys.all_robot_models(),
+                WORLD_ID,
+                timeout_s=ask.timeout_s,
+                drops=self.drops,
+            )
+            self.core.on_model(model, self.clock())
+        else:
+            key = (
+                self.keys.world_log() if isinstance(ask.msg, LogRequest) else self.keys.world_info()
+            )
+            replies = await query_messages(
+                self.transport, key, ask.msg, timeout_s=ask.timeout_s, drops=self.drops
+            )
+            self.core.answer(ask, replies, self.clock())
+        self._dispatch()
 
-    def verdict(self) -> str | None:
-        """None while the run goes on; else why it is over."""
-        assert self.model is not None and self.info is not None
-        expected = self.options.expected_robots or self.info.expected_robots
-        known = self.model.robots
-        if expected and len(known) < expected and not self._timed_out():
-            return None
-        live = [r for r in known if self.alive.get(r, True)]
-        if known and not live:
-            # Every token gone at once is also what our own lost link (a router restart) looks
-            # like: only a silence that lasts, while the world still answers us, is the end.
-            now = time.monotonic()
-            if self._all_dead_since is None:
-                self._all_dead_since = now
-            if now - self._all_dead_since >= self.options.dead_grace_s and self._world_answers:
-                return "no live robot"
-            return None
-        self._all_dead_since = None
-        if live and all(known[r].mode == DONE for r in live):
-            return "finished"
-        if self._timed_out():
-            return "timeout"
-        return None
+    async def _publish(self, out: Publish) -> None:
+        await publish_message(self.transport, self.keys.monitor_result(), out.msg)
 
-    def _timed_out(self) -> bool:
-        return (
-            bool(self.options.timeout_s)
-            and time.monotonic() - self._started > self.options.timeout_s
-        )
-
-    def result(self, reason: str) -> dict:
-        assert self.model is not None and self.info is not None
-        return self.model.result(
-            collisions=self.collisions,
-            refusals=self.refusals,
-            ticks=self.last_tick,
-            finished=reason == "finished",
-            verdict=reason,
-            map=self.info.map_name,
-            map_source=self.info.map_source,
-            mode=self.info.mode,
-            wall_time_s=round(time.monotonic() - self._started, 3),
-            world_elapsed_s=round(self.world_elapsed_s, 3),
-            ticks_per_s=round(self.last_tick / self.world_elapsed_s, 1)
-            if self.world_elapsed_s
-            else None,
-            dropped=self.drops.as_dict(),
-            **self.options.extra,
-        )
-
-    def write(self, result: dict, grid_map: GridMap) -> None:
-        assert self.model is not None
-        out = self.options.out_dir
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "result.json").write_text(json.dumps(result, indent=2) + "\n")
-        with (out / "events.jsonl").open("w") as fh:
-            for event in self.events:
-                fh.write(json.dumps(event, separators=(",", ":")) + "\n")
-        lengths = ", ".join(f"{r['path_length']:.1f}" for r in result["robots"])
-        render_coverage(
-            out / "coverage.png",
-            grid_map.free,
-            self.model.traces(),
-            covered=self.model.covered,
-            reachable=self.model.reachable(),
-            title=f"{result['map']}: {len(result['robots'])} robots, coverage "
-            f"{100 * result['coverage']:.1f}%, path lengths {lengths}",
-        )
+    def _subscribe(self) -> list[Closeable]:
+        keys, drops = self.keys, self.drops
+        return [
+            *(  # reservations are the robots' business
+                subscribe_messages(
+                    self.transport, keys.all_of_kind(kind), self._on_message, drops=drops, keys=keys
+                )
+                for kind in ("pose", "claim", "status")
+            ),
+            subscribe_messages(self.transport, keys.world_log(), self._on_message, drops=drops),
+            self.transport.watch_liveliness(keys.all_alive(), self._on_alive),
+            serve_model(
+                self.transport, keys.monitor_model(), WORLD_ID, self.core.model_arrays, drops=drops
+            ),
+        ]
 
     # -- running ----------------------------------------------------------------------------
 
     async def run(self, stop: asyncio.Event) -> int:
-        keys, drops = self.keys, self.drops
-        self.info = await self.fetch_info(stop)
-        grid_map = map_of(self.info, self.options.map_spec)
-        if grid_map.free.shape != tuple(self.info.shape):
-            raise MonitorStartError(
-                f"map {grid_map.name} is {grid_map.free.shape}, the world's is {self.info.shape}"
-            )
-        starts = {r: (row, col) for r, row, col in self.info.starts}
-        self.model = TeamMonitor(grid_map.free, starts)
-        restarted = self.info.tick > 0
-        if restarted:
-            # The robots' models miss the ticks after they were read: the world's log fills
-            # them in, from about the tick the world told us. Logs that arrive meanwhile wait
-            # (in tick order) until the model is rebuilt; then the gap back to it is fetched.
-            self.last_tick = max(0, self.info.tick - 2)  # a tick early: a model lags one
-            self._held = []
-        world_log = subscribe_messages(
-            self.transport, keys.world_log(), self._on_world, drops=drops
-        )
-        if restarted:  # rebuild the global model from the robots
-            model = await fetch_model(
-                self.transport, keys.all_robot_models(), 0, timeout_s=1.0, drops=drops
-            )
-            if model is not None and model[0].shape == grid_map.free.shape:
-                self.model.merge_model(*model)
-                self.events.append(
-                    {
-                        "tick": self.info.tick,
-                        "robot": 0,
-                        "event": "monitor_rebuilt",
-                        "covered": int(self.model.covered.sum()),
-                    }
-                )
-            self._release_held()
-        regs = [
-            *(  # reservations are the robots' business
-                subscribe_messages(
-                    self.transport, keys.all_of_kind(kind), self._on_robot, drops=drops, keys=keys
-                )
-                for kind in ("pose", "claim", "status")
-            ),
-            world_log,
-            self.transport.watch_liveliness(keys.all_alive(), self._on_alive),
-            serve_model(
-                self.transport,
-                keys.monitor_model(),
-                0,
-                lambda: (self.model.covered, self.model.obstacle) if self.model else None,
-                drops=drops,
-            ),
-        ]
-        # Declared after the subscriptions: the world places robots once it sees this token.
-        regs.append(self.transport.declare_token(keys.alive(WORLD_ID, self.transport.zid)))
-        reason: str | None = None
+        """Watch the run; exit code 0 when every reachable cell is covered, else 1."""
+        self._regs = self._subscribe()
         try:
-            with Progress(
-                grid_map.free_cells, label=f"{grid_map.name}", enabled=self.options.progress
-            ) as bar:
-                refreshed_at = 0.0
-                while not stop.is_set():
-                    await asyncio.sleep(0.05)
-                    bar.update(
-                        int(self.model.covered.sum()),
-                        tick=self.last_tick,
-                        robots=len(self.model.robots),
-                    )
-                    now = time.monotonic()
-                    if now - refreshed_at >= 0.25 and (
-                        len(self.model.robots) < len(self.info.robots)
-                        or not self.model.robots
-                        or self._all_dead_since
-                    ):
-                        refreshed_at = now  # who joined where (a few times a second at most)
-                        self._world_answers = await self._refresh_starts()
-                    reason = self.verdict()
-                    if reason is not None:
-                        break
-            if reason is None:
-                reason = "stopped"
-            result = self.result(reason)
-            self.write(result, grid_map)
-            complete = result["coverage"] >= 1.0
-            self._seq += 1
-            await publish_message(
-                self.transport,
-                keys.monitor_result(),
-                RunResult(
-                    seq=self._seq,
-                    coverage=result["coverage"],
-                    complete=complete,
-                    finished=reason == "finished",
-                    reason=reason,
-                    out=str(self.options.out_dir),
-                ),
-            )
+            async with asyncio.TaskGroup() as tasks:
+                self._tasks = tasks
+                errors = tasks.create_task(self.transport.raise_handler_errors())
+                try:
+                    reason = await self._watch(stop)
+                    result = self.core.finish(reason, self.clock(), dropped=self.drops.as_dict())
+                    self.write(result)
+                    for out in self.core.drain_outbox():  # the RunResult, after the files
+                        if isinstance(out, Publish):
+                            await self._publish(out)
+                finally:
+                    errors.cancel()
+                    for task in self._queries:  # still out: nobody needs the answers now
+                        task.cancel()
             log.info("run over (%s): coverage %.4f", reason, result["coverage"])
-            return 0 if complete else 1
+            return 0 if result["coverage"] >= 1.0 else 1
         finally:
-            for reg in regs:
+            self._tasks = None
+            for reg in self._regs:
                 reg.close()
 
-    async def _refresh_starts(self) -> bool:
-        """Ask the world who joined where; False when it does not answer (our link is down)."""
-        assert self.model is not None
-        replies = await query_messages(
-            self.transport,
-            self.keys.world_info(),
-            WorldInfo(seq=0, map_name="", map_source="", shape=(0, 0), mode="", tick=0, robots=()),
-            timeout_s=0.5,
-            drops=self.drops,
+    async def _watch(self, stop: asyncio.Event) -> str:
+        """Poll the core until it gives a verdict, or `stop` is set ("stopped")."""
+        core = self.core
+        with contextlib.ExitStack() as stack:
+            bar: Progress | None = None
+            while not stop.is_set():
+                reason = core.poll(self.clock())
+                self._dispatch()
+                if bar is None and core.phase is Phase.WATCHING:
+                    bar = stack.enter_context(self._start_watching())
+                if bar is not None and core.model is not None:
+                    bar.update(
+                        int(core.model.covered.sum()),
+                        tick=core.last_tick,
+                        robots=len(core.model.robots),
+                    )
+                if reason is not None:
+                    return reason
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(stop.wait(), self.options.poll_period_s)
+        return STOPPED
+
+    def _start_watching(self) -> Progress:
+        """Our token (the world places robots once it sees it), and the progress line."""
+        grid_map = self.core.grid_map
+        assert grid_map is not None
+        self._regs.append(
+            self.transport.declare_token(self.keys.alive(WORLD_ID, self.transport.zid))
         )
-        for reply in replies:
-            if isinstance(reply, WorldInfo):
-                self.info = reply
-                for r, row, col in reply.starts:
-                    self.model.add_robot(r, (row, col))
-                return True
-        return False
+        return Progress(grid_map.free_cells, label=grid_map.name, enabled=self.options.progress)
+
+    def write(self, result: dict) -> None:
+        """result.json, events.jsonl and coverage.png into the --out directory."""
+        core = self.core
+        assert core.model is not None and core.grid_map is not None
+        out = self.options.out_dir
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "result.json").write_text(json.dumps(result, indent=2) + "\n")
+        with (out / "events.jsonl").open("w") as fh:
+            for event in core.events:
+                fh.write(json.dumps(event, separators=(",", ":")) + "\n")
+        lengths = ", ".join(f"{r['path_length']:.1f}" for r in result["robots"])
+        render_coverage(
+            out / "coverage.png",
+            core.grid_map.free,
+            core.model.traces(),
+            covered=core.model.covered,
+            reachable=core.model.reachable(),
+            title=f"{result['map']}: {len(result['robots'])} robots, coverage "
+            f"{100 * result['coverage']:.1f}%, path lengths {lengths}",
+        )
 
 
 def build_parser() -> OneLineParser:
@@ -495,9 +277,9 @@ def main(argv: list[str] | None = None) -> int:
 
     async def body(transport: Transport, keys: KeySpace, stop: asyncio.Event) -> int:
         try:
-            return await MonitorServer(transport, keys, options).run(stop)
-        except MonitorStartError as err:
-            raise NodeError(str(err)) from None
+            return await MonitorNode(transport, keys, options).run(stop)
+        except* MonitorStartError as group:
+            raise NodeError(str(group.exceptions[0])) from None
 
     return run_node(args, body, name="sweepteam monitor")
 

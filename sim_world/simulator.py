@@ -1,6 +1,6 @@
-"""The whole team in one process, in lockstep, with no bus (`sweepteam sim`, DESIGN.md section 4).
+"""The whole team in one process, in lockstep, with no bus (`sweepteam sim`, docs/design.md).
 
-N `RobotBrain`s, a `World` and a `TeamMonitor` exchange the messages the Zenoh processes
+N `RobotBrain`s, a `World` and a `MonitorCore` exchange the messages the Zenoh processes
 exchange, delivered in a fixed order, so a run is a pure function of (map, starts, options). One
 difference: here the world applies each brain's `MoveRequest`, its own settling of the tick,
 where over Zenoh the world settles the tick's reservations itself by the same rule (the robots
@@ -32,9 +32,11 @@ from bus.schemas import (
     SenseRequest,
     Status,
     Tick,
+    WorldInfo,
 )
 from sim_world.maps import GridMap
-from sim_world.monitor import TeamMonitor, move_event
+from sim_world.monitor import GlobalModel, move_event
+from sim_world.monitor_core import MonitorCore, MonitorOptions
 from sim_world.render import render_coverage
 from sim_world.world import World
 
@@ -54,7 +56,7 @@ class SimOptions:
 class SimOutcome:
     result: dict
     events: list[dict]
-    monitor: TeamMonitor
+    monitor: GlobalModel  # the monitor core's
     world: World
     brains: dict[RobotId, RobotBrain]
     complete: bool = field(default=False)
@@ -69,14 +71,30 @@ def simulate(
     starts: list[Cell],
     options: SimOptions = SimOptions(),
     *,
-    on_tick: Callable[[int, TeamMonitor], None] | None = None,
+    on_tick: Callable[[int, GlobalModel], None] | None = None,
 ) -> SimOutcome:
     """Run a team from `starts` (robot ids 1..n in that order) until it is done or stalls."""
     wall_start = time.perf_counter()
     ids = list(range(1, len(starts) + 1))
     start_of = dict(zip(ids, starts, strict=True))
     world = World(grid_map.free, start_of, lockstep=True)
-    monitor = TeamMonitor(grid_map.free, start_of)
+    core = MonitorCore(MonitorOptions(), 0.0, grid_of=lambda _info: grid_map)
+    starts_of = tuple((r, *start_of[r]) for r in ids)
+    core.handle(
+        WorldInfo(
+            seq=0,
+            map_name=grid_map.name,
+            map_source=grid_map.source,
+            shape=world.shape,
+            mode="sim",
+            tick=0,
+            robots=tuple(ids),
+            starts=starts_of,
+        ),
+        0.0,
+    )
+    assert core.model is not None
+    monitor = core.model
     config = BrainConfig(
         shape=world.shape, corner_rule=options.corner_rule, strategy=options.strategy
     )
@@ -97,7 +115,7 @@ def simulate(
         while queue:
             msg = queue.popleft()
             if isinstance(msg, _BROADCAST):
-                monitor.handle(msg)
+                core.handle(msg, now)
                 for r in ids:
                     if r != msg.robot:
                         brains[r].handle(msg, now)
@@ -186,10 +204,10 @@ def simulate(
             events.append({"tick": tick, "robot": WORLD_ID, "event": "stalled"})
             break
     for r in ids:  # final counters, as a robot process sends them when it stops
-        monitor.handle(brains[r].status())
+        core.handle(brains[r].status(), float(tick))
 
     finished = all(b.finished for b in brains.values())
-    result = monitor.result(
+    result = core.summary(
         collisions=world.collisions,
         refusals=dict(world.refusals),
         ticks=tick,
@@ -212,7 +230,7 @@ def simulate(
 
 
 def write_outputs(outcome: SimOutcome, out_dir: Path, *, free: np.ndarray, title: str) -> None:
-    """result.json, events.jsonl and coverage.png into `out_dir` (DESIGN.md section 6)."""
+    """result.json, events.jsonl and coverage.png into `out_dir` (README, Outputs)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "result.json").write_text(json.dumps(outcome.result, indent=2) + "\n")
     with (out_dir / "events.jsonl").open("w") as fh:

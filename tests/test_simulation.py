@@ -581,10 +581,10 @@ def test_a_dead_robots_stale_cell_does_not_block_the_survivor_standing_on_it() -
     # The monitor heard robot 2 last at (1, 2); it made one more move before it died, and
     # robot 1 has since stepped onto (1, 2). The floor there is not a body (the monitor's
     # reachability once raised "start (1, 2) is an obstacle cell" and took the monitor down).
-    from sim_world.monitor import TeamMonitor
+    from sim_world.monitor import GlobalModel
 
     free = _free("#####\n#...#\n#...#\n#####\n")
-    monitor = TeamMonitor(free, {1: (1, 1), 2: (1, 2)})
+    monitor = GlobalModel(free, {1: (1, 1), 2: (1, 2)})
     monitor.robots[2].alive = False
     monitor.robots[1].cell = (1, 2)
     assert int(monitor.reachable().sum()) == 6

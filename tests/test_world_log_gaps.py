@@ -8,6 +8,7 @@ seed 0: ticks 857-858 lost while the monitor reconnected).
 from __future__ import annotations
 
 import asyncio
+import json
 from pathlib import Path
 
 import numpy as np
@@ -19,8 +20,8 @@ from bus.schemas import LogRequest, WorldInfo, WorldLog
 from bus.snapshot import serve_model
 from bus.transport import publish_message, serve_messages
 from sim_world.maps import load_map
-from sim_world.monitor import TeamMonitor
-from sim_world.monitor_node import MonitorOptions, MonitorServer
+from sim_world.monitor_core import MonitorOptions, Phase
+from sim_world.monitor_node import MonitorNode
 from sim_world.world_core import WorldCore, WorldOptions
 
 INC = 7
@@ -47,39 +48,56 @@ def test_the_world_serves_a_log_it_kept_and_only_that() -> None:
     assert world.handle(_log(1), 3.0) is None  # not a request
 
 
+def _info(tick: int) -> WorldInfo:
+    return WorldInfo(
+        seq=1,
+        inc=INC,
+        map_name="fig5",
+        map_source="builtin:fig5",
+        shape=load_map("fig5").free.shape,
+        mode="lockstep",
+        tick=tick,
+        robots=(1,),
+        starts=((1, 1, 1),),
+    )
+
+
+async def _until(condition, tries: int = 100) -> None:  # type: ignore[no-untyped-def]
+    for _ in range(tries):
+        if condition():
+            return
+        await asyncio.sleep(0.02)
+
+
 async def test_a_monitor_fills_a_gap_in_the_log_in_tick_order(tmp_path: Path) -> None:
-    bus = InProcBus()
-    keys = KeySpace("t")
-    world_side, monitor_side = bus.join(), bus.join()
+    """The monitor process over a bus: logs 3 and 4 lost on the way are asked for again."""
+    bus, keys, drops = InProcBus(), KeySpace("t"), DropCounter("test")
+    world_side = bus.join()
     kept = {t: _log(t) for t in range(1, 8)}
     asked: list[int] = []
 
-    def answer(_key, msg):
+    def answer(_key, msg):  # type: ignore[no-untyped-def]
         asked.append(msg.tick)
         return kept.get(msg.tick)
 
-    serve_messages(world_side, keys.world_log(), answer, drops=DropCounter("test"))
-    monitor = MonitorServer(monitor_side, keys, MonitorOptions(out_dir=tmp_path))
-    monitor.model = TeamMonitor(load_map("fig5").free, {1: (1, 1)})
-    for tick in (1, 2, 5, 6, 7):  # 3 and 4 lost on the way
-        monitor._on_world("", kept[tick])
-    await asyncio.wait_for(monitor._filling, 5)
-    ticks = [e["tick"] for e in monitor.events if e.get("event") == "move"]
+    serve_messages(world_side, keys.world_info(), lambda _k, _m: _info(0), drops=drops)
+    serve_messages(world_side, keys.world_log(), answer, drops=drops)
+    node = MonitorNode(
+        bus.join(), keys, MonitorOptions(out_dir=tmp_path, progress=False, timeout_s=30)
+    )
+    stop = asyncio.Event()
+    run = asyncio.create_task(node.run(stop))
+    await _until(lambda: node.core.phase is Phase.WATCHING)
+    for tick in (1, 2, 5, 6, 7):
+        await publish_message(world_side, keys.world_log(), kept[tick])
+    await _until(lambda: node.core.last_tick == 7 and not node.core.filling)
+    stop.set()
+    assert await asyncio.wait_for(run, 5) == 1  # stopped, fig5 not covered
+    ticks = [e["tick"] for e in node.core.events if e.get("event") == "move"]
     assert ticks == [1, 2, 3, 4, 5, 6, 7]
-    assert asked == [3, 4] and monitor.refetched_logs == 2
+    assert asked == [3, 4] and node.core.refetched_logs == 2
+    assert json.loads((tmp_path / "result.json").read_text())["verdict"] == "stopped"
     await world_side.close()
-    await monitor_side.close()
-
-
-async def test_the_worlds_log_marks_cells_covered_when_poses_are_lost(tmp_path: Path) -> None:
-    # drop-10 (10% of poses dropped) once left the monitor 2 cells short of what the robots
-    # covered: a run of lost poses longer than the trail they repeat
-    bus = InProcBus()
-    monitor = MonitorServer(bus.join(), KeySpace("t"), MonitorOptions(out_dir=tmp_path))
-    monitor.model = TeamMonitor(load_map("fig5").free, {1: (1, 1)})
-    for tick in range(1, 4):
-        monitor._on_world("", _log(tick))
-    assert [c for c in range(1, 6) if monitor.model.covered[1, c]] == [1, 2, 3, 4]
 
 
 async def test_a_restarted_monitor_fills_in_the_ticks_after_the_robots_snapshot(
@@ -94,20 +112,7 @@ async def test_a_restarted_monitor_fills_in_the_ticks_after_the_robots_snapshot(
     now = 4  # the world's tick when the monitor asks; robot 1 stood at (1, 1)..(1, 5) by then
     kept = {t: _log(t) for t in range(1, 12)}
 
-    def info(_key, _msg):
-        return WorldInfo(
-            seq=1,
-            inc=INC,
-            map_name="fig5",
-            map_source="builtin:fig5",
-            shape=grid.free.shape,
-            mode="lockstep",
-            tick=now,
-            robots=(1,),
-            starts=((1, 1, 1),),
-        )
-
-    serve_messages(world_side, keys.world_info(), info, drops=drops)
+    serve_messages(world_side, keys.world_info(), lambda _k, _m: _info(now), drops=drops)
     serve_messages(world_side, keys.world_log(), lambda _k, m: kept.get(m.tick), drops=drops)
     covered = np.zeros(grid.free.shape, dtype=bool)
     covered[1, 1:4] = True  # what the robot's model had when it was read
@@ -116,23 +121,19 @@ async def test_a_restarted_monitor_fills_in_the_ticks_after_the_robots_snapshot(
         return covered, np.zeros_like(covered)
 
     serve_model(robot_side, keys.robot_model(1), 1, slow_model, drops=drops)
-    monitor = MonitorServer(
+    node = MonitorNode(
         bus.join(), keys, MonitorOptions(out_dir=tmp_path, progress=False, timeout_s=30)
     )
     stop = asyncio.Event()
-    run = asyncio.create_task(monitor.run(stop))
-    for _ in range(100):  # the monitor subscribes; ticks 9 and 10 reach it live
-        await asyncio.sleep(0.02)
-        if monitor.model is not None and monitor._held is None:
-            break
+    run = asyncio.create_task(node.run(stop))
+    # the monitor rebuilds its model; ticks 9 and 10 reach it live
+    await _until(lambda: node.core.phase is Phase.WATCHING and not node.core.filling)
     for tick in (9, 10):
         await publish_message(world_side, keys.world_log(), kept[tick])
-    for _ in range(100):
-        await asyncio.sleep(0.02)
-        if monitor.last_tick == 10 and monitor._held is None:
-            break
+    await _until(lambda: node.core.last_tick == 10 and not node.core.filling)
     stop.set()
     await asyncio.wait({run}, timeout=5)
-    ticks = [e["tick"] for e in monitor.events if e.get("event") == "move"]
+    ticks = [e["tick"] for e in node.core.events if e.get("event") == "move"]
     assert ticks == list(range(now - 1, 11)), ticks
-    assert all(monitor.model.covered[1, c] for c in range(1, 12))
+    assert all(node.core.model.covered[1, c] for c in range(1, 12))
+    assert any(e["event"] == "monitor_rebuilt" for e in node.core.events)

@@ -1,0 +1,563 @@
+"""The monitor's protocol as a pure state machine: messages and a clock value in, messages out.
+
+`MonitorCore` owns the team's global model (`sim_world.monitor.GlobalModel`) and everything the
+monitor decides from it: which robot messages are current (by incarnation), who is alive, the
+gaps in the world's move log and the logs held while one is filled, the rebuild of a restarted
+monitor from the robots' models, the verdict, and `result.json`. It does no I/O and reads no
+clock: every call takes `now` (seconds, any monotonic origin). What it wants sent waits in its
+outbox as `Publish` (a message to publish) or `Ask` (a query; give the replies to `answer`).
+
+    core = MonitorCore(options, now, grid_of=load)  # WAITING_INFO; load(info) -> the GridMap
+    core.poll(now)                     # timers: asks the world who it is, who joined, ...
+    core.answer(ask, replies, now)     # the replies to an `Ask` (none: nobody answered)
+    core.handle(msg, now)              # WorldInfo, WorldLog, Pose, GoalClaim, Status
+    core.on_alive(robot, zid, alive, now)
+    core.on_model(model, now)          # the robots' (covered, obstacle), for a rebuild
+    reason = core.poll(now)            # not None: the run is over (see `verdict`)
+    result = core.finish(reason, now)  # result.json; a RunResult waits in the outbox
+
+The phases and what moves the core between them are `TRANSITIONS`. The simulator drives the
+same core in-process (a WorldInfo pushed in, then the robots' messages), so `sweepteam sim` and
+the monitor process build result.json from one model.
+"""
+
+from __future__ import annotations
+
+import enum
+from collections import Counter
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from agents.core.grid import RobotId
+from bus.schemas import (
+    DONE,
+    WORLD_ID,
+    GoalClaim,
+    LogRequest,
+    Message,
+    ModelRequest,
+    Pose,
+    RunResult,
+    Status,
+    WorldInfo,
+    WorldLog,
+)
+from sim_world.maps import GridMap, reachable_mask
+from sim_world.monitor import GlobalModel, move_event
+
+# The reasons a run is over, as `verdict` gives them and result.json records them.
+FINISHED_VERDICT = "finished"
+NO_LIVE_ROBOT = "no live robot"
+TIMEOUT = "timeout"
+STOPPED = "stopped"  # a signal ended the monitor first
+
+STALE = "stale"  # an earlier incarnation's message (a fenced or restarted sender)
+FORGED = "forged"  # a robot message in the world's name, or a world log in a robot's
+
+
+class MonitorStartError(Exception):
+    """The monitor cannot start (no world, no map, a map of another shape); one line."""
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class MonitorOptions:
+    """Every default of the monitor, once (the CLI flags and the shell's timers read them)."""
+
+    out_dir: Path = Path("out/run")
+    map_spec: str | None = None  # default: the map the world names in world/info
+    timeout_s: float = 0.0  # 0: no limit
+    join_timeout_s: float = 60.0
+    expected_robots: int = 0  # 0: what the world expects
+    progress: bool | None = None  # None: only on a terminal
+    extra: dict = field(default_factory=dict)  # recorded in result.json (seed, placement, ...)
+    dead_grace_s: float = 5.0  # "no live robot" must hold this long (a router restart is not it)
+    poll_period_s: float = 0.05  # how often the shell calls `poll`
+    info_timeout_s: float = 1.0  # a query for the world's info, before it first answered
+    info_retry_s: float = 0.2  # then the next one
+    refresh_period_s: float = 0.25  # asking the world who joined where, at most this often
+    refresh_timeout_s: float = 0.5
+    log_timeout_s: float = 0.5  # a query for one tick's log
+    model_timeout_s: float = 1.0  # reading the robots' models, per band
+    max_refetch: int = 512  # ticks of the world's log asked for again at most, per gap
+
+
+class Phase(enum.Enum):
+    WAITING_INFO = "waiting for world info"
+    REBUILDING = "rebuilding"  # a restarted monitor reads the robots' models
+    WATCHING = "watching"
+    FINISHED = "finished"
+
+
+class Step(enum.Enum):
+    """What moves the core from one phase to the next."""
+
+    INFO = "the world's info, at tick 0"
+    INFO_MID_RUN = "the world's info, the run under way"
+    MODEL = "the robots' models read (or nobody answered)"
+    OVER = "finish: a verdict, or a signal"
+
+
+TRANSITIONS: Mapping[tuple[Phase, Step], Phase] = {
+    (Phase.WAITING_INFO, Step.INFO): Phase.WATCHING,
+    (Phase.WAITING_INFO, Step.INFO_MID_RUN): Phase.REBUILDING,
+    (Phase.REBUILDING, Step.MODEL): Phase.WATCHING,
+    (Phase.REBUILDING, Step.OVER): Phase.FINISHED,
+    (Phase.WATCHING, Step.OVER): Phase.FINISHED,
+}
+
+
+@dataclass(frozen=True, slots=True)
+class Publish:
+    msg: RunResult
+
+
+@dataclass(frozen=True, slots=True)
+class Ask:
+    """A query: WorldInfo (the world's info) and LogRequest (one tick's log), whose replies go to
+    `MonitorCore.answer`; ModelRequest (the union of every robot's model, read band by band),
+    whose result goes to `MonitorCore.on_model`."""
+
+    msg: WorldInfo | LogRequest | ModelRequest
+    timeout_s: float
+
+
+Outgoing = Publish | Ask
+GridOf = Callable[[WorldInfo], GridMap]
+
+_INFO_PROBE = WorldInfo(seq=0, map_name="", map_source="", shape=(0, 0), mode="", tick=0, robots=())
+_ROBOT_MESSAGES = (Pose, GoalClaim, Status)
+
+
+class MonitorCore:
+    """The monitor of one run (see the module docstring for the calls)."""
+
+    def __init__(self, options: MonitorOptions, now: float, *, grid_of: GridOf) -> None:
+        self.options = options
+        self.phase = Phase.WAITING_INFO
+        self._grid_of = grid_of
+        self.grid_map: GridMap | None = None
+        self.model: GlobalModel | None = None
+        self.info: WorldInfo | None = None
+        self.events: list[dict] = []
+        self.messages: Counter[str] = Counter()  # robot messages received, per tag
+        self.dropped: Counter[str] = Counter()  # refused here, per reason (STALE, FORGED)
+        self.collisions = 0
+        self.refusals: dict[str, int] = {}
+        self.last_tick = 0
+        self.world_elapsed_s = 0.0
+        self.alive: dict[RobotId, bool] = {}
+        self.refetched_logs = 0
+        self.final: dict | None = None  # result.json, once finished
+        self._started = now
+        self._outbox: list[Outgoing] = []
+        self._notes: list[str] = []
+        self._modes: dict[RobotId, str] = {}
+        self._seq = 0
+        self._world_inc: int | None = None
+        self._all_dead_since: float | None = None
+        self._world_answers = True
+        self._probing = False  # a WorldInfo query is out
+        self._probe_at = now  # the next one, while waiting for the world
+        self._refreshed_at: float | None = None
+        # a gap in the world's log being filled: the logs that came meanwhile, the tick asked
+        # for, and the gap's end (the first tick that came)
+        self._held: list[WorldLog] | None = None
+        self._refetching: int | None = None
+        self._gap_end = 0
+
+    # -- the outside's view -----------------------------------------------------------------
+
+    def drain_outbox(self) -> list[Outgoing]:
+        out, self._outbox = self._outbox, []
+        return out
+
+    def drain_notes(self) -> list[str]:
+        """Warnings for the process log (a part of the world's log that is lost)."""
+        out, self._notes = self._notes, []
+        return out
+
+    @property
+    def filling(self) -> bool:
+        """Logs are held: a gap in the world's log is being filled, or the model rebuilt."""
+        return self._held is not None
+
+    def model_arrays(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(covered, obstacle), what the monitor serves to a robot that catches up."""
+        return None if self.model is None else (self.model.covered, self.model.obstacle)
+
+    def _go(self, step: Step) -> None:
+        self.phase = TRANSITIONS[(self.phase, step)]
+
+    def _t(self, now: float) -> float:
+        """Seconds since the monitor started (wall time on events, for detection times)."""
+        return round(now - self._started, 3)
+
+    # -- what arrives -----------------------------------------------------------------------
+
+    def handle(self, msg: Message, now: float) -> None:
+        if self.phase is Phase.FINISHED:
+            return
+        if isinstance(msg, WorldLog):
+            if msg.robot != WORLD_ID:
+                self.dropped[FORGED] += 1
+            elif self.model is not None:
+                self._on_world_log(msg, now)
+        elif isinstance(msg, WorldInfo):
+            self._on_info(msg, now)
+        elif self.model is not None:  # a robot's: counted, and the model takes what it shows
+            self.messages[msg.TAG] += 1
+            if isinstance(msg, _ROBOT_MESSAGES):
+                self._on_robot(msg, now)
+
+    def answer(self, ask: Ask, replies: list[Message], now: float) -> None:
+        """The replies to `ask` (empty: nobody answered in time)."""
+        if self.phase is Phase.FINISHED:
+            return
+        if isinstance(ask.msg, WorldInfo):
+            self._probing = False
+            infos = [r for r in replies if isinstance(r, WorldInfo)]
+            if infos:
+                self._world_answers = True
+                self._on_info(infos[0], now)
+                return
+            self._world_answers = False
+            if self.phase is Phase.WAITING_INFO:
+                if now - self._started > self.options.join_timeout_s:
+                    raise MonitorStartError(
+                        f"no world answered in {self.options.join_timeout_s:.0f} s"
+                    )
+                self._probe_at = now + self.options.info_retry_s
+        elif isinstance(ask.msg, LogRequest) and ask.msg.tick == self._refetching:
+            self._on_refetched(ask.msg.tick, replies, now)
+
+    def on_alive(self, robot: RobotId, zid: str, alive: bool, now: float) -> None:
+        """A robot's liveliness token appeared or vanished."""
+        if robot == WORLD_ID or self.phase is Phase.FINISHED:  # a monitor's own token
+            return
+        self.alive[robot] = alive
+        if self.model is not None and robot in self.model.robots:
+            self.model.robots[robot].alive = alive
+        self.events.append(
+            {
+                "tick": self.last_tick,
+                "robot": robot,
+                "event": "alive" if alive else "lost",
+                "zid": zid,
+                "t_s": self._t(now),
+            }
+        )
+
+    def on_model(self, model: tuple[np.ndarray, np.ndarray] | None, now: float) -> None:
+        """The robots' (covered, obstacle) a restarted monitor asked for; None: nobody had one."""
+        if self.phase is not Phase.REBUILDING:
+            return
+        assert self.model is not None and self.info is not None
+        if model is not None and model[0].shape == self.model.free.shape:
+            self.model.merge_model(*model)
+            self.events.append(
+                {
+                    "tick": self.info.tick,
+                    "robot": 0,
+                    "event": "monitor_rebuilt",
+                    "covered": int(self.model.covered.sum()),
+                }
+            )
+        self._go(Step.MODEL)
+        self._release_held(now)
+
+    def _on_info(self, info: WorldInfo, now: float) -> None:
+        if self.phase is Phase.WAITING_INFO:
+            self._start(info)
+            return
+        assert self.model is not None
+        self.info = info
+        for r, row, col in info.starts:  # who joined where
+            self.model.add_robot(r, (row, col))
+
+    def _start(self, info: WorldInfo) -> None:
+        grid_map = self._grid_of(info)
+        if grid_map.free.shape != tuple(info.shape):
+            raise MonitorStartError(
+                f"map {grid_map.name} is {grid_map.free.shape}, the world's is {info.shape}"
+            )
+        self.info, self.grid_map = info, grid_map
+        self.model = GlobalModel(grid_map.free, {r: (row, col) for r, row, col in info.starts})
+        for robot, alive in self.alive.items():  # tokens seen while we waited for the world
+            if robot in self.model.robots:
+                self.model.robots[robot].alive = alive
+        if info.tick == 0:
+            self._go(Step.INFO)
+            return
+        # The robots' models miss the ticks after they were read: the world's log fills them
+        # in, from about the tick the world told us (a tick early: a model lags one). Logs
+        # that arrive meanwhile wait, in tick order, until the model is rebuilt.
+        self._go(Step.INFO_MID_RUN)
+        self.last_tick = max(0, info.tick - 2)
+        self._held = []
+        self._outbox.append(Ask(ModelRequest(robot=WORLD_ID, seq=0), self.options.model_timeout_s))
+
+    def _on_robot(self, msg: Pose | GoalClaim | Status, now: float) -> None:
+        assert self.model is not None
+        if msg.robot <= WORLD_ID:
+            self.dropped[FORGED] += 1
+            return
+        rec = self.model.robots.get(msg.robot)
+        if rec is not None and rec.inc is not None and msg.inc < rec.inc:
+            self.dropped[STALE] += 1
+            return
+        self.model.apply(msg)
+        if isinstance(msg, Pose):
+            if self._modes.get(msg.robot) != msg.mode:
+                self._modes[msg.robot] = msg.mode
+                self.events.append(
+                    {"tick": msg.tick, "robot": msg.robot, "event": "mode", "to": msg.mode}
+                )
+        elif isinstance(msg, GoalClaim):
+            self.events.append(
+                {
+                    "tick": msg.tick,
+                    "robot": msg.robot,
+                    "event": "claim" if msg.goal else "release",
+                    "goal": list(msg.goal) if msg.goal else None,
+                    "waypoints": [list(w) for w in msg.path],
+                    "seq": msg.seq,
+                    "inc": msg.inc,
+                    "t_s": self._t(now),
+                }
+            )
+        elif msg.robot not in self.alive:
+            self.alive[msg.robot] = True
+
+    # -- the world's log --------------------------------------------------------------------
+
+    def _on_world_log(self, msg: WorldLog, now: float) -> None:
+        if self._held is not None:  # a gap is being filled: the events stay in tick order
+            self._held.append(msg)
+            return
+        if self._world_inc is not None and 0 < msg.inc < self._world_inc:
+            self.dropped[STALE] += 1  # a world older than the one that restarted
+            return
+        if self._world_inc in (None, msg.inc) and msg.tick > self.last_tick + 1:
+            # we missed some (a router restart, a dropped sample): ask the world for them
+            self._world_inc = msg.inc
+            self._held = [msg]
+            self._gap_end = msg.tick
+            self._ask_log(max(self.last_tick + 1, msg.tick - self.options.max_refetch))
+            return
+        self._apply_world(msg, now)
+
+    def _ask_log(self, tick: int) -> None:
+        """One tick of the gap at a time, in order: the events stay in tick order."""
+        self._refetching = tick
+        self._outbox.append(Ask(LogRequest(seq=tick, tick=tick), self.options.log_timeout_s))
+
+    def _on_refetched(self, tick: int, replies: list[Message], now: float) -> None:
+        self._refetching = None
+        found = [r for r in replies if isinstance(r, WorldLog) and r.tick == tick]
+        if not found or found[0].inc != self._world_inc:
+            # the world no longer has it (or is gone): later ones would wait as long, so the
+            # gap is given up (else the held logs would open it again)
+            self._notes.append(f"the world's log of ticks {tick}-{self._gap_end - 1} is lost")
+            self.last_tick = max(self.last_tick, self._gap_end - 1)
+            self._release_held(now)
+            return
+        self.refetched_logs += 1
+        self._apply_world(found[0], now)
+        if tick + 1 < self._gap_end:
+            self._ask_log(tick + 1)
+        else:
+            self._release_held(now)
+
+    def _release_held(self, now: float) -> None:
+        """The logs held back while a gap was filled (or the model rebuilt), in order; one of
+        them may open the next gap, which holds the rest again."""
+        held, self._held = self._held or [], None
+        for msg in held:
+            self._on_world_log(msg, now)
+
+    def _apply_world(self, msg: WorldLog, now: float) -> None:
+        assert self.model is not None
+        if self._world_inc is not None and msg.inc != self._world_inc and msg.inc > 0:
+            # a restarted world: where it found the robots, before this tick's moves (the old
+            # world's last tick is lost)
+            before = {r: (row, col) for r, row, col in msg.positions}
+            for robot, sr, sc, _dr, _dc in msg.moves:
+                before[robot] = (sr, sc)
+            self.events.append(
+                {
+                    "tick": msg.tick,
+                    "robot": 0,
+                    "event": "world_restarted",
+                    "t_s": self._t(now),
+                    "positions": [[r, *cell] for r, cell in sorted(before.items())],
+                }
+            )
+        if msg.inc > 0:
+            self._world_inc = msg.inc
+        if msg.tick >= self.last_tick:
+            self.world_elapsed_s = msg.elapsed_s
+        self.last_tick = max(self.last_tick, msg.tick)
+        self.collisions = max(self.collisions, msg.refusals)
+        for robot, sr, sc, dr, dc in msg.moves:
+            self.events.append(move_event(msg.tick, robot, (sr, sc), (dr, dc), granted=True))
+            self.model.cover((dr, dc))  # the world's word: covered, whatever poses were lost
+        if msg.tick >= self.last_tick:
+            # a dead robot's body is where the world has it (it may have made one move more
+            # than its last pose told)
+            for robot, row, col in msg.positions:
+                rec = self.model.robots.get(robot)
+                if rec is not None and not rec.alive:
+                    rec.cell = (row, col)
+        for (robot, sr, sc, dr, dc), reason in zip(msg.refused, msg.reasons, strict=False):
+            self.refusals[reason] = self.refusals.get(reason, 0) + 1
+            self.events.append(
+                move_event(msg.tick, robot, (sr, sc), (dr, dc), granted=False, reason=reason)
+            )
+
+    # -- timers and the verdict -------------------------------------------------------------
+
+    def poll(self, now: float) -> str | None:
+        """Run the timers (queries to the world); the verdict once the run is over, else None."""
+        if self.phase is Phase.WAITING_INFO:
+            if not self._probing and now >= self._probe_at:
+                self._probing = True
+                self._outbox.append(Ask(_INFO_PROBE, self.options.info_timeout_s))
+            return None
+        if self.phase is not Phase.WATCHING:
+            return None
+        if self._wants_refresh(now):
+            self._refreshed_at = now  # who joined where (a few times a second at most)
+            self._probing = True
+            self._outbox.append(Ask(_INFO_PROBE, self.options.refresh_timeout_s))
+        return self.verdict(now)
+
+    def _wants_refresh(self, now: float) -> bool:
+        """Ask the world who joined where: robots are missing, or all seem dead (is it us?)."""
+        assert self.model is not None and self.info is not None
+        last = self._refreshed_at
+        if self._probing or (last is not None and now - last < self.options.refresh_period_s):
+            return False
+        robots = self.model.robots
+        return len(robots) < len(self.info.robots) or not robots or self._all_dead_since is not None
+
+    def verdict(self, now: float) -> str | None:
+        """None while the run goes on; else why it is over."""
+        if self.model is None or self.info is None:
+            return None
+        expected = self.options.expected_robots or self.info.expected_robots
+        known = self.model.robots
+        if expected and len(known) < expected and not self._timed_out(now):
+            return None
+        live = [r for r in known if self.alive.get(r, True)]
+        if known and not live:
+            # Every token gone at once is also what our own lost link (a router restart) looks
+            # like: only a silence that lasts, while the world still answers us, is the end.
+            if self._all_dead_since is None:
+                self._all_dead_since = now
+            if now - self._all_dead_since >= self.options.dead_grace_s and self._world_answers:
+                return NO_LIVE_ROBOT
+            return None
+        self._all_dead_since = None
+        if live and all(known[r].mode == DONE for r in live):
+            return FINISHED_VERDICT
+        if self._timed_out(now):
+            return TIMEOUT
+        return None
+
+    def _timed_out(self, now: float) -> bool:
+        return bool(self.options.timeout_s) and now - self._started > self.options.timeout_s
+
+    # -- the result -------------------------------------------------------------------------
+
+    def finish(self, reason: str, now: float, *, dropped: Mapping[str, int] = {}) -> dict:
+        """End the run for `reason`: result.json (`dropped`: what the transport refused), and
+        a RunResult in the outbox that tells robots and world they may stop."""
+        if self.phase is Phase.WAITING_INFO:
+            raise MonitorStartError("stopped before the world answered")
+        self._go(Step.OVER)
+        self.final = self.result(reason, now, dropped=dropped)
+        self._seq += 1
+        self._outbox.append(
+            Publish(
+                RunResult(
+                    seq=self._seq,
+                    coverage=self.final["coverage"],
+                    complete=self.final["coverage"] >= 1.0,
+                    finished=reason == FINISHED_VERDICT,
+                    reason=reason,
+                    out=str(self.options.out_dir),
+                )
+            )
+        )
+        return self.final
+
+    def result(self, reason: str, now: float, *, dropped: Mapping[str, int] = {}) -> dict:
+        """result.json of a run over the bus (README, Outputs and A team over Zenoh)."""
+        assert self.info is not None
+        refused = Counter(dropped)
+        refused.update(self.dropped)
+        elapsed = self.world_elapsed_s
+        return self.summary(
+            collisions=self.collisions,
+            refusals=self.refusals,
+            ticks=self.last_tick,
+            finished=reason == FINISHED_VERDICT,
+            verdict=reason,
+            map=self.info.map_name,
+            map_source=self.info.map_source,
+            mode=self.info.mode,
+            wall_time_s=round(now - self._started, 3),
+            world_elapsed_s=round(elapsed, 3),
+            ticks_per_s=round(self.last_tick / elapsed, 1) if elapsed else None,
+            dropped=dict(sorted(refused.items())),
+            **self.options.extra,
+        )
+
+    def summary(self, **extra: object) -> dict:
+        """The model's part of result.json (coverage, lengths, robots, messages); `extra` adds
+        what the caller knows (the simulator: its world's figures; `result`: the run's)."""
+        model = self.model
+        assert model is not None
+        reachable = model.reachable()
+        reachable_cells = int(reachable.sum())
+        covered_cells = int((model.covered & reachable).sum())
+        n = len(model.robots)
+        total = sum(rec.path_length for rec in model.robots.values())
+        lower_bound = max(reachable_cells - n, 1)
+        if not reachable_cells and model.robots:
+            # nobody left to cover anything: report what was done
+            reachable = reachable_mask(model.free, [rec.start for rec in model.robots.values()])
+            reachable_cells = int(reachable.sum())
+            covered_cells = int((model.covered & reachable).sum())
+            lower_bound = max(reachable_cells - n, 1)
+        return {
+            "coverage": round(covered_cells / reachable_cells, 6) if reachable_cells else 1.0,
+            "reachable_cells": reachable_cells,
+            "covered_cells": covered_cells,
+            "unreachable_cells": int((model.free & ~reachable).sum()),
+            "total_path_length": round(total, 4),
+            "lower_bound": lower_bound,
+            "overlap": round(total / lower_bound, 4),
+            "makespan": model.makespan,
+            "robots": [
+                {
+                    "id": robot,
+                    "start": list(rec.start),
+                    "end": list(rec.cell),
+                    "path_length": round(rec.path_length, 4),
+                    "regions": rec.regions,
+                    "backtracks": rec.backtracks,
+                    "fallbacks": rec.fallbacks,
+                    "waits": rec.waits,
+                    "yields": rec.yields,
+                    "alive": rec.alive,
+                    "finished": rec.finished,
+                }
+                for robot, rec in sorted(model.robots.items())
+            ],
+            "messages": dict(sorted(self.messages.items())),
+            **extra,
+        }
