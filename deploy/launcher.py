@@ -34,12 +34,14 @@ from pathlib import Path
 
 from bus.codec import DropCounter
 from bus.keys import KeySpace
+from bus.options import option_argv
 from bus.router import free_tcp_port
 from bus.snapshot import fetch_model
 from bus.transport import Transport, TransportError
 from deploy.errors import ConfigError, LaunchError
 from deploy.scenario import Scenario, build_scenario, map_spec
 from sim_world.maps import reachable_mask
+from sim_world.monitor_core import MonitorOptions
 from sim_world.world_node import MAX_LOCKSTEP_TEAM
 
 STOP_GRACE_S = 2.0
@@ -244,27 +246,23 @@ class Team:
             "--tick-timeout",
             str(c.tick_timeout_s),
         ]
+        monitor_options = MonitorOptions(
+            out_dir=self.out_dir,
+            map_spec=map_spec(s.grid_map),
+            expected_robots=s.robots,
+            seed=s.seed,
+            placement=s.placement,
+            strategy=c.strategy,
+            quiet=True,
+            timeout_s=c.timeout_s or 0.0,
+        )
         monitor = [
             c.python,
             "-m",
             "sim_world.monitor_node",
             *self._bus_args(),
-            "--out",
-            str(self.out_dir),
-            "--map",
-            map_spec(s.grid_map),
-            "--robots",
-            str(s.robots),
-            "--seed",
-            str(s.seed),
-            "--placement",
-            s.placement,
-            "--strategy",
-            c.strategy,
-            "--quiet",
+            *option_argv(monitor_options),
         ]
-        if c.timeout_s:
-            monitor += ["--timeout", str(c.timeout_s)]
         plan = [
             ProcessInfo("router", None, router, logs / "router.log"),
             ProcessInfo("world", None, world, logs / "world.log"),

@@ -3,7 +3,7 @@
 `GlobalModel` takes a robot's Pose / GoalClaim / Status and keeps the covered cells, each
 robot's trace and counters, and what the team can still reach. It is the model half of
 `sim_world.monitor_core.MonitorCore`, which owns it, decides which messages reach it, and
-builds `result.json` from it (the simulator and the monitor process alike).
+builds `result.json` around its `figures()` (the simulator and the monitor process alike).
 """
 
 from __future__ import annotations
@@ -156,11 +156,6 @@ class GlobalModel:
         self.covered |= covered & self.free
         self.obstacle |= obstacle
 
-    def coverage(self) -> float:
-        reachable = self.reachable()
-        total = int(reachable.sum())
-        return float((self.covered & reachable).sum()) / total if total else 1.0
-
     @property
     def makespan(self) -> int:
         return max((rec.last_move_tick for rec in self.robots.values()), default=0)
@@ -179,3 +174,45 @@ class GlobalModel:
             )
             for robot, rec in sorted(self.robots.items())
         ]
+
+    def figures(self, **extra: object) -> dict:
+        """result.json's figures of the model (coverage, lengths, robots), then `extra`."""
+        reachable = self.reachable()
+        reachable_cells = int(reachable.sum())
+        covered_cells = int((self.covered & reachable).sum())
+        n = len(self.robots)
+        total = sum(rec.path_length for rec in self.robots.values())
+        lower_bound = max(reachable_cells - n, 1)
+        if not reachable_cells and self.robots:
+            # nobody left to cover anything: report what was done
+            reachable = reachable_mask(self.free, [rec.start for rec in self.robots.values()])
+            reachable_cells = int(reachable.sum())
+            covered_cells = int((self.covered & reachable).sum())
+            lower_bound = max(reachable_cells - n, 1)
+        return {
+            "coverage": round(covered_cells / reachable_cells, 6) if reachable_cells else 1.0,
+            "reachable_cells": reachable_cells,
+            "covered_cells": covered_cells,
+            "unreachable_cells": int((self.free & ~reachable).sum()),
+            "total_path_length": round(total, 4),
+            "lower_bound": lower_bound,
+            "overlap": round(total / lower_bound, 4),
+            "makespan": self.makespan,
+            "robots": [
+                {
+                    "id": robot,
+                    "start": list(rec.start),
+                    "end": list(rec.cell),
+                    "path_length": round(rec.path_length, 4),
+                    "regions": rec.regions,
+                    "backtracks": rec.backtracks,
+                    "fallbacks": rec.fallbacks,
+                    "waits": rec.waits,
+                    "yields": rec.yields,
+                    "alive": rec.alive,
+                    "finished": rec.finished,
+                }
+                for robot, rec in sorted(self.robots.items())
+            ],
+            **extra,
+        }

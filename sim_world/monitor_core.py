@@ -5,7 +5,8 @@ monitor decides from it: which robot messages are current (by incarnation), who 
 gaps in the world's move log and the logs held while one is filled, the rebuild of a restarted
 monitor from the robots' models, the verdict, and `result.json`. It does no I/O and reads no
 clock: every call takes `now` (seconds, any monotonic origin). What it wants sent waits in its
-outbox as `Publish` (a message to publish) or `Ask` (a query; give the replies to `answer`).
+outbox as `Publish` (a message to publish), `Ask` (a query; give the replies to `answer`) or
+`Note` (a warning for the log).
 
     core = MonitorCore(options, now, grid_of=load)  # WAITING_INFO; load(info) -> the GridMap
     core.poll(now)                     # timers: asks the world who it is, who joined, ...
@@ -26,12 +27,13 @@ from __future__ import annotations
 import enum
 from collections import Counter
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from agents.core.grid import RobotId
+from bus.options import option
 from bus.schemas import (
     DONE,
     WORLD_ID,
@@ -45,7 +47,7 @@ from bus.schemas import (
     WorldInfo,
     WorldLog,
 )
-from sim_world.maps import GridMap, reachable_mask
+from sim_world.maps import GridMap
 from sim_world.monitor import GlobalModel, move_event
 
 # The reasons a run is over, as `verdict` gives them and result.json records them.
@@ -64,15 +66,30 @@ class MonitorStartError(Exception):
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class MonitorOptions:
-    """Every default of the monitor, once (the CLI flags and the shell's timers read them)."""
+    """Every default of the monitor, once: `sweepteam monitor`'s flags are generated from it
+    (`bus.options`), and the shell's timers and query timeouts read it."""
 
-    out_dir: Path = Path("out/run")
-    map_spec: str | None = None  # default: the map the world names in world/info
-    timeout_s: float = 0.0  # 0: no limit
-    join_timeout_s: float = 60.0
-    expected_robots: int = 0  # 0: what the world expects
-    progress: bool | None = None  # None: only on a terminal
-    extra: dict = field(default_factory=dict)  # recorded in result.json (seed, placement, ...)
+    out_dir: Path = option(Path("out/run"), "--out", "where the result files go", metavar="DIR")
+    map_spec: str | None = option(
+        None, "--map", "built-in name or map file; None: the one the world names", metavar="MAP"
+    )
+    timeout_s: float = option(
+        0.0, "--timeout", "give up after this many seconds, 0: never", minimum=0, metavar="S"
+    )
+    expected_robots: int = option(
+        0,
+        "--robots",
+        "wait until this many robots joined, 0: as the world says",
+        minimum=0,
+        metavar="N",
+    )
+    join_timeout_s: float = option(
+        60.0, "--join-timeout", "longest wait for the world (s)", positive=True, metavar="S"
+    )
+    quiet: bool = option(False, "--quiet", "no progress line (there is none off a terminal)")
+    seed: int | None = option(None, "--seed", "recorded in result.json", metavar="N")
+    placement: str | None = option(None, "--placement", "recorded in result.json", metavar="NAME")
+    strategy: str = option("paper", "--strategy", "recorded in result.json", metavar="NAME")
     dead_grace_s: float = 5.0  # "no live robot" must hold this long (a router restart is not it)
     poll_period_s: float = 0.05  # how often the shell calls `poll`
     info_timeout_s: float = 1.0  # a query for the world's info, before it first answered
@@ -89,6 +106,16 @@ class Phase(enum.Enum):
     REBUILDING = "rebuilding"  # a restarted monitor reads the robots' models
     WATCHING = "watching"
     FINISHED = "finished"
+
+
+# The phases as module names: on Python 3.11 an Enum member looked up through its class costs
+# more than the rest of `handle`, which runs for every message.
+WAITING_INFO, REBUILDING, WATCHING, FINISHED = (
+    Phase.WAITING_INFO,
+    Phase.REBUILDING,
+    Phase.WATCHING,
+    Phase.FINISHED,
+)
 
 
 class Step(enum.Enum):
@@ -124,7 +151,14 @@ class Ask:
     timeout_s: float
 
 
-Outgoing = Publish | Ask
+@dataclass(frozen=True, slots=True)
+class Note:
+    """A warning for the process log (a part of the world's log is lost)."""
+
+    text: str
+
+
+Outgoing = Publish | Ask | Note
 GridOf = Callable[[WorldInfo], GridMap]
 
 _INFO_PROBE = WorldInfo(seq=0, map_name="", map_source="", shape=(0, 0), mode="", tick=0, robots=())
@@ -136,13 +170,13 @@ class MonitorCore:
 
     def __init__(self, options: MonitorOptions, now: float, *, grid_of: GridOf) -> None:
         self.options = options
-        self.phase = Phase.WAITING_INFO
+        self.phase = WAITING_INFO
         self._grid_of = grid_of
         self.grid_map: GridMap | None = None
         self.model: GlobalModel | None = None
         self.info: WorldInfo | None = None
         self.events: list[dict] = []
-        self.messages: Counter[str] = Counter()  # robot messages received, per tag
+        self.messages: dict[str, int] = {}  # robot messages received, per tag
         self.dropped: Counter[str] = Counter()  # refused here, per reason (STALE, FORGED)
         self.collisions = 0
         self.refusals: dict[str, int] = {}
@@ -152,8 +186,7 @@ class MonitorCore:
         self.refetched_logs = 0
         self.final: dict | None = None  # result.json, once finished
         self._started = now
-        self._outbox: list[Outgoing] = []
-        self._notes: list[str] = []
+        self.outbox: list[Outgoing] = []  # what to send, ask or log; `drain_outbox` takes it
         self._modes: dict[RobotId, str] = {}
         self._seq = 0
         self._world_inc: int | None = None
@@ -171,12 +204,7 @@ class MonitorCore:
     # -- the outside's view -----------------------------------------------------------------
 
     def drain_outbox(self) -> list[Outgoing]:
-        out, self._outbox = self._outbox, []
-        return out
-
-    def drain_notes(self) -> list[str]:
-        """Warnings for the process log (a part of the world's log that is lost)."""
-        out, self._notes = self._notes, []
+        out, self.outbox = self.outbox, []
         return out
 
     @property
@@ -198,7 +226,7 @@ class MonitorCore:
     # -- what arrives -----------------------------------------------------------------------
 
     def handle(self, msg: Message, now: float) -> None:
-        if self.phase is Phase.FINISHED:
+        if self.phase is FINISHED:
             return
         if isinstance(msg, WorldLog):
             if msg.robot != WORLD_ID:
@@ -208,13 +236,13 @@ class MonitorCore:
         elif isinstance(msg, WorldInfo):
             self._on_info(msg, now)
         elif self.model is not None:  # a robot's: counted, and the model takes what it shows
-            self.messages[msg.TAG] += 1
+            self.messages[msg.TAG] = self.messages.get(msg.TAG, 0) + 1
             if isinstance(msg, _ROBOT_MESSAGES):
                 self._on_robot(msg, now)
 
     def answer(self, ask: Ask, replies: list[Message], now: float) -> None:
         """The replies to `ask` (empty: nobody answered in time)."""
-        if self.phase is Phase.FINISHED:
+        if self.phase is FINISHED:
             return
         if isinstance(ask.msg, WorldInfo):
             self._probing = False
@@ -224,7 +252,7 @@ class MonitorCore:
                 self._on_info(infos[0], now)
                 return
             self._world_answers = False
-            if self.phase is Phase.WAITING_INFO:
+            if self.phase is WAITING_INFO:
                 if now - self._started > self.options.join_timeout_s:
                     raise MonitorStartError(
                         f"no world answered in {self.options.join_timeout_s:.0f} s"
@@ -235,7 +263,7 @@ class MonitorCore:
 
     def on_alive(self, robot: RobotId, zid: str, alive: bool, now: float) -> None:
         """A robot's liveliness token appeared or vanished."""
-        if robot == WORLD_ID or self.phase is Phase.FINISHED:  # a monitor's own token
+        if robot == WORLD_ID or self.phase is FINISHED:  # a monitor's own token
             return
         self.alive[robot] = alive
         if self.model is not None and robot in self.model.robots:
@@ -252,7 +280,7 @@ class MonitorCore:
 
     def on_model(self, model: tuple[np.ndarray, np.ndarray] | None, now: float) -> None:
         """The robots' (covered, obstacle) a restarted monitor asked for; None: nobody had one."""
-        if self.phase is not Phase.REBUILDING:
+        if self.phase is not REBUILDING:
             return
         assert self.model is not None and self.info is not None
         if model is not None and model[0].shape == self.model.free.shape:
@@ -269,7 +297,7 @@ class MonitorCore:
         self._release_held(now)
 
     def _on_info(self, info: WorldInfo, now: float) -> None:
-        if self.phase is Phase.WAITING_INFO:
+        if self.phase is WAITING_INFO:
             self._start(info)
             return
         assert self.model is not None
@@ -297,7 +325,7 @@ class MonitorCore:
         self._go(Step.INFO_MID_RUN)
         self.last_tick = max(0, info.tick - 2)
         self._held = []
-        self._outbox.append(Ask(ModelRequest(robot=WORLD_ID, seq=0), self.options.model_timeout_s))
+        self.outbox.append(Ask(ModelRequest(robot=WORLD_ID, seq=0), self.options.model_timeout_s))
 
     def _on_robot(self, msg: Pose | GoalClaim | Status, now: float) -> None:
         assert self.model is not None
@@ -352,7 +380,7 @@ class MonitorCore:
     def _ask_log(self, tick: int) -> None:
         """One tick of the gap at a time, in order: the events stay in tick order."""
         self._refetching = tick
-        self._outbox.append(Ask(LogRequest(seq=tick, tick=tick), self.options.log_timeout_s))
+        self.outbox.append(Ask(LogRequest(seq=tick, tick=tick), self.options.log_timeout_s))
 
     def _on_refetched(self, tick: int, replies: list[Message], now: float) -> None:
         self._refetching = None
@@ -360,7 +388,7 @@ class MonitorCore:
         if not found or found[0].inc != self._world_inc:
             # the world no longer has it (or is gone): later ones would wait as long, so the
             # gap is given up (else the held logs would open it again)
-            self._notes.append(f"the world's log of ticks {tick}-{self._gap_end - 1} is lost")
+            self.outbox.append(Note(f"the world's log of ticks {tick}-{self._gap_end - 1} is lost"))
             self.last_tick = max(self.last_tick, self._gap_end - 1)
             self._release_held(now)
             return
@@ -421,17 +449,17 @@ class MonitorCore:
 
     def poll(self, now: float) -> str | None:
         """Run the timers (queries to the world); the verdict once the run is over, else None."""
-        if self.phase is Phase.WAITING_INFO:
+        if self.phase is WAITING_INFO:
             if not self._probing and now >= self._probe_at:
                 self._probing = True
-                self._outbox.append(Ask(_INFO_PROBE, self.options.info_timeout_s))
+                self.outbox.append(Ask(_INFO_PROBE, self.options.info_timeout_s))
             return None
-        if self.phase is not Phase.WATCHING:
+        if self.phase is not WATCHING:
             return None
         if self._wants_refresh(now):
             self._refreshed_at = now  # who joined where (a few times a second at most)
             self._probing = True
-            self._outbox.append(Ask(_INFO_PROBE, self.options.refresh_timeout_s))
+            self.outbox.append(Ask(_INFO_PROBE, self.options.refresh_timeout_s))
         return self.verdict(now)
 
     def _wants_refresh(self, now: float) -> bool:
@@ -475,12 +503,12 @@ class MonitorCore:
     def finish(self, reason: str, now: float, *, dropped: Mapping[str, int] = {}) -> dict:
         """End the run for `reason`: result.json (`dropped`: what the transport refused), and
         a RunResult in the outbox that tells robots and world they may stop."""
-        if self.phase is Phase.WAITING_INFO:
+        if self.phase is WAITING_INFO:
             raise MonitorStartError("stopped before the world answered")
         self._go(Step.OVER)
         self.final = self.result(reason, now, dropped=dropped)
         self._seq += 1
-        self._outbox.append(
+        self.outbox.append(
             Publish(
                 RunResult(
                     seq=self._seq,
@@ -513,51 +541,13 @@ class MonitorCore:
             world_elapsed_s=round(elapsed, 3),
             ticks_per_s=round(self.last_tick / elapsed, 1) if elapsed else None,
             dropped=dict(sorted(refused.items())),
-            **self.options.extra,
+            seed=self.options.seed,
+            placement=self.options.placement,
+            strategy=self.options.strategy,
         )
 
     def summary(self, **extra: object) -> dict:
         """The model's part of result.json (coverage, lengths, robots, messages); `extra` adds
         what the caller knows (the simulator: its world's figures; `result`: the run's)."""
-        model = self.model
-        assert model is not None
-        reachable = model.reachable()
-        reachable_cells = int(reachable.sum())
-        covered_cells = int((model.covered & reachable).sum())
-        n = len(model.robots)
-        total = sum(rec.path_length for rec in model.robots.values())
-        lower_bound = max(reachable_cells - n, 1)
-        if not reachable_cells and model.robots:
-            # nobody left to cover anything: report what was done
-            reachable = reachable_mask(model.free, [rec.start for rec in model.robots.values()])
-            reachable_cells = int(reachable.sum())
-            covered_cells = int((model.covered & reachable).sum())
-            lower_bound = max(reachable_cells - n, 1)
-        return {
-            "coverage": round(covered_cells / reachable_cells, 6) if reachable_cells else 1.0,
-            "reachable_cells": reachable_cells,
-            "covered_cells": covered_cells,
-            "unreachable_cells": int((model.free & ~reachable).sum()),
-            "total_path_length": round(total, 4),
-            "lower_bound": lower_bound,
-            "overlap": round(total / lower_bound, 4),
-            "makespan": model.makespan,
-            "robots": [
-                {
-                    "id": robot,
-                    "start": list(rec.start),
-                    "end": list(rec.cell),
-                    "path_length": round(rec.path_length, 4),
-                    "regions": rec.regions,
-                    "backtracks": rec.backtracks,
-                    "fallbacks": rec.fallbacks,
-                    "waits": rec.waits,
-                    "yields": rec.yields,
-                    "alive": rec.alive,
-                    "finished": rec.finished,
-                }
-                for robot, rec in sorted(model.robots.items())
-            ],
-            "messages": dict(sorted(self.messages.items())),
-            **extra,
-        }
+        assert self.model is not None
+        return self.model.figures(messages=dict(sorted(self.messages.items())), **extra)

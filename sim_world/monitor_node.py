@@ -17,10 +17,10 @@ import logging
 import sys
 import time
 from collections.abc import Callable
-from pathlib import Path
 
 from bus.codec import DropCounter
 from bus.keys import KeySpace
+from bus.options import OptionError, add_option_flags, options_from_args
 from bus.process import (
     EXIT_BAD_INPUT,
     NodeError,
@@ -45,6 +45,7 @@ from sim_world.monitor_core import (
     MonitorCore,
     MonitorOptions,
     MonitorStartError,
+    Note,
     Phase,
     Publish,
 )
@@ -91,19 +92,18 @@ class MonitorNode:
     # -- between the core and the bus -------------------------------------------------------
 
     def _on_message(self, _key: str, msg: Message) -> None:
-        self.core.handle(msg, self.clock())
-        self._dispatch()
+        core = self.core
+        core.handle(msg, self.clock())
+        if core.outbox:
+            self._dispatch()
 
     def _on_alive(self, key: str, alive: bool) -> None:
         parsed = self.keys.parse_alive_key(key)
         if parsed is not None:
             self.core.on_alive(parsed[0], parsed[1], alive, self.clock())
-            self._dispatch()
 
     def _dispatch(self) -> None:
         """Start the queries the core asks for (its RunResult waits for `run`, and the files)."""
-        for note in self.core.drain_notes():
-            log.warning("monitor: %s", note)
         if self._tasks is None or self.core.phase is Phase.FINISHED:  # `run` sends the rest
             return
         for out in self.core.drain_outbox():
@@ -111,6 +111,8 @@ class MonitorNode:
                 task = self._tasks.create_task(self._ask(out))
                 self._queries.add(task)
                 task.add_done_callback(self._queries.discard)
+            elif isinstance(out, Note):
+                log.warning("monitor: %s", out.text)
 
     async def _ask(self, ask: Ask) -> None:
         if isinstance(ask.msg, ModelRequest):
@@ -207,7 +209,8 @@ class MonitorNode:
         self._regs.append(
             self.transport.declare_token(self.keys.alive(WORLD_ID, self.transport.zid))
         )
-        return Progress(grid_map.free_cells, label=grid_map.name, enabled=self.options.progress)
+        enabled = False if self.options.quiet else None  # None: only on a terminal
+        return Progress(grid_map.free_cells, label=grid_map.name, enabled=enabled)
 
     def write(self, result: dict) -> None:
         """result.json, events.jsonl and coverage.png into the --out directory."""
@@ -236,44 +239,18 @@ def build_parser() -> OneLineParser:
         prog="sweepteam monitor", description="the monitor process (model, metrics, verdict)"
     )
     add_bus_flags(p)
-    p.add_argument("--out", type=Path, default=Path("out/run"), help="where the result files go")
-    p.add_argument("--map", default=None, help="the map (default: the one the world names)")
-    p.add_argument(
-        "--timeout", type=float, default=0.0, help="give up after this many seconds (0: never)"
-    )
-    p.add_argument("--robots", type=int, default=0, help="wait until this many robots have joined")
-    p.add_argument(
-        "--join-timeout", type=float, default=60.0, help="longest wait for the world (s)"
-    )
-    p.add_argument("--seed", type=int, default=None, help="recorded in result.json")
-    p.add_argument("--placement", default=None, help="recorded in result.json")
-    p.add_argument("--strategy", default="paper", help="recorded in result.json")
-    p.add_argument("--quiet", action="store_true", help="no progress line")
+    add_option_flags(p, MonitorOptions)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if args.timeout < 0 or args.robots < 0:
-        print(
-            "sweepteam monitor: error: --timeout and --robots must not be negative", file=sys.stderr
-        )
-        return EXIT_BAD_INPUT
     try:
-        check_out_dir(args.out)
-    except NodeError as err:
+        options = options_from_args(MonitorOptions, args)
+        check_out_dir(options.out_dir)
+    except (OptionError, NodeError) as err:
         print(f"sweepteam monitor: error: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    extra = {"seed": args.seed, "placement": args.placement, "strategy": args.strategy}
-    options = MonitorOptions(
-        out_dir=args.out,
-        map_spec=args.map,
-        timeout_s=args.timeout,
-        expected_robots=args.robots,
-        join_timeout_s=args.join_timeout,
-        progress=False if args.quiet else None,
-        extra=extra,
-    )
 
     async def body(transport: Transport, keys: KeySpace, stop: asyncio.Event) -> int:
         try:

@@ -32,6 +32,7 @@ from sim_world.monitor_core import (
     MonitorCore,
     MonitorOptions,
     MonitorStartError,
+    Note,
     Phase,
     Publish,
     Step,
@@ -301,8 +302,8 @@ def test_a_log_the_world_no_longer_has_is_reported_lost_and_the_rest_goes_on() -
     core.handle(_log(4), 100.1)
     (ask,) = _asks(core)
     core.answer(ask, [], 100.6)  # nobody answered
-    assert core.drain_notes() == ["the world's log of ticks 2-3 is lost"]
-    assert not _asks(core) and not core.filling
+    assert core.drain_outbox() == [Note("the world's log of ticks 2-3 is lost")]
+    assert not core.filling
     assert _moves(core) == [1, 4]
 
 
@@ -391,7 +392,7 @@ def test_messages_in_the_worlds_name_are_dropped_as_forged() -> None:
 
 
 def test_finish_writes_the_result_and_queues_the_run_result() -> None:
-    core = _watching(extra={"seed": 3, "strategy": "paper"})
+    core = _watching(seed=3, strategy="paper")
     core.handle(_pose(1, 2, (1, 3), trail=((1, 2),), path_length=2.0), 100.1)
     core.handle(
         GoalClaim(robot=2, seq=1, inc=INC, tick=2, goal=(2, 6), path=((2, 1), (2, 6))), 100.2

@@ -15,11 +15,12 @@ import pytest
 from bus.codec import DropCounter
 from bus.inproc import InProcBus
 from bus.keys import KeySpace
+from bus.options import option_argv, options_from_args
 from bus.schemas import DONE, RunResult, Status, WorldInfo
 from bus.transport import publish_message, serve_messages, subscribe_messages
 from sim_world.maps import load_map
 from sim_world.monitor_core import MonitorOptions, Phase
-from sim_world.monitor_node import MonitorNode, main
+from sim_world.monitor_node import MonitorNode, build_parser, main
 
 
 def _info() -> WorldInfo:
@@ -54,7 +55,7 @@ def _done() -> Status:
 async def _started(tmp_path: Path) -> tuple[InProcBus, KeySpace, MonitorNode, asyncio.Task[int]]:
     bus, keys = InProcBus(), KeySpace("t")
     serve_messages(bus.join(), keys.world_info(), lambda _k, _m: _info(), drops=DropCounter("w"))
-    node = MonitorNode(bus.join(), keys, MonitorOptions(out_dir=tmp_path, progress=False))
+    node = MonitorNode(bus.join(), keys, MonitorOptions(out_dir=tmp_path, quiet=True))
     run = asyncio.create_task(node.run(asyncio.Event()))
     for _ in range(100):
         if node.core.phase is Phase.WATCHING:
@@ -105,4 +106,20 @@ async def test_a_handler_error_ends_the_monitor_with_that_error(tmp_path: Path) 
 def test_bad_flags_are_one_line_and_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["--timeout", "-1"]) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "must not be negative" in err
+    assert err == "sweepteam monitor: error: --timeout must be at least 0, got -1.0\n"
+
+
+def test_the_flags_are_the_options_and_give_them_back() -> None:
+    opts = MonitorOptions(
+        out_dir=Path("/tmp/x"),
+        map_spec="fig6",
+        timeout_s=30.0,
+        expected_robots=4,
+        quiet=True,
+        seed=3,
+        placement="corners",
+        strategy="improved",
+    )
+    argv = option_argv(opts)
+    assert options_from_args(MonitorOptions, build_parser().parse_args(argv)) == opts
+    assert options_from_args(MonitorOptions, build_parser().parse_args([])) == MonitorOptions()
