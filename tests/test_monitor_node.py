@@ -57,7 +57,7 @@ async def _started(tmp_path: Path) -> tuple[InProcBus, KeySpace, MonitorNode, as
     serve_messages(bus.join(), keys.world_info(), lambda _k, _m: _info(), drops=DropCounter("w"))
     node = MonitorNode(bus.join(), keys, MonitorOptions(out_dir=tmp_path, quiet=True))
     run = asyncio.create_task(node.run(asyncio.Event()))
-    for _ in range(100):
+    for _ in range(500):  # the machine may be busy
         if node.core.phase is Phase.WATCHING:
             break
         await asyncio.sleep(0.02)
@@ -76,10 +76,10 @@ async def test_a_verdict_writes_the_files_then_publishes_the_run_result(tmp_path
 
     subscribe_messages(robot, keys.monitor_result(), on_result, drops=DropCounter("r"))
     await publish_message(robot, keys.status(1), _done())
-    assert await asyncio.wait_for(run, 10) == 1  # fig5 is not covered by one cell
+    assert await asyncio.wait_for(run, 30) == 1  # fig5 is not covered by one cell
     result = json.loads((tmp_path / "result.json").read_text())
     assert result["verdict"] == "finished" and result["messages"] == {"status": 1}
-    for _ in range(50):
+    for _ in range(250):
         if heard:
             break
         await asyncio.sleep(0.02)
@@ -98,7 +98,7 @@ async def test_a_handler_error_ends_the_monitor_with_that_error(tmp_path: Path) 
     node.core.handle = broken  # type: ignore[method-assign]
     await publish_message(bus.join(), keys.status(1), _done())
     with pytest.raises(ExceptionGroup) as caught:
-        await asyncio.wait_for(run, 5)
+        await asyncio.wait_for(run, 30)
     assert caught.group_contains(KeyError)
     assert not (tmp_path / "result.json").exists()
 

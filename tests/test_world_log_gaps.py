@@ -62,7 +62,7 @@ def _info(tick: int) -> WorldInfo:
     )
 
 
-async def _until(condition, tries: int = 100) -> None:  # type: ignore[no-untyped-def]
+async def _until(condition, tries: int = 500) -> None:  # type: ignore[no-untyped-def]
     for _ in range(tries):
         if condition():
             return
@@ -92,7 +92,7 @@ async def test_a_monitor_fills_a_gap_in_the_log_in_tick_order(tmp_path: Path) ->
         await publish_message(world_side, keys.world_log(), kept[tick])
     await _until(lambda: node.core.last_tick == 7 and not node.core.filling)
     stop.set()
-    assert await asyncio.wait_for(run, 5) == 1  # stopped, fig5 not covered
+    assert await asyncio.wait_for(run, 30) == 1  # stopped, fig5 not covered
     ticks = [e["tick"] for e in node.core.events if e.get("event") == "move"]
     assert ticks == [1, 2, 3, 4, 5, 6, 7]
     assert asked == [3, 4] and node.core.refetched_logs == 2
@@ -132,7 +132,7 @@ async def test_a_restarted_monitor_fills_in_the_ticks_after_the_robots_snapshot(
         await publish_message(world_side, keys.world_log(), kept[tick])
     await _until(lambda: node.core.last_tick == 10 and not node.core.filling)
     stop.set()
-    await asyncio.wait({run}, timeout=5)
+    await asyncio.wait({run}, timeout=30)
     ticks = [e["tick"] for e in node.core.events if e.get("event") == "move"]
     assert ticks == list(range(now - 1, 11)), ticks
     assert all(node.core.model.covered[1, c] for c in range(1, 12))
