@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from deploy.bench import fit_exponent, make_pillar_floor
+from deploy.bench_sim import fit_exponent, make_pillar_floor
 from deploy.cli import main
 from deploy.experiments import (
     ExperimentError,
