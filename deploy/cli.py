@@ -419,7 +419,9 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _cmd_experiment(args: argparse.Namespace) -> int:
-    from deploy import experiments as ex
+    from deploy.experiment_paper import run_paper
+    from deploy.experiment_sweep import SweepConfig, known_strategies, parse_list, run_sweep
+    from deploy.experiments import ExperimentError
 
     if args.workers < 1:
         raise UsageError(
@@ -428,7 +430,7 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     progress = False if args.quiet else None
     try:
         if args.experiment == "paper":
-            report = ex.run_paper(
+            report = run_paper(
                 args.out, seed=args.seed, runs=args.runs, workers=args.workers, progress=progress
             )
             runs = [report.fig5, *report.fig7, report.strict]
@@ -439,20 +441,20 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
                 )
             return EXIT_COMPLETE if all(r["coverage"] >= 1.0 for r in runs) else EXIT_INCOMPLETE
         strategies = (
-            ex.known_strategies()
+            known_strategies()
             if args.strategies is None
-            else ex.parse_list(args.strategies, "--strategies")
+            else parse_list(args.strategies, "--strategies")
         )
-        config = ex.SweepConfig(
-            maps=ex.parse_list(args.maps, "--maps"),
-            robots=ex.parse_list(args.robots, "--robots", int),
+        config = SweepConfig(
+            maps=parse_list(args.maps, "--maps"),
+            robots=parse_list(args.robots, "--robots", int),
             seeds=args.seeds,
             strategies=strategies,
             corner_rule=args.corner_rule,
             workers=args.workers,
         )
-        rows = ex.run_sweep(config, args.out, progress=progress)
-    except ex.ExperimentError as err:
+        rows = run_sweep(config, args.out, progress=progress)
+    except ExperimentError as err:
         print(f"sweepteam experiment {args.experiment}: error: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
     if not args.quiet:

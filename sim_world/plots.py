@@ -3,7 +3,7 @@
 Like `sim_world.render`, matplotlib's object API with the Agg canvas only (``Figure`` +
 ``FigureCanvasAgg``, never ``pyplot``): no global state, no display, safe from several threads
 or processes. The functions take plain numbers and draw them; what to plot is decided by the
-caller (`deploy.experiments`).
+caller (`deploy.experiment_paper`, `deploy.experiment_sweep`).
 """
 
 from __future__ import annotations

@@ -15,14 +15,8 @@ from PIL import Image
 
 from deploy.bench_sim import fit_exponent, make_pillar_floor
 from deploy.cli import main
-from deploy.experiments import (
-    ExperimentError,
-    SweepConfig,
-    balance_of,
-    check_sweep,
-    known_strategies,
-    parse_list,
-)
+from deploy.experiment_sweep import SweepConfig, check_sweep, known_strategies, parse_list
+from deploy.experiments import ExperimentError, balance_of
 from sim_world.maps import is_connected
 from sim_world.plots import LinePanel, LineSeries, render_grouped_bars, render_line_panels
 
