@@ -18,7 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sim_world.maps import BUILTIN_MAPS, format_ascii_map, is_connected, largest_component_mask
+from sim_world.map_files import format_ascii_map
+from sim_world.maps import BUILTIN_MAPS, is_connected, largest_component_mask
 
 MAPS_DIR = Path(__file__).resolve().parent / "maps"
 
@@ -356,7 +357,7 @@ def main(argv: list[str] | None = None) -> int:
     for name, text in texts.items():
         (args.out / f"{name}.txt").write_text(text, encoding="utf-8", newline="\n")
     if args.preview is not None:
-        from sim_world.maps import parse_ascii_map
+        from sim_world.map_files import parse_ascii_map
 
         args.preview.mkdir(parents=True, exist_ok=True)
         for name, text in texts.items():

@@ -1,4 +1,5 @@
-"""Map loader, built-in maps and start placement (sim_world.maps, sim_world.map_gen)."""
+"""Map loader, file formats, built-in maps and start placement (sim_world.maps,
+sim_world.map_files, sim_world.map_gen)."""
 
 from __future__ import annotations
 
@@ -12,16 +13,15 @@ from hypothesis import strategies as st
 from PIL import Image
 
 from sim_world import map_gen
+from sim_world.map_files import format_ascii_map, parse_ascii_map
 from sim_world.maps import (
     GridMap,
     MapError,
     builtin_map_names,
     corner_starts,
     describe_builtin_maps,
-    format_ascii_map,
     label_components,
     load_map,
-    parse_ascii_map,
     random_starts,
     reachable_mask,
     side_by_side_starts,

@@ -25,7 +25,8 @@ from agents.core.line_of_sight import has_line_of_sight
 from agents.core.theta_star import astar_8_connected_cost
 from deploy.scenario import build_scenario
 from sim_world import simulator
-from sim_world.maps import GridMap, largest_component_mask, parse_ascii_map, reachable_mask
+from sim_world.map_files import parse_ascii_map
+from sim_world.maps import GridMap, largest_component_mask, reachable_mask
 from sim_world.simulator import SimOptions, SimOutcome, simulate
 
 Cell = tuple[int, int]
