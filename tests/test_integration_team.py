@@ -212,7 +212,7 @@ async def test_lockstep_over_zenoh_gives_the_simulation_paths(tmp_path: Path, ch
 
 @pytest.mark.timeout(120)
 async def test_scrambled_start_order_still_covers(tmp_path: Path) -> None:
-    """Robots first, router last, each role 1.5 s after the previous one: every client waits for
+    """Robots first, router last, each role 3 s after the previous one: every client waits for
     the router (bounded, and said in its log), robots wait for the world, the world for the
     monitor; the team still finishes."""
     async with launch_team(
@@ -222,7 +222,7 @@ async def test_scrambled_start_order_still_covers(tmp_path: Path) -> None:
         namespace=unique_namespace(),
         timeout_s=100,
         order=["robot", "monitor", "world", "router"],
-        start_gap_s=1.5,
+        start_gap_s=3.0,
     ) as team:
         assert [p.role for p in team.processes] == [
             "robot",
@@ -236,7 +236,7 @@ async def test_scrambled_start_order_still_covers(tmp_path: Path) -> None:
         outcome = await team.wait_done(timeout_s=100)
     assert_team_done(outcome)
     logs = {p.log_path.name: p.log_path.read_text() for p in team.processes}
-    # the robots started 4.5 s before the router listened (the monitor 3 s): under load a
+    # the robots started 9 s before the router listened (the monitor 6 s): under load a
     # process may spend that long importing, but not all of them, and those that tried first
     # must have said they were waiting, with the bound of the wait
     waited = [name for name, text in logs.items() if "waiting for the router" in text]
