@@ -1,8 +1,8 @@
 """A robot's modes and its protocol's phases, with the transitions the protocol may make.
 
 Modes are what a robot tells its peers (`Pose.mode`, `Reserve.mode`: the wire strings of
-`bus.schemas`). Phases are where one robot's protocol stands in a tick (docs/design.md,
-"protocol"); `TRANSITIONS` lists every change of phase `agents.protocol` makes, and it makes no
+`bus.schemas`). Phases are where one robot's protocol stands in a tick (docs/design.md
+section 3); `TRANSITIONS` lists every change of phase `agents.protocol` makes, and it makes no
 other (it raises `ProtocolError`).
 """
 

@@ -1,7 +1,7 @@
 """The coverage strategies a team can run (`--strategy`): what a planner asks its strategy.
 
 - paper: the algorithm as published (Alg. 2 sweep steps, Eq. 2-4 backtracking points), with the
-  decisions of docs/design.md;
+  decisions of docs/design.md section 5;
 - greedy: the baseline every reviewer asks for: nearest uncovered cell, no boustrophedon order,
   no corner detection;
 - improved: ours: Warnsdorff sweep steps on the known model (an unsensed neighbour counts half a
@@ -29,7 +29,7 @@ if TYPE_CHECKING:
 STRATEGIES = ("paper", "greedy", "improved")
 
 # "improved": a robot leaves goals to nearer sweeping robots, but not for longer than this many
-# idle ticks: helping late beats waiting (docs/design.md, "improved strategy").
+# idle ticks: helping late beats waiting (the README's "improved" strategy).
 IDLE_HELP_TICKS = 3
 # "improved": once an idle robot stops leaving goals to nearer sweepers, it joins a region other
 # robots serve only where none of them is nearer than this to its goal.

@@ -32,6 +32,7 @@ from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from agents.options import RobotOptions
 from bus.codec import DropCounter
 from bus.keys import KeySpace
 from bus.options import option_argv
@@ -114,7 +115,7 @@ class TeamConfig:
     zenoh_config: str | None = None
     zenoh_mode: str | None = None  # world, monitor and robots: client (default) or peer
     tick_timeout_s: float = 2.0
-    phase_timeout_s: float = 1.0  # robots: leave a silent peer out of a phase after this
+    phase_timeout_s: float | None = None  # robots: None is RobotOptions' default
     log_level: str = "INFO"
     python: str = sys.executable
     # per robot: extra flags (e.g. ["--chaos", "drop=0.1,families=pose,seed=3"]) and another
@@ -197,6 +198,14 @@ class Team:
 
     def _robot_argv(self, robot: int, start: tuple[int, int] | None) -> list[str]:
         c = self.config
+        phase_timeout = {} if c.phase_timeout_s is None else {"phase_timeout_s": c.phase_timeout_s}
+        options = RobotOptions(
+            mode=c.mode,
+            step_period_s=c.step_period_s,
+            corner_rule=c.corner_rule,
+            strategy=c.strategy,
+            **phase_timeout,
+        )
         argv = [
             c.python,
             "-m",
@@ -204,16 +213,7 @@ class Team:
             *self._bus_args(c.robot_connect.get(robot)),
             "--id",
             str(robot),
-            "--mode",
-            c.mode,
-            "--step-period",
-            str(c.step_period_s),
-            "--corner-rule",
-            c.corner_rule,
-            "--strategy",
-            c.strategy,
-            "--phase-timeout",
-            str(c.phase_timeout_s),
+            *option_argv(options, always=("mode", "strategy")),
         ]
         if start is not None:
             argv += ["--start", f"{start[0]},{start[1]}"]

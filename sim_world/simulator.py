@@ -1,10 +1,11 @@
 """The whole team in one process, in lockstep, with no bus (`sweepteam sim`, docs/design.md).
 
-N `RobotBrain`s, a `World` and a `MonitorCore` exchange the messages the Zenoh processes
+N `RobotProtocol`s, a `World` and a `MonitorCore` exchange the messages the Zenoh processes
 exchange, delivered in a fixed order, so a run is a pure function of (map, starts, options). One
-difference: here the world applies each brain's `MoveRequest`, its own settling of the tick,
-where over Zenoh the world settles the tick's reservations itself by the same rule (the robots
-send no move); `tests/test_simulation.py` checks that every robot settles every tick alike.
+difference: here the world applies the move each robot committed to (`committed_move`, its own
+settling of the tick), where over Zenoh the world settles the tick's reservations itself by the
+same rule (the robots send no move); `tests/test_simulation.py` checks that every robot settles
+every tick alike.
 """
 
 from __future__ import annotations
@@ -18,14 +19,14 @@ from pathlib import Path
 
 import numpy as np
 
-from agents.brain import BrainConfig, RobotBrain
 from agents.core.grid import Cell, RobotId
+from agents.options import RobotOptions
+from agents.protocol import RobotProtocol
 from bus.schemas import (
     WORLD_ID,
     GoalClaim,
     Message,
     MoveReply,
-    MoveRequest,
     Pose,
     Reserve,
     SenseReply,
@@ -58,7 +59,7 @@ class SimOutcome:
     events: list[dict]
     monitor: GlobalModel  # the monitor core's
     world: World
-    brains: dict[RobotId, RobotBrain]
+    robots: dict[RobotId, RobotProtocol]
     complete: bool = field(default=False)
 
 
@@ -95,18 +96,18 @@ def simulate(
     )
     assert core.model is not None
     monitor = core.model
-    config = BrainConfig(
-        shape=world.shape, corner_rule=options.corner_rule, strategy=options.strategy
-    )
-    brains = {r: RobotBrain(r, config=config, start=start_of[r]) for r in ids}
+    robot_options = RobotOptions(corner_rule=options.corner_rule, strategy=options.strategy)
+    brains = {
+        r: RobotProtocol(r, shape=world.shape, start=start_of[r], options=robot_options)
+        for r in ids
+    }
     events: list[dict] = [
         {"tick": 0, "robot": r, "event": "start", "cell": list(start_of[r])} for r in ids
     ]
     queue: deque[Message] = deque()
-    moves: list[MoveRequest] = []  # this tick's, made once every robot has committed
     world_seq = 0
 
-    def drain(brain: RobotBrain) -> None:
+    def drain(brain: RobotProtocol) -> None:
         queue.extend(brain.drain_outbox())
         events.extend(brain.drain_events())
 
@@ -134,14 +135,13 @@ def simulate(
                 )
                 brains[msg.robot].handle(reply, now)
                 drain(brains[msg.robot])
-            elif isinstance(msg, MoveRequest):
-                moves.append(msg)
 
     def apply_moves(now: float, tick: int) -> None:
         """The tick's moves, made in id order and answered once all are made (so what a robot
         senses does not depend on that order), as the world process does."""
         nonlocal world_seq
         made = []
+        moves = [m for b in brains.values() if (m := b.committed_move) is not None]
         for msg in sorted(moves, key=lambda m: m.robot):
             outcome = world.move(msg.robot, msg.dst)
             if msg.dst is not None and msg.dst != msg.src:
@@ -156,7 +156,6 @@ def simulate(
                     )
                 )
             made.append((msg, outcome))
-        moves.clear()
         for msg, outcome in made:
             cell, obstacles, occupied = world.sense(msg.robot)
             world_seq += 1
@@ -222,9 +221,9 @@ def simulate(
         wall_time_s=round(time.perf_counter() - wall_start, 3),
     )
     for rec, brain in zip(result["robots"], (brains[r] for r in ids), strict=True):
-        rec["turn_total_rad"] = round(brain.turn_total, 4)
+        rec["turn_total_rad"] = round(brain.planner.turn_total, 4)
     events.append({"tick": tick, "robot": WORLD_ID, "event": "end", "finished": finished})
-    outcome = SimOutcome(result=result, events=events, monitor=monitor, world=world, brains=brains)
+    outcome = SimOutcome(result=result, events=events, monitor=monitor, world=world, robots=brains)
     outcome.complete = result["coverage"] >= 1.0
     return outcome
 

@@ -1,15 +1,15 @@
 """A lockstep team whose messages arrive in a seeded random order, as they may over a real bus.
 
 The brain promises that a lockstep run does not depend on the order in which the messages of a
-tick reach each robot (DESIGN.md section 4: same scenario and seed, same paths, over Zenoh as
+tick reach each robot (docs/design.md section 6: same scenario and seed, same paths, over Zenoh as
 in `sweepteam sim`). This harness checks it without Zenoh, with the protocol the processes use:
 every message is a separate delivery to one recipient, picked at random among those in flight;
 the world gets a copy of every reservation, settles tick t once it has all of them
 (`settle_tick`, on the cells where the robots are), and sends tick t+1 with every outcome
 (`Tick.moved`), while poses and reservations may still be on their way to the robots. A robot
-takes a tick as `agents.robot_node` does: it first closes its own tick if a peer's reservation
-is still missing (`RobotBrain.close_tick`; the node waits `late_reserve_s` for it first, here
-it counts as lost), then takes its outcome, then the tick.
+takes a tick as its protocol does: it first closes its own tick if a peer's reservation is still
+missing (the robot process waits `late_reserve_s` for it first; here it counts as lost), then
+takes its outcome, then the tick.
 
 `causal=True` delivers as one Zenoh router does: it takes in every message in one order (here,
 the order they are sent in, which never puts an effect before its cause) and passes each process
@@ -23,15 +23,15 @@ from __future__ import annotations
 
 import random
 
-from agents.brain import BrainConfig, RobotBrain
 from agents.core.grid import Cell
 from agents.core.priority import settle_tick
+from agents.options import RobotOptions
+from agents.protocol import RobotProtocol
 from bus.schemas import (
     WORLD_ID,
     GoalClaim,
     Message,
     MoveReply,
-    MoveRequest,
     Pose,
     Reserve,
     SenseReply,
@@ -65,8 +65,11 @@ def run_shuffled(
     kill_at = kill_at or {}
     alive = set(ids)
     world = World(free, dict(zip(ids, starts, strict=True)), lockstep=True)
-    config = BrainConfig(shape=world.shape, strategy=strategy)
-    brains = {r: RobotBrain(r, config=config, start=s) for r, s in zip(ids, starts, strict=True)}
+    options = RobotOptions(strategy=strategy, late_reserve_s=0.0)
+    brains = {
+        r: RobotProtocol(r, shape=world.shape, start=s, options=options)
+        for r, s in zip(ids, starts, strict=True)
+    }
     in_flight: list[tuple[int, Message]] = []  # (recipient, message), in the router's order
     moves: dict[int, list[tuple[int, Cell, Cell]]] = {r: [] for r in ids}
     proposals: dict[int, Reserve] = {}  # the world's, of this tick
@@ -82,10 +85,9 @@ def run_shuffled(
                         in_flight[:] = [(to, m) for to, m in in_flight if to != robot]
                     else:
                         in_flight.append((WORLD_ID, msg))
-            elif isinstance(msg, SenseRequest):
+            else:  # the robots ask the world nothing else: every tick tells every outcome
+                assert isinstance(msg, SenseRequest), msg
                 in_flight.append((WORLD_ID, msg))
-            else:  # its own settling of the tick: over Zenoh the world settles it itself
-                assert isinstance(msg, MoveRequest)
         brains[robot].drain_events()
 
     def sensed(robot: int) -> SenseReply:
@@ -126,17 +128,6 @@ def run_shuffled(
         proposals.clear()
         return tuple(outcomes)
 
-    def robot_takes_tick(robot: int, msg: Tick) -> None:
-        brain = brains[robot]
-        if msg.tick > brain.tick_seen:
-            brain.close_tick(float(tick))  # the world settled our tick: so do we
-            send_from(robot)
-        mine = [m for m in msg.moved if m.robot == robot]
-        if mine:
-            brain.handle(mine[0], float(tick))
-        brain.handle(msg, float(tick))
-        send_from(robot)
-
     def deliverable() -> list[int]:
         if not causal:
             return list(range(len(in_flight)))
@@ -165,11 +156,8 @@ def run_shuffled(
             if msg.tick == tick and msg.robot in alive:
                 proposals[msg.robot] = msg
         elif to in alive:
-            if isinstance(msg, Tick):
-                robot_takes_tick(to, msg)
-            else:
-                brains[to].handle(msg, float(tick))
-                send_from(to)
+            brains[to].handle(msg, float(tick))
+            send_from(to)
         if set(proposals) >= alive:  # every live robot's reservation is in: the world ticks
             moved = settle()
             world.end_tick()

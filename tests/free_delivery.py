@@ -15,8 +15,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agents.brain import BrainConfig, RobotBrain
 from agents.core.grid import Cell
+from agents.options import FREE, RobotOptions
+from agents.protocol import RobotProtocol
 from bus.schemas import WORLD_ID, Message, MoveReply, MoveRequest, SenseReply, SenseRequest
 from sim_world.maps import reachable_mask
 from sim_world.world import World
@@ -53,10 +54,11 @@ def run_free(
     rng = random.Random(seed)
     ids = list(range(1, len(starts) + 1))
     world = World(free, dict(zip(ids, starts, strict=True)), lockstep=False)
-    config = BrainConfig(
-        shape=world.shape, strategy=strategy, lockstep=False, step_period_s=step_period_s
-    )
-    brains = {r: RobotBrain(r, config=config, start=s) for r, s in zip(ids, starts, strict=True)}
+    options = RobotOptions(strategy=strategy, mode=FREE, step_period_s=step_period_s)
+    brains = {
+        r: RobotProtocol(r, shape=world.shape, start=s, options=options)
+        for r, s in zip(ids, starts, strict=True)
+    }
     covered = set(starts)
     steps = dict.fromkeys(ids, 0)
     queue: list[tuple[float, int, int, object]] = []  # (time, order, recipient, msg | None)
@@ -119,7 +121,7 @@ def run_free(
             world_handles(msg, now)  # type: ignore[arg-type]
             continue
         if msg is None:  # the robot's clock
-            brains[to].tick(now)
+            brains[to].poll(now)
             push(now + clock_period_s, to, None)
         else:
             brains[to].handle(msg, now)  # type: ignore[arg-type]
@@ -132,5 +134,5 @@ def run_free(
         finished=all(b.finished for b in brains.values()),
         elapsed_s=now,
         steps=steps,
-        waits={r: b.waits for r, b in brains.items()},
+        waits={r: b.planner.waits for r, b in brains.items()},
     )

@@ -141,10 +141,13 @@ def test_sweep_rejects_an_unknown_strategy_in_one_line(
     assert not (tmp_path / "x").exists()
 
 
-def test_sweep_strategies_default_to_the_brains() -> None:
-    from agents import brain, strategies
+def test_sweep_strategies_default_to_the_planners() -> None:
+    from agents import strategies
 
-    assert known_strategies() == tuple(strategies.STRATEGIES) == tuple(brain.STRATEGIES)
+    assert known_strategies() == strategies.STRATEGIES
+    assert [strategies.strategy_named(s).name for s in known_strategies()] == list(
+        known_strategies()
+    )
     check_sweep(SweepConfig(maps=("fig6",), robots=(1,), seeds=1, strategies=known_strategies()))
     with pytest.raises(ExperimentError, match="--seeds"):
         check_sweep(SweepConfig(maps=("fig6",), robots=(1,), seeds=0, strategies=("paper",)))

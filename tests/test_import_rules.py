@@ -1,8 +1,9 @@
 """The pure layers stay pure (DESIGN.md section 8, STYLE.md section 1).
 
-Every module of `agents/core/` and `agents/brain.py`, and everything of the project they import
-(transitively), must not import zenoh, asyncio, msgpack, time, random or socket: the brain takes
-time and randomness as parameters and never does I/O. numpy and numba are allowed.
+Every module of `agents/core/` and the robot's protocol (`agents/protocol.py`, with its planner),
+and everything of the project they import (transitively), must not import zenoh, asyncio,
+msgpack, time, random or socket: the robot's core takes time and randomness as parameters and
+never does I/O. numpy and numba are allowed.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 FORBIDDEN = frozenset({"zenoh", "asyncio", "msgpack", "time", "random", "socket"})
 PROJECT_PACKAGES = frozenset({"agents", "bus", "sim_world", "deploy"})
 # What the pure modules may reach inside the project (DESIGN.md section 8).
-PURE_PROJECT_IMPORTS = ("agents", "bus.schemas")
+PURE_PROJECT_IMPORTS = ("agents", "bus.schemas", "bus.options")
 
 
 def _module_file(root: Path, module: str) -> Path | None:
@@ -113,14 +114,14 @@ def forbidden_imports(graph: dict[str, set[str]]) -> list[str]:
 
 def pure_entry_modules() -> list[str]:
     core = sorted((ROOT / "agents" / "core").glob("*.py"))
-    return [_module_name(ROOT, p) for p in core] + ["agents.brain"]
+    return [_module_name(ROOT, p) for p in core] + ["agents.protocol"]
 
 
 def test_the_walk_sees_every_pure_module() -> None:
     graph = walk_imports(ROOT, pure_entry_modules())
-    for name in ("agents.core.grid", "agents.core.theta_star", "agents.brain", "bus.schemas"):
+    for name in ("agents.core.grid", "agents.core.theta_star", "agents.planner", "bus.schemas"):
         assert name in graph
-    assert "agents.core.grid" in graph["agents.brain"]
+    assert "agents.core.grid" in graph["agents.planner"]
     assert "numpy" in graph["agents.core.grid"]
 
 
@@ -193,7 +194,7 @@ _PROBE = textwrap.dedent(
     at_start = set(sys.modules)
     import numpy, numba
     baseline = set(sys.modules)
-    import agents.brain
+    import agents.protocol
     after = set(sys.modules)
     seen = {"start": at_start, "baseline": baseline, "after": after}
     print(json.dumps({k: sorted(v) for k, v in seen.items()}))
@@ -215,16 +216,16 @@ def _top(names: set[str]) -> set[str]:
 
 
 @pytest.mark.parametrize("name", ["zenoh", "asyncio", "msgpack"])
-def test_importing_the_brain_loads_no_transport(
+def test_importing_the_robot_protocol_loads_no_transport(
     loaded_modules: dict[str, set[str]], name: str
 ) -> None:
     assert name not in _top(loaded_modules["start"]), "loaded before the probe ran"
     assert name not in _top(loaded_modules["after"])
 
 
-def test_importing_the_brain_loads_nothing_forbidden_beyond_numpy_and_numba(
+def test_importing_the_robot_protocol_loads_nothing_forbidden_beyond_numpy_and_numba(
     loaded_modules: dict[str, set[str]],
 ) -> None:
     new = _top(loaded_modules["after"] - loaded_modules["baseline"])
-    assert "agents" in new  # the probe did import the brain
+    assert "agents" in new  # the probe did import the protocol
     assert new & FORBIDDEN == set()

@@ -5,11 +5,12 @@ from __future__ import annotations
 
 import asyncio
 import logging
+from unittest import mock
 
 import numpy as np
 import pytest
 
-from agents.robot_node import RobotNode, RobotOptions
+from agents.robot_node import RobotNode
 from bus.codec import DropCounter
 from bus.inproc import InProcBus
 from bus.keys import KeySpace
@@ -62,7 +63,7 @@ async def test_a_restarted_robot_decides_only_once_it_knows_its_surroundings() -
     serve_messages(world, keys.world_sense(), on_sense, drops=drops)
     subscribe_messages(world, keys.all_of_kind("reserve"), on_reserve, drops=drops, keys=keys)
     serve_messages(monitor, keys.monitor_model(), on_model, drops=drops)
-    node = RobotNode(bus.join("robot"), keys, RobotOptions(robot=1, start=None))
+    node = RobotNode(bus.join("robot"), keys, 1, None)
     stop = asyncio.Event()
     run = asyncio.create_task(node.run(stop))
     await asyncio.wait_for(snapshot_asked.wait(), 5.0)
@@ -76,7 +77,7 @@ async def test_a_restarted_robot_decides_only_once_it_knows_its_surroundings() -
     await asyncio.wait_for(run, 5.0)
     assert moves, "the robot never moved"
     assert moves[0].cell == (1, 1) and moves[0].next == (2, 1), moves[0]
-    assert node.brain is not None and node.brain.refusals == 0
+    assert node.protocol is not None and node.protocol.planner.refusals == 0
 
 
 # --- lockstep: the world settles the reservations, the next tick tells the outcome ---------
@@ -145,11 +146,11 @@ async def _first_reservation(
     """Robot 1 placed at (1, 1), the world's tick 0, and the robot's reservation for it."""
     bus, keys = InProcBus(), KeySpace("t")
     world = ScriptedWorld(bus, keys)
-    node = RobotNode(bus.join("robot"), keys, RobotOptions(robot=1, start=(1, 1)))
+    node = RobotNode(bus.join("robot"), keys, 1, (1, 1))
     stop = asyncio.Event()
     run = asyncio.create_task(node.run(stop))
-    for _ in range(200):  # joined: it has a brain
-        if node.brain is not None:
+    for _ in range(200):  # joined: it has a protocol
+        if node.protocol is not None:
             break
         await asyncio.sleep(0.01)
     await world.tick(0, robots=robots)
@@ -168,7 +169,7 @@ async def test_the_next_tick_tells_a_robot_where_its_reservation_took_it() -> No
     second = await world.reservation(1)
     assert (second.tick, second.cell, second.next) == (1, (2, 1), (3, 1))
     await _stop(stop, run)
-    assert node.brain is not None and node.brain.refusals == 0
+    assert node.protocol is not None and node.protocol.planner.refusals == 0
     assert world.queries == []  # nothing asked: the ticks said it all
 
 
@@ -204,7 +205,7 @@ async def test_a_tick_that_comes_before_a_peers_reservation_closes_the_robots_ti
     second = await world.reservation(1)
     assert (second.cell, second.next) == ((2, 1), (3, 1))
     await _stop(stop, run)
-    assert node.brain is not None and node.brain.refusals == 0
+    assert node.protocol is not None and node.protocol.planner.refusals == 0
     assert "'tick_closed'" in caplog.text and "'missing': [2]" in caplog.text
 
 
@@ -218,7 +219,7 @@ async def test_a_peers_reservation_just_behind_the_tick_is_still_waited_for(
     world, node, stop, run, first = await _first_reservation(robots=(1, 2))
     await world.tick(1, granted(first), robots=(1, 2))
     await asyncio.sleep(0.05)
-    assert node.brain is not None and node.brain.tick_seen == 0  # the tick waits
+    assert node.protocol is not None and node.protocol.tick == 0  # the tick waits
     peer = Reserve(robot=2, seq=2, tick=0, cell=(4, 4), next=None)
     await publish_message(world.transport, world.keys.reserve(2), peer)
     second = await world.reservation(1)
@@ -235,7 +236,7 @@ async def test_a_robot_asks_the_world_when_a_tick_cannot_tell_it(restarted: bool
     world, node, stop, run, first = await _first_reservation()
     world.answer = granted(first)  # the world remembers: it moved us
     for _ in range(100):  # the robot has committed (its tick had no peer to wait for)
-        if node._pending_move is not None:
+        if node.protocol is not None and node.protocol.committed_move is not None:
             break
         await asyncio.sleep(0.01)
     if restarted:
@@ -251,4 +252,17 @@ async def test_a_robot_asks_the_world_when_a_tick_cannot_tell_it(restarted: bool
     (query,) = world.queries
     assert (query.tick, query.src, query.dst) == (0, (1, 1), (2, 1))
     await _stop(stop, run)
-    assert node.brain is not None and node.brain.refusals == 0
+    assert node.protocol is not None and node.protocol.planner.refusals == 0
+
+
+async def test_a_bug_in_handling_a_message_ends_the_robot_and_leaves_nothing_half_alive() -> None:
+    """The protocol raising on a message ends `run` (the process then exits 1 with one line,
+    `bus.process.run_node`), instead of a robot that goes on without its ticks."""
+    world, node, stop, run, first = await _first_reservation()
+    assert node.protocol is not None
+    with mock.patch.object(node.protocol, "handle", side_effect=KeyError(3)):
+        await world.tick(1, granted(first))
+        with pytest.raises(ExceptionGroup) as info:
+            await asyncio.wait_for(run, 5.0)
+    assert info.group_contains(KeyError)
+    assert node.token is None  # its liveliness token is gone with it

@@ -18,11 +18,11 @@ from unittest import mock
 import numpy as np
 import pytest
 
-import agents.brain as brain_module
 import agents.planner_backtrack as backtrack_module
-from agents.brain import RobotBrain
+import agents.protocol_lockstep as lockstep_module
 from agents.core.line_of_sight import has_line_of_sight
 from agents.core.theta_star import astar_8_connected_cost
+from agents.protocol import RobotProtocol
 from deploy.scenario import build_scenario
 from sim_world import simulator
 from sim_world.map_files import parse_ascii_map
@@ -47,9 +47,9 @@ class PlanCall:
 
 @dataclass
 class Probe:
-    """What a run looked like from inside: the brains, their goals after every tick, the plans."""
+    """What a run looked like from inside: the robots, their goals after every tick, the plans."""
 
-    brains: list[RobotBrain] = field(default_factory=list)
+    robots: list[RobotProtocol] = field(default_factory=list)
     goals_after: dict[int, dict[int, Cell | None]] = field(default_factory=dict)
     plans: list[PlanCall] = field(default_factory=list)
 
@@ -59,10 +59,10 @@ def probing() -> Iterator[Probe]:
     probe = Probe()
     real_plan = backtrack_module.plan_to_nearest
 
-    def make_brain(*args: object, **kwargs: object) -> RobotBrain:
-        brain = RobotBrain(*args, **kwargs)
-        probe.brains.append(brain)
-        return brain
+    def make_robot(*args: object, **kwargs: object) -> RobotProtocol:
+        robot = RobotProtocol(*args, **kwargs)
+        probe.robots.append(robot)
+        return robot
 
     def record_plan(passable: np.ndarray, start: Cell, goals: object) -> object:
         goals = tuple(tuple(int(x) for x in g) for g in goals)
@@ -71,7 +71,7 @@ def probing() -> Iterator[Probe]:
         return plan
 
     with (
-        mock.patch.object(simulator, "RobotBrain", make_brain),
+        mock.patch.object(simulator, "RobotProtocol", make_robot),
         mock.patch.object(backtrack_module, "plan_to_nearest", record_plan),
     ):
         yield probe
@@ -83,10 +83,10 @@ def run(
     with probing() as probe:
 
         def on_tick(tick: int, monitor: object) -> None:
-            probe.goals_after[tick - 1] = {b.robot: b.goal for b in probe.brains}
+            probe.goals_after[tick - 1] = {b.robot: b.planner.goal for b in probe.robots}
 
         outcome = simulate(grid_map, starts, options or SimOptions(), on_tick=on_tick)
-    assert len(probe.brains) == len(starts), "the probe did not see the team being built"
+    assert len(probe.robots) == len(starts), "the probe did not see the team being built"
     return outcome, probe
 
 
@@ -220,7 +220,10 @@ def check_plans(
 
 def check_mission(outcome: SimOutcome, probe: Probe, free: np.ndarray) -> None:
     result = outcome.result
-    state = {r: (b.mode, b.cell, b.goal) for r, b in sorted(outcome.brains.items())}
+    state = {
+        r: (b.planner.mode, b.planner.cell, b.planner.goal)
+        for r, b in sorted(outcome.robots.items())
+    }
     stalled = [e for e in outcome.events if e["event"] == "stalled"]
     assert result["collisions"] == 0, result["refusals"]
     assert result["coverage"] == 1.0, (
@@ -604,7 +607,7 @@ def test_every_robot_settles_each_tick_as_the_world_does(
     it knows, and never sees the robots' commits: that is only right if every robot settles
     every tick on exactly those proposals and positions. Checked on every tick of whole runs."""
     calls: dict[int, list[tuple]] = {}
-    real = brain_module.settle_tick
+    real = lockstep_module.settle_tick
 
     def recording(positions, proposals):  # type: ignore[no-untyped-def]
         out = real(positions, proposals)
@@ -617,7 +620,7 @@ def test_every_robot_settles_each_tick_as_the_world_does(
         return out
 
     scenario = build_scenario(map_name, robots=robots, placement="random", seed=3)
-    with mock.patch.object(brain_module, "settle_tick", recording):
+    with mock.patch.object(lockstep_module, "settle_tick", recording):
         outcome = simulate(
             scenario.grid_map, list(scenario.starts), SimOptions(seed=3, strategy=strategy)
         )
