@@ -92,7 +92,10 @@ def run_sim_case(case: SimCase) -> dict[str, Any]:
     cpu0 = _cpu_s()
     t1 = time.perf_counter()
     outcome = simulate(
-        grid_map, starts, SimOptions(seed=case.seed, max_ticks=case.max_ticks, placement="corners")
+        grid_map,
+        starts,
+        SimOptions(seed=case.seed, max_ticks=case.max_ticks, placement="corners"),
+        wall_clock=time.perf_counter,
     )
     wall_s = time.perf_counter() - t1
     cpu_s = _cpu_s() - cpu0

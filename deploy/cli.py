@@ -10,6 +10,7 @@ import argparse
 import json
 import signal
 import sys
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -372,6 +373,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
             on_tick=lambda tick, monitor: (
                 progress.update(int(monitor.covered.sum()), tick=tick) if tick % 16 == 0 else None
             ),
+            wall_clock=time.perf_counter,
         )
     write_outputs(outcome, out, free=scenario.grid_map.free, title=_title(outcome.result))
     if not args.quiet:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import math
 import multiprocessing
+import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
@@ -60,7 +61,9 @@ def run_spec(spec: RunSpec) -> dict[str, Any]:
         strategy=spec.strategy,
         placement=scenario.placement,
     )
-    outcome = simulate(scenario.grid_map, list(scenario.starts), options)
+    outcome = simulate(
+        scenario.grid_map, list(scenario.starts), options, wall_clock=time.perf_counter
+    )
     result = outcome.result
     if spec.out_dir is not None and not spec.render:
         out = Path(spec.out_dir)

@@ -11,7 +11,6 @@ every tick alike.
 from __future__ import annotations
 
 import json
-import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -73,9 +72,13 @@ def simulate(
     options: SimOptions = SimOptions(),
     *,
     on_tick: Callable[[int, GlobalModel], None] | None = None,
+    wall_clock: Callable[[], float] | None = None,
 ) -> SimOutcome:
-    """Run a team from `starts` (robot ids 1..n in that order) until it is done or stalls."""
-    wall_start = time.perf_counter()
+    """Run a team from `starts` (robot ids 1..n in that order) until it is done or stalls.
+
+    `wall_clock` (e.g. `time.perf_counter`) times the run for `wall_time_s`; without one it is 0."""
+    wall_clock = wall_clock or (lambda: 0.0)
+    wall_start = wall_clock()
     ids = list(range(1, len(starts) + 1))
     start_of = dict(zip(ids, starts, strict=True))
     world = World(grid_map.free, start_of, lockstep=True)
@@ -218,7 +221,7 @@ def simulate(
         mode="sim",
         strategy=options.strategy,
         corner_rule=options.corner_rule,
-        wall_time_s=round(time.perf_counter() - wall_start, 3),
+        wall_time_s=round(wall_clock() - wall_start, 3),
     )
     for rec, brain in zip(result["robots"], (brains[r] for r in ids), strict=True):
         rec["turn_total_rad"] = round(brain.planner.turn_total, 4)

@@ -229,3 +229,58 @@ def test_importing_the_robot_protocol_loads_nothing_forbidden_beyond_numpy_and_n
     new = _top(loaded_modules["after"] - loaded_modules["baseline"])
     assert "agents" in new  # the probe did import the protocol
     assert new & FORBIDDEN == set()
+
+
+# -- layers and where I/O may live (docs/design.md, "Layers") --------------------------------
+
+# bus <- agents <- sim_world <- deploy: a layer imports only the layers before it.
+LAYER_MAY_NOT_IMPORT = {
+    "bus": {"agents", "sim_world", "deploy"},
+    "agents": {"sim_world", "deploy"},
+    "sim_world": {"deploy"},
+}
+IO_MODULES = frozenset({"asyncio", "zenoh", "time", "random"})
+# The process shells (sockets, timers, signals, the terminal) and the transport; `deploy` too.
+IO_ALLOWED = frozenset(
+    {
+        "agents.robot_node",
+        "sim_world.world_node",
+        "sim_world.monitor_node",
+        "sim_world.progress",  # the terminal progress line the shells and commands draw
+        "bus.process",
+        "bus.router",
+        "bus.transport",
+        "bus.zenoh_transport",
+        "bus.inproc",
+        "bus.chaos",
+    }
+)
+
+
+def _project_modules() -> list[tuple[str, Path]]:
+    out = []
+    for package in ("agents", "bus", "sim_world", "deploy"):
+        for path in sorted((ROOT / package).rglob("*.py")):
+            out.append((_module_name(ROOT, path), path))
+    return out
+
+
+def test_every_layer_imports_only_the_layers_below_it() -> None:
+    bad = sorted(
+        f"{module} imports {imported}"
+        for module, path in _project_modules()
+        for imported in _imports_of(ROOT, path)
+        if imported.split(".")[0] in LAYER_MAY_NOT_IMPORT.get(module.split(".")[0], set())
+    )
+    assert bad == []
+
+
+def test_asyncio_zenoh_time_and_random_only_in_shells_transport_and_deploy() -> None:
+    bad = sorted(
+        f"{module} imports {imported}"
+        for module, path in _project_modules()
+        if not module.startswith("deploy") and module not in IO_ALLOWED
+        for imported in _imports_of(ROOT, path)
+        if imported.split(".")[0] in IO_MODULES
+    )
+    assert bad == []
