@@ -215,6 +215,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         raise UsageError(
             f"sweepteam bench: error: --workers must be at least 1, got {args.workers}"
         )
+    if args.what in ("bus", "all"):
+        _lean_robots()
     work_dir = None if args.out is None or args.out.suffix == ".json" else args.out
     doc = run_bench(
         args.what,
@@ -275,6 +277,13 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     return EXIT_COMPLETE if all(r["coverage"] >= 1.0 for r in rows) else EXIT_INCOMPLETE
 
 
+def _lean_robots() -> None:
+    """Robot processes load the ahead-of-time kernels instead of numba: build them once."""
+    from deploy.kernels_build import ensure_built
+
+    ensure_built(say=lambda line: print(line, file=sys.stderr))
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     import asyncio
 
@@ -284,6 +293,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     scenario = _scenario(args)
     if args.step_period <= 0 or args.timeout <= 0:
         raise UsageError("sweepteam run: error: --step-period and --timeout must be positive")
+    _lean_robots()
     out = args.out if args.out is not None else Path("out") / f"run-{scenario.grid_map.name}"
     config = TeamConfig(
         scenario=scenario,
@@ -386,6 +396,7 @@ def _cmd_faults(args: argparse.Namespace) -> int:
     if args.list:
         print(format_scenarios())
         return EXIT_COMPLETE
+    _lean_robots()
     try:
         return run_faults_command(
             scenarios=args.scenario or ["all"],
@@ -403,6 +414,20 @@ def _cmd_faults(args: argparse.Namespace) -> int:
         return EXIT_BAD_INPUT
 
 
+def _cmd_kernels(args: argparse.Namespace) -> int:
+    from agents.core import kernels
+    from deploy.kernels_build import ensure_built
+
+    if args.build and ensure_built(say=lambda line: print(line, file=sys.stderr)) is None:
+        return 1
+    path = kernels.compiled_path()
+    if path is None:
+        print(f"not compiled ahead of time (robots use numba at run time): {kernels.kernel_dir()}")
+    else:
+        print(f"compiled ahead of time: {path}")
+    return 0
+
+
 _COMMANDS = {
     "maps": _cmd_maps,
     "sim": _cmd_sim,
@@ -413,6 +438,7 @@ _COMMANDS = {
     "experiment": _cmd_experiment,
     "pki": _cmd_pki,
     "export": export_mcap.cmd_export,
+    "kernels": _cmd_kernels,
 }
 
 if __name__ == "__main__":

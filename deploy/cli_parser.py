@@ -196,6 +196,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=2, help="simulation cases run at a time")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     _add_experiment_parser(sub)
+
+    p = sub.add_parser("kernels", help="compile the planner's kernels ahead of time (lean robots)")
+    p.add_argument("--build", action="store_true", help="compile them now if they are missing")
     return parser
 
 

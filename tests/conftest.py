@@ -24,6 +24,15 @@ from bus.zenoh_transport import open_zenoh
 BUS_KINDS = ("inproc", "zenoh_client", "zenoh_peer")
 
 
+@pytest.fixture(scope="session", autouse=True)
+def compiled_kernels() -> None:
+    """The robot processes tests start load the ahead-of-time kernels, as `sweepteam run`'s do
+    (built once per machine; agents/core/kernels.py)."""
+    from deploy.kernels_build import ensure_built
+
+    ensure_built(say=lambda line: None)
+
+
 @pytest.fixture(scope="session")
 def zenoh_router() -> Iterator[str]:
     """The endpoint of a router session running for the whole test session."""

@@ -13,7 +13,7 @@ import math
 import numpy as np
 from numba import njit
 
-from agents.core.line_of_sight import has_line_of_sight_flat
+from agents.core._grid_kernels import has_line_of_sight_flat
 
 # s1..s8 of grid.NEIGHBOUR_OFFSETS (E, NE, N, NW, W, SW, S, SE): the expansion order is part of
 # the tie-breaking, so the bench's naive Theta* uses the same order.

@@ -5,9 +5,7 @@ from __future__ import annotations
 import math
 from collections.abc import Collection, Sequence
 
-import numpy as np
-from numba import njit
-
+from agents.core import kernels
 from agents.core.grid import BOUSTROPHEDON_PRIORITY, Cell, CoverageModel
 
 
@@ -98,57 +96,7 @@ def cuts_off(model: CoverageModel, cell: Cell, low: int = 1, limit: int = CUT_LI
     flood fill that stops after `limit` cells, so a bigger part counts as open)."""
     if uncovered_sides(model, cell) < 2:
         return False
-    return bool(_cut_kernel(model.grid, cell[0], cell[1], low, limit))
-
-
-@njit(cache=True, nogil=True)
-def _cut_kernel(grid: np.ndarray, r: int, c: int, low: int, limit: int) -> bool:
-    """`cuts_off` on the model's state grid (UNCOVERED_STATE = 0): flood-fill the uncovered cells
-    around (r, c) side by side with (r, c) blocked, each fill stopping at `limit` cells; a fill
-    that reaches an earlier one's cells is the same part."""
-    rows, cols = grid.shape
-    part = np.zeros(rows * cols, dtype=np.int8)  # 0 unseen, -1 the cell, else the fill's label
-    stack = np.empty(limit + 4, dtype=np.int64)
-    part[r * cols + c] = -1
-    parts = 0
-    closed_big = False
-    for k in range(4):
-        a = r + (-1, 1, 0, 0)[k]
-        b = c + (0, 0, 1, -1)[k]
-        if not (0 <= a < rows and 0 <= b < cols) or grid[a, b] != 0 or part[a * cols + b] != 0:
-            continue
-        label = k + 1  # one label per fill, even one that turns out to join an earlier part
-        part[a * cols + b] = label
-        stack[0] = a * cols + b
-        top, size, is_open, joined = 1, 1, False, False
-        while top > 0 and not is_open and not joined:
-            top -= 1
-            i = stack[top]
-            y, x = i // cols, i % cols
-            for d in range(4):
-                ny = y + (-1, 1, 0, 0)[d]
-                nx = x + (0, 0, 1, -1)[d]
-                if not (0 <= ny < rows and 0 <= nx < cols) or grid[ny, nx] != 0:
-                    continue
-                j = ny * cols + nx
-                seen = part[j]
-                if seen == 0:
-                    part[j] = label
-                    size += 1
-                    if size >= limit:
-                        is_open = True
-                        break
-                    stack[top] = j
-                    top += 1
-                elif seen > 0 and seen != label:
-                    joined = True
-                    break
-        if joined:
-            continue
-        parts += 1
-        if not is_open and size >= low:
-            closed_big = True
-    return parts >= 2 and closed_big
+    return bool(kernels.cut_kernel(model.grid, cell[0], cell[1], low, limit))
 
 
 def expected_ways(model: CoverageModel, cell: Cell) -> float:

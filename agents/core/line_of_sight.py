@@ -18,51 +18,9 @@ equality is a corner crossing. The same rule, for one diagonal step, is the sear
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
+from agents.core import kernels
 from agents.core.grid import Cell
-
-_NEVER = np.int64(1) << 62  # crossing "time" of a boundary the segment never crosses
-
-
-@njit(cache=True, nogil=True)
-def has_line_of_sight_flat(
-    passable: np.ndarray, cols: int, r0: int, c0: int, r1: int, c1: int
-) -> bool:
-    """The rule above on a C-ordered flat mask. Both ends must be in bounds; a is not checked.
-
-    Compiled (numba) because Theta* calls it for nearly every generated node.
-    """
-    dr = r1 - r0
-    dc = c1 - c0
-    step_r = cols if dr > 0 else -cols
-    step_c = 1 if dc > 0 else -1
-    adr = abs(dr)
-    adc = abs(dc)
-    # Scaled crossing times of the next row / column boundary (see the module docstring).
-    t_row = adc if adr > 0 else _NEVER
-    t_col = adr if adc > 0 else _NEVER
-    idx = r0 * cols + c0
-    end = r1 * cols + c1
-    for _ in range(adr + adc):  # one step per boundary crossed; a corner crosses two at once
-        if t_row < t_col:
-            idx += step_r
-            t_row += 2 * adc
-        elif t_col < t_row:
-            idx += step_c
-            t_col += 2 * adr
-        else:
-            # Through a corner: the two cells only touched there must not both be blocked.
-            if not passable[idx + step_r] and not passable[idx + step_c]:
-                return False
-            idx += step_r + step_c
-            t_row += 2 * adc
-            t_col += 2 * adr
-        if not passable[idx]:
-            return False
-        if idx == end:
-            return True
-    return True
 
 
 def has_line_of_sight(passable: np.ndarray, a: Cell, b: Cell) -> bool:
@@ -80,4 +38,4 @@ def has_line_of_sight(passable: np.ndarray, a: Cell, b: Cell) -> bool:
         return False
     if not grid[r0, c0]:
         return False
-    return bool(has_line_of_sight_flat(grid.reshape(-1), cols, r0, c0, r1, c1))
+    return bool(kernels.has_line_of_sight_flat(grid.reshape(-1), cols, r0, c0, r1, c1))

@@ -9,40 +9,11 @@ its trip (`is_worth_joining`).
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
+from agents.core import kernels
 from agents.core.grid import UNCOVERED_STATE, Cell, CoverageModel
 
 _NO_REGION = -1
-
-
-@njit(cache=True, nogil=True)
-def _label_kernel(uncovered: np.ndarray, labels: np.ndarray, stack: np.ndarray) -> int:
-    """Flood-fill labels of the 4-connected components of `uncovered` (flat, C order) into
-    `labels` (0, 1, ... in scan order; -1 elsewhere); returns how many there are."""
-    rows, cols = uncovered.shape
-    count = 0
-    for start in range(rows * cols):
-        if not uncovered.flat[start] or labels[start] >= 0:
-            continue
-        labels[start] = count
-        top = 0
-        stack[top] = start
-        top += 1
-        while top > 0:
-            top -= 1
-            i = stack[top]
-            r, c = i // cols, i % cols
-            for dr, dc in ((0, 1), (-1, 0), (0, -1), (1, 0)):
-                nr, nc = r + dr, c + dc
-                if 0 <= nr < rows and 0 <= nc < cols:
-                    j = nr * cols + nc
-                    if uncovered[nr, nc] and labels[j] < 0:
-                        labels[j] = count
-                        stack[top] = j
-                        top += 1
-        count += 1
-    return count
 
 
 class UncoveredRegions:
@@ -53,7 +24,7 @@ class UncoveredRegions:
         self._cols = model.shape[1]
         self._labels = np.full(uncovered.size, _NO_REGION, dtype=np.int64)
         stack = np.empty(uncovered.size, dtype=np.int64)
-        count = _label_kernel(uncovered, self._labels, stack)
+        count = kernels.label_kernel(uncovered, self._labels, stack)
         inside = self._labels[self._labels >= 0]
         self._sizes = np.bincount(inside, minlength=count).tolist()
         self._model = model

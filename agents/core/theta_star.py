@@ -6,10 +6,11 @@ of m single-goal searches. The search space is the caller's `passable` mask (the
 minus whatever else is blocked); outside the array is impassable. Neighbours are the 8 moves with
 the corner rule of line_of_sight.py; the line of sight of step 6.3 is has_line_of_sight.
 
-The hot loop is compiled with numba (_theta_kernels.py; `python -m deploy.bench_planner` shows
-why). Ties are broken by (f, h, insertion counter) and neighbours are expanded s1..s8, so a result
-never depends on anything but the inputs. Per-cell scratch arrays are kept per thread and stamped
-per search (never cleared), so a search costs what it expands, not the size of the grid.
+The hot loop is compiled with numba (_theta_kernels.py, loaded by kernels.py, ahead of time when
+built; `python -m deploy.bench_planner` shows why). Ties are broken by (f, h, insertion counter)
+and neighbours are expanded s1..s8, so a result never depends on anything but the inputs.
+Per-cell scratch arrays are kept per thread and stamped per search (never cleared), so a search
+costs what it expands, not the size of the grid.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agents.core import _theta_kernels as kernels
+from agents.core import kernels
 from agents.core.grid import NEIGHBOUR_OFFSETS, Cell
 
 # Brute-force Eq. 5 costs m per new cell; after this many cell-goal distances per grid cell a
@@ -130,8 +131,8 @@ def plan_single_goal(passable: np.ndarray, start: Cell, goal: Cell) -> Plan | No
 
 
 def warm_up_planner() -> None:
-    """Compile (or load from numba's on-disk cache) the kernels now, not at the first backtrack:
-    ~4 s on a fresh checkout, ~0.15 s from the cache."""
+    """Load (or, without the ahead-of-time module, compile with numba) the kernels now, not at
+    the first backtrack."""
     plan_to_nearest(np.ones((2, 2), dtype=np.bool_), (0, 0), [(1, 1)])
 
 
