@@ -135,7 +135,7 @@ class RobotNode:
         """One sense query; the world's answer about us, or None when it did not answer."""
         replies = await query_messages(
             self.transport,
-            self.keys.world_sense(),
+            self.keys.world_sense(self.robot),
             request,
             timeout_s=self.options.query_timeout_s,
             drops=self.drops,
@@ -224,7 +224,7 @@ class RobotNode:
             for _ in range(self.options.query_retries):
                 replies = await query_messages(
                     self.transport,
-                    self.keys.world_move(),
+                    self.keys.world_move(self.robot),
                     msg,
                     timeout_s=self.options.query_timeout_s,
                     drops=self.drops,

@@ -4,7 +4,9 @@ All keys live under a namespace (``--namespace``, default ``sweepteam``) so seve
 share one router::
 
     {ns}/v1/robot/{id}/{pose|claim|reserve|status}
-    {ns}/v1/world/{sense|move|tick}
+    {ns}/v1/world/{sense|move}/{id}   (queries, one key per robot: the router's ACL can
+                                       let robot k ask only for itself)
+    {ns}/v1/world/{tick|info|log}
     {ns}/v1/monitor/{model|result}
     {ns}/v1/alive/{id}/{zid}          (liveliness tokens)
 
@@ -118,11 +120,28 @@ class KeySpace:
         return f"{self.root}/robot/*/model"
 
     # --- world and monitor ---
-    def world_sense(self) -> str:
-        return f"{self.root}/world/sense"
+    def world_sense(self, robot: int) -> str:
+        """Query: robot `robot` asks what surrounds it (its first one places it)."""
+        return f"{self.root}/world/sense/{_robot_id(robot)}"
 
-    def world_move(self) -> str:
-        return f"{self.root}/world/move"
+    def world_move(self, robot: int) -> str:
+        """Query: robot `robot` asks to move."""
+        return f"{self.root}/world/move/{_robot_id(robot)}"
+
+    def all_world_sense(self) -> str:
+        """What the world serves: every robot's `world_sense`."""
+        return f"{self.root}/world/sense/*"
+
+    def all_world_move(self) -> str:
+        return f"{self.root}/world/move/*"
+
+    def parse_world_query_key(self, key: str) -> int | None:
+        """The robot id of a concrete `world_sense` or `world_move` key, else None."""
+        for kind in ("sense", "move"):
+            prefix = f"{self.root}/world/{kind}/"
+            if key.startswith(prefix):
+                return _parse_id(key[len(prefix) :])
+        return None
 
     def world_tick(self) -> str:
         return f"{self.root}/world/tick"

@@ -343,10 +343,13 @@ def serve_messages(
     handler: Callable[[str, Message], Awaitable[Message | None] | Message | None],
     *,
     drops: DropCounter,
+    robot_of: Callable[[str], int | None] | None = None,
 ) -> Closeable:
     """Serve decoded requests; a request that does not decode is counted and not answered.
 
     `handler` answers at once (a message, or None for no reply) or returns an awaitable.
+    `robot_of(key)`: the robot id a query's key names (`KeySpace.parse_world_query_key`); a
+    request for another robot is counted `sender_mismatch` and not answered.
     """
 
     async def answer_later(reply: Awaitable[Message | None]) -> bytes | None:
@@ -354,7 +357,11 @@ def serve_messages(
         return None if msg is None else encode(msg)
 
     def on_query(key: str, payload: bytes) -> Awaitable[bytes | None] | bytes | None:
-        request = drops.decode(payload)
+        expect = robot_of(key) if robot_of is not None else None
+        if robot_of is not None and expect is None:
+            drops.count("wrong_key", key)
+            return None
+        request = drops.decode(payload, expect_robot=expect)
         if request is None:
             return None
         reply = handler(key, request)

@@ -278,10 +278,10 @@ def router_access_control(roster: Iterable[int], keys: KeySpace) -> dict[str, An
     subjects by certificate common name, and for each role the messages it needs (pure).
 
     - robot k: puts robot/k/{pose,claim,reserve,status}; holds alive/k/*; answers robot/k/model;
-      queries world/sense, world/move, monitor/model, its peers' robot/*/model; receives the
+      queries world/sense/k, world/move/k, monitor/model, its peers' robot/*/model; receives the
       peers' robot messages, world/tick and monitor/result.
-    - world: puts world/tick, world/log; answers world/{sense,move,info,log}; receives the
-      reservations, monitor/result and every liveliness token.
+    - world: puts world/tick, world/log; answers world/{sense,move}/*, world/{info,log};
+      receives the reservations, monitor/result and every liveliness token.
     - monitor: puts monitor/result; holds alive/0/*; answers monitor/model; queries world/info,
       world/log, robot/*/model; receives everything the team publishes.
     - observer: subscribes to anything of the team and watches liveliness; queries world/info
@@ -294,7 +294,12 @@ def router_access_control(roster: Iterable[int], keys: KeySpace) -> dict[str, An
     team = f"{root}/**"
     robot_msgs = f"{root}/robot/*/*"
     alive_all = f"{root}/alive/**"
-    world_queries = [f"{root}/world/{q}" for q in ("sense", "move", "info", "log")]
+    world_queries = [
+        keys.all_world_sense(),
+        keys.all_world_move(),
+        keys.world_info(),
+        keys.world_log(),
+    ]
     rules: list[dict[str, Any]] = []
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
@@ -345,8 +350,8 @@ def router_access_control(roster: Iterable[int], keys: KeySpace) -> dict[str, An
                     IN,
                     [QUERY],
                     [
-                        keys.world_sense(),
-                        keys.world_move(),
+                        keys.world_sense(k),
+                        keys.world_move(k),
                         keys.monitor_model(),
                         keys.all_robot_models(),
                     ],

@@ -123,7 +123,7 @@ async def _sense_latency(team: Any, queries: int) -> dict[str, Any]:
             t0 = time.perf_counter()
             replies = await query_messages(
                 client,
-                team.keys.world_sense(),
+                team.keys.world_sense(1),
                 SenseRequest(robot=1, seq=seq),
                 timeout_s=2.0,
                 drops=drops,

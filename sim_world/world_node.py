@@ -1,12 +1,13 @@
 """The world process: a `WorldCore` served over Zenoh (docs/design.md, the world role).
 
-The shell only moves messages and time: it serves `world/sense`, `world/move`, `world/info` and
-`world/log` (a missed tick's log again) from the core, feeds it the robots' reservations, the
-monitor's result and every liveliness token, and publishes what the core leaves in its outbox
-(`Tick` on `world/tick`, `WorldLog` on `world/log`). One clock task calls `WorldCore.poll` at
-the core's next deadline (or when a message moved it closer) with the loop's clock. A handler
-error ends the process (exit 1, one line); the run's end leaves it answering queries until it
-is stopped.
+The shell only moves messages and time: it serves `world/sense/{id}`, `world/move/{id}`,
+`world/info` and `world/log` (a missed tick's log again) from the core, feeds it the robots'
+reservations, the monitor's result and every liveliness token, and publishes what the core
+leaves in its outbox (`Tick` on `world/tick`, `WorldLog` on `world/log`). One clock task calls
+`WorldCore.poll` at the core's next deadline (or when a message moved it closer) with the
+loop's clock. A handler error ends the process (exit 1, one line); the run's end leaves it
+answering queries until it is stopped. A sense or move asked on another robot's key than the
+request names is dropped (`sender_mismatch`): with mtls, robot k may ask only on its own.
 """
 
 from __future__ import annotations
@@ -118,8 +119,19 @@ class WorldNode:
     async def run(self, stop: asyncio.Event) -> None:
         t, keys, drops, core = self.transport, self.keys, self.drops, self.core
         regs = [
-            serve_messages(t, keys.world_sense(), self._handler(SenseRequest), drops=drops),
-            serve_messages(t, keys.world_move(), self._handler(MoveRequest), drops=drops),
+            *(  # one key per robot: a request for another robot than its key names is dropped
+                serve_messages(
+                    t,
+                    keyexpr,
+                    self._handler(kind),
+                    drops=drops,
+                    robot_of=keys.parse_world_query_key,
+                )
+                for keyexpr, kind in (
+                    (keys.all_world_sense(), SenseRequest),
+                    (keys.all_world_move(), MoveRequest),
+                )
+            ),
             serve_messages(t, keys.world_info(), lambda _k, _m: core.info(), drops=drops),
             serve_messages(t, keys.world_log(), self._handler(LogRequest), drops=drops),
             t.watch_liveliness(keys.all_alive(), self._on_alive),

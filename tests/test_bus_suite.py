@@ -165,13 +165,13 @@ async def test_handlers_run_on_the_loop_thread(
         threads["liveliness"] = threading.get_ident()
 
     b.subscribe(keys.pose(1), on_sample)
-    b.serve(keys.world_sense(), on_query)
+    b.serve(keys.world_sense(1), on_query)
     b.watch_liveliness(keys.all_alive(), on_alive)
     a.declare_token(keys.alive(1, a.zid))
 
     async def poke() -> None:
         await a.publish(keys.pose(1), b"x")
-        await a.query(keys.world_sense(), b"q", timeout_s=0.5)
+        await a.query(keys.world_sense(1), b"q", timeout_s=0.5)
 
     await eventually(lambda: len(threads) == 3, poke=poke, what="all three handlers")
     assert threads == dict.fromkeys(("subscribe", "serve", "liveliness"), loop_thread)
@@ -211,30 +211,30 @@ async def test_query_gets_the_reply(transports: TransportFactory, keys: KeySpace
         await asyncio.sleep(0)  # an async handler may await
         return b"re:" + payload
 
-    server.serve(keys.world_sense(), echo)
+    server.serve(keys.world_sense(1), echo)
     replies: list[tuple[str, bytes]] = []
 
     async def ask() -> None:
-        replies[:] = await client.query(keys.world_sense(), b"where", timeout_s=1.0)
+        replies[:] = await client.query(keys.world_sense(1), b"where", timeout_s=1.0)
 
     await eventually(lambda: bool(replies), poke=ask, what="a reply")
-    assert replies == [(keys.world_sense(), b"re:where")]
-    assert seen[-1] == (keys.world_sense(), b"where")
+    assert replies == [(keys.world_sense(1), b"re:where")]
+    assert seen[-1] == (keys.world_sense(1), b"where")
 
 
 async def test_a_handler_may_answer_at_once(transports: TransportFactory, keys: KeySpace) -> None:
     server = await transports.make("server")
     client = await transports.make("client")
-    server.serve(keys.world_move(), lambda key, payload: b"now:" + payload)
-    server.serve(keys.world_sense(), lambda key, payload: None)  # no reply
+    server.serve(keys.world_move(1), lambda key, payload: b"now:" + payload)
+    server.serve(keys.world_sense(1), lambda key, payload: None)  # no reply
     replies: list[tuple[str, bytes]] = []
 
     async def ask() -> None:
-        replies[:] = await client.query(keys.world_move(), b"go", timeout_s=1.0)
+        replies[:] = await client.query(keys.world_move(1), b"go", timeout_s=1.0)
 
     await eventually(lambda: bool(replies), poke=ask, what="a reply")
-    assert replies == [(keys.world_move(), b"now:go")]
-    assert await client.query(keys.world_sense(), b"?", timeout_s=0.3) == []
+    assert replies == [(keys.world_move(1), b"now:go")]
+    assert await client.query(keys.world_sense(1), b"?", timeout_s=0.3) == []
 
 
 async def test_query_asks_every_server(transports: TransportFactory, keys: KeySpace) -> None:
@@ -246,14 +246,14 @@ async def test_query_asks_every_server(transports: TransportFactory, keys: KeySp
         async def answer(key: str, payload: bytes, name: bytes = name) -> bytes:
             return name
 
-        server.serve(f"{keys.root}/world/*", answer)  # a wildcard server replies on the query key
+        server.serve(keys.all_world_move(), answer)  # a wildcard server replies on the query key
     replies: list[tuple[str, bytes]] = []
 
     async def ask() -> None:
-        replies[:] = await client.query(keys.world_move(), b"", timeout_s=1.0)
+        replies[:] = await client.query(keys.world_move(1), b"", timeout_s=1.0)
 
     await eventually(lambda: len(replies) == 2, poke=ask, what="two replies")
-    assert sorted(replies) == [(keys.world_move(), b"a"), (keys.world_move(), b"b")]
+    assert sorted(replies) == [(keys.world_move(1), b"a"), (keys.world_move(1), b"b")]
 
 
 async def test_query_without_server_is_empty_within_timeout(
@@ -261,7 +261,7 @@ async def test_query_without_server_is_empty_within_timeout(
 ) -> None:
     client = await transports.make()
     start = time.monotonic()
-    assert await client.query(keys.world_sense(), b"anyone?", timeout_s=0.5) == []
+    assert await client.query(keys.world_sense(1), b"anyone?", timeout_s=0.5) == []
     assert time.monotonic() - start < 0.5 + 0.3
 
 
@@ -277,20 +277,20 @@ async def test_query_to_silent_server_times_out(
             await asyncio.sleep(30)  # cancelled when the server closes
         return b"here"
 
-    server.serve(keys.world_move(), maybe_answer)
-    server.serve(keys.world_sense(), lambda key, payload: asyncio.sleep(0))  # replies None
+    server.serve(keys.world_move(1), maybe_answer)
+    server.serve(keys.world_sense(1), lambda key, payload: asyncio.sleep(0))  # replies None
     replies: list[tuple[str, bytes]] = []
 
     async def ask() -> None:
-        replies[:] = await client.query(keys.world_move(), b"", timeout_s=1.0)
+        replies[:] = await client.query(keys.world_move(1), b"", timeout_s=1.0)
 
     await eventually(lambda: bool(replies), poke=ask, what="the server to be reachable")
     silent = True
     start = time.monotonic()
-    assert await client.query(keys.world_move(), b"", timeout_s=0.3) == []
+    assert await client.query(keys.world_move(1), b"", timeout_s=0.3) == []
     elapsed = time.monotonic() - start
     assert 0.25 < elapsed < 0.3 + 0.3
-    assert await client.query(keys.world_sense(), b"", timeout_s=0.3) == []  # a None reply
+    assert await client.query(keys.world_sense(1), b"", timeout_s=0.3) == []  # a None reply
 
 
 async def test_typed_helpers_round_trip(transports: TransportFactory, keys: KeySpace) -> None:
@@ -304,13 +304,13 @@ async def test_typed_helpers_round_trip(transports: TransportFactory, keys: KeyS
             robot=msg.robot, seq=msg.seq, cell=(2, 3), obstacles=((1, 3),), shape=(30, 30)
         )
 
-    serve_messages(world, keys.world_sense(), sense, drops=drops)
+    serve_messages(world, keys.world_sense(1), sense, drops=drops)
     replies: list[object] = []
 
     async def ask() -> None:
         replies[:] = await query_messages(
             robot,
-            keys.world_sense(),
+            keys.world_sense(1),
             SenseRequest(robot=4, seq=9),
             timeout_s=1.0,
             drops=DropCounter("robot"),
@@ -319,8 +319,45 @@ async def test_typed_helpers_round_trip(transports: TransportFactory, keys: KeyS
     await eventually(lambda: bool(replies), poke=ask, what="a sense reply")
     assert replies == [SenseReply(robot=4, seq=9, cell=(2, 3), obstacles=((1, 3),), shape=(30, 30))]
     # A request that does not decode is counted and not answered.
-    assert await robot.query(keys.world_sense(), b"\xc1junk", timeout_s=0.3) == []
+    assert await robot.query(keys.world_sense(1), b"\xc1junk", timeout_s=0.3) == []
     assert drops["malformed"] == 1
+
+
+async def test_a_request_for_another_robot_than_its_key_names_is_not_answered(
+    transports: TransportFactory, keys: KeySpace
+) -> None:
+    world = await transports.make("world")
+    robot = await transports.make("robot")
+    drops = DropCounter("world")
+
+    def sense(key: str, msg: object) -> SenseReply:
+        assert isinstance(msg, SenseRequest)
+        return SenseReply(robot=msg.robot, seq=msg.seq, cell=(2, 3), obstacles=(), shape=(9, 9))
+
+    serve_messages(
+        world, keys.all_world_sense(), sense, drops=drops, robot_of=keys.parse_world_query_key
+    )
+    replies: list[object] = []
+
+    async def ask() -> None:
+        replies[:] = await query_messages(
+            robot,
+            keys.world_sense(2),
+            SenseRequest(robot=2, seq=1),
+            timeout_s=1.0,
+            drops=DropCounter("robot"),
+        )
+
+    await eventually(lambda: bool(replies), poke=ask, what="robot 2's own sense answered")
+    # robot 1's request on robot 2's key: counted, not answered
+    own = SenseRequest(robot=1, seq=2)
+    assert (
+        await query_messages(
+            robot, keys.world_sense(2), own, timeout_s=0.3, drops=DropCounter("robot")
+        )
+        == []
+    )
+    assert drops.as_dict() == {"sender_mismatch": 1}
 
 
 # --- liveliness ------------------------------------------------------------------------------
@@ -443,10 +480,10 @@ async def test_close_is_clean(transports: TransportFactory, keys: KeySpace) -> N
     b = await transports.make()
     got: list[bytes] = []
     sub = b.subscribe(keys.pose(1), lambda key, payload: got.append(payload))
-    b.serve(keys.world_sense(), lambda key, payload: asyncio.sleep(10))  # in flight at close
+    b.serve(keys.world_sense(1), lambda key, payload: asyncio.sleep(10))  # in flight at close
     token = b.declare_token(keys.alive(1, b.zid))
     await eventually(lambda: bool(got), poke=lambda: a.publish(keys.pose(1), b"x"))
-    pending = asyncio.ensure_future(a.query(keys.world_sense(), b"", timeout_s=0.5))
+    pending = asyncio.ensure_future(a.query(keys.world_sense(1), b"", timeout_s=0.5))
     await asyncio.sleep(0.05)
 
     start = time.monotonic()
@@ -465,13 +502,13 @@ async def test_close_is_clean(transports: TransportFactory, keys: KeySpace) -> N
     with pytest.raises(TransportClosedError):
         b.subscribe(keys.pose(1), lambda key, payload: None)
     with pytest.raises(TransportClosedError):
-        await b.query(keys.world_sense(), b"", timeout_s=0.1)
+        await b.query(keys.world_sense(1), b"", timeout_s=0.1)
 
 
 async def test_bad_arguments_are_loud(transports: TransportFactory, keys: KeySpace) -> None:
     a = await transports.make()
     with pytest.raises(ValueError, match="timeout_s"):
-        await a.query(keys.world_sense(), b"", timeout_s=0)
+        await a.query(keys.world_sense(1), b"", timeout_s=0)
     with pytest.raises(ValueError, match="timeout_s"):
         await a.alive_tokens(keys.all_alive(), timeout_s=-1)
 

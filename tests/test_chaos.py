@@ -147,9 +147,9 @@ async def test_everything_else_is_delegated() -> None:
     async def answer(_key: str, payload: bytes) -> bytes:
         return payload + b"!"
 
-    other.serve(KEYS.world_sense(), answer)
-    replies = await chaotic.query(KEYS.world_sense(), b"q", timeout_s=1.0)
-    assert replies == [(KEYS.world_sense(), b"q!")]
+    other.serve(KEYS.world_sense(1), answer)
+    replies = await chaotic.query(KEYS.world_sense(1), b"q", timeout_s=1.0)
+    assert replies == [(KEYS.world_sense(1), b"q!")]
     seen: list[tuple[str, bool]] = []
     other.watch_liveliness(KEYS.all_alive(), lambda k, alive: seen.append((k, alive)))
     token = chaotic.declare_token(KEYS.alive(1, chaotic.zid))

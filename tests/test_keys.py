@@ -19,8 +19,14 @@ def test_default_namespace_strings() -> None:
     assert KS.all_poses() == "sweepteam/v1/robot/*/pose"
     assert KS.all_of_kind("claim") == "sweepteam/v1/robot/*/claim"
     assert KS.all_robot_messages() == "sweepteam/v1/robot/*/*"
-    assert KS.world_sense() == "sweepteam/v1/world/sense"
-    assert KS.world_move() == "sweepteam/v1/world/move"
+    assert KS.world_sense(3) == "sweepteam/v1/world/sense/3"
+    assert KS.world_move(12) == "sweepteam/v1/world/move/12"
+    assert KS.all_world_sense() == "sweepteam/v1/world/sense/*"
+    assert KS.all_world_move() == "sweepteam/v1/world/move/*"
+    assert KS.parse_world_query_key(KS.world_move(12)) == 12
+    assert KS.parse_world_query_key(KS.world_sense(0)) == 0
+    for bad in ("sweepteam/v1/world/move", "sweepteam/v1/world/move/07", KS.all_world_sense()):
+        assert KS.parse_world_query_key(bad) is None
     assert KS.world_tick() == "sweepteam/v1/world/tick"
     assert KS.monitor_model() == "sweepteam/v1/monitor/model"
     assert KS.monitor_result() == "sweepteam/v1/monitor/result"
@@ -37,7 +43,7 @@ def test_other_namespace() -> None:
 
 def _every_key(ks: KeySpace) -> list[str]:
     keys = [ks.robot(5, kind) for kind in ROBOT_KINDS]
-    keys += [ks.world_sense(), ks.world_move(), ks.world_tick()]
+    keys += [ks.world_sense(5), ks.world_move(5), ks.world_tick()]
     keys += [ks.monitor_model(), ks.monitor_result(), ks.alive(5, "0f9a")]
     return keys
 

@@ -198,7 +198,7 @@ def test_an_observer_reads_but_its_puts_tokens_and_answers_are_denied(
     )
     world.declare_queryable(keys.world_info(), lambda q: q.reply(keys.world_info(), b"info"))
     # an observer posing as the world: a sense queryable, and a token of robot 0
-    observer.declare_queryable(keys.world_sense(), lambda q: q.reply(keys.world_sense(), b"fake"))
+    observer.declare_queryable(keys.all_world_sense(), lambda q: q.reply(q.key_expr, b"fake"))
     observer.liveliness().declare_token(keys.alive(0, "feedbeef"))
     time.sleep(0.3)
     observer.put(keys.world_tick(), b"forged tick")
@@ -207,7 +207,7 @@ def test_an_observer_reads_but_its_puts_tokens_and_answers_are_denied(
     assert wait_for(lambda: at_robot.has(keys.world_tick(), b"real tick"))
     assert wait_for(lambda: at_observer.has(keys.world_tick(), b"real tick"))  # it reads
     assert _ask(observer, keys.world_info()) == [b"info"]
-    assert _ask(robot3, keys.world_sense()) == []  # the observer's queryable never got there
+    assert _ask(robot3, keys.world_sense(3)) == []  # the observer's queryable never got there
     time.sleep(0.3)
     assert not at_robot.has(keys.world_tick(), b"forged tick")
     assert not at_robot.has(keys.monitor_result(), b"forged result")
@@ -222,9 +222,7 @@ def test_queries_and_tokens_follow_the_roles(tls_router: TlsRouter) -> None:
     seen: list[str] = []
     # kept for the whole test: a declaration lives only as long as its handle
     declared = [
-        world.declare_queryable(
-            keys.world_sense(), lambda q: q.reply(keys.world_sense(), b"sensed")
-        ),
+        world.declare_queryable(keys.all_world_sense(), lambda q: q.reply(q.key_expr, b"sensed")),
         monitor.declare_queryable(
             keys.monitor_model(), lambda q: q.reply(keys.monitor_model(), b"team model")
         ),
@@ -243,7 +241,8 @@ def test_queries_and_tokens_follow_the_roles(tls_router: TlsRouter) -> None:
     ]
     # declarations take a moment to reach the router on a busy machine: wait for them, then
     # check that what answers is exactly what the roles allow
-    assert wait_for(lambda: _ask(robot1, keys.world_sense()) == [b"sensed"], 30)
+    assert wait_for(lambda: _ask(robot1, keys.world_sense(1)) == [b"sensed"], 30)
+    assert _ask(robot1, keys.world_sense(2)) == []  # robot 1 may not ask for robot 2
     assert wait_for(lambda: _ask(robot1, keys.monitor_model()) == [b"team model"], 30)
     assert wait_for(lambda: _ask(robot3, keys.all_robot_models()) != [], 30)
     time.sleep(0.5)  # robot 1's queryable, declared after robot 2's, has had its chance too

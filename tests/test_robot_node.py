@@ -60,7 +60,7 @@ async def test_a_restarted_robot_decides_only_once_it_knows_its_surroundings() -
         obstacle = np.zeros(SHAPE, dtype=bool)
         return snapshot(0, 1, covered, obstacle, msg.row_from, msg.row_to)
 
-    serve_messages(world, keys.world_sense(), on_sense, drops=drops)
+    serve_messages(world, keys.all_world_sense(), on_sense, drops=drops)
     subscribe_messages(world, keys.all_of_kind("reserve"), on_reserve, drops=drops, keys=keys)
     serve_messages(monitor, keys.monitor_model(), on_model, drops=drops)
     node = RobotNode(bus.join("robot"), keys, 1, None)
@@ -95,8 +95,8 @@ class ScriptedWorld:
         self.reserves: list[Reserve] = []  # as they came, copies included
         self.queries: list[MoveRequest] = []
         self.answer: MoveReply | None = None  # what a `world/move` query gets
-        serve_messages(self.transport, keys.world_sense(), self._on_sense, drops=self.drops)
-        serve_messages(self.transport, keys.world_move(), self._on_query, drops=self.drops)
+        serve_messages(self.transport, keys.all_world_sense(), self._on_sense, drops=self.drops)
+        serve_messages(self.transport, keys.all_world_move(), self._on_query, drops=self.drops)
         subscribe_messages(
             self.transport,
             keys.all_of_kind("reserve"),

@@ -106,7 +106,7 @@ def test_the_acl_follows_the_roster() -> None:
 
 
 ROBOT_KINDS = ("pose", "claim", "reserve", "status")
-WORLD_KEYS = [KEYS.world_sense(), KEYS.world_move(), KEYS.world_info(), KEYS.world_log()]
+WORLD_KEYS = [KEYS.world_sense(1), KEYS.world_move(1), KEYS.world_info(), KEYS.world_log()]
 
 
 def test_a_robot_says_only_what_is_its_own() -> None:
@@ -127,9 +127,12 @@ def test_a_robot_says_only_what_is_its_own() -> None:
 
 
 def test_a_robot_may_ask_and_hear_what_the_protocol_needs() -> None:
-    asks = [KEYS.world_sense(), KEYS.world_move(), KEYS.monitor_model(), KEYS.all_robot_models()]
+    asks = [KEYS.world_sense(2), KEYS.world_move(2), KEYS.monitor_model(), KEYS.all_robot_models()]
     for key in asks:
         assert allowed(ACL, "robot-2", "ingress", "query", key)
+    # it asks the world for itself only: a sense or move on robot 1's key is denied
+    for key in (KEYS.world_sense(1), KEYS.world_move(1), KEYS.all_world_move()):
+        assert not allowed(ACL, "robot-2", "ingress", "query", key)
     assert not allowed(ACL, "robot-2", "ingress", "query", KEYS.world_log())
     for kind in ("pose", "claim", "reserve"):
         assert allowed(ACL, "robot-2", "ingress", "declare_subscriber", KEYS.all_of_kind(kind))
@@ -148,7 +151,7 @@ def test_only_the_world_speaks_for_the_world_and_the_monitor_for_the_monitor() -
             for n in ("world", "monitor", "robot-1", "observer")
             if allowed(ACL, n, "ingress", "put", key)
         ] == ["world"]
-    for key in WORLD_KEYS:
+    for key in [*WORLD_KEYS, KEYS.all_world_sense(), KEYS.all_world_move()]:
         assert allowed(ACL, "world", "ingress", "declare_queryable", key)
         assert allowed(ACL, "world", "ingress", "reply", key)
         assert not allowed(ACL, "monitor", "ingress", "reply", key)
@@ -187,7 +190,7 @@ def test_an_observer_reads_everything_and_writes_nothing() -> None:
     assert allowed(ACL, "observer", "egress", "put", KEYS.pose(3))
     assert allowed(ACL, "observer", "ingress", "query", KEYS.world_info())
     assert allowed(ACL, "observer", "ingress", "query", KEYS.monitor_model())  # the launcher's
-    for key in (KEYS.world_sense(), KEYS.world_move(), KEYS.world_log(), KEYS.robot_model(1)):
+    for key in (KEYS.world_sense(1), KEYS.world_move(1), KEYS.world_log(), KEYS.robot_model(1)):
         assert not allowed(ACL, "observer", "ingress", "query", key)
     # a stranger, or a name issued by nobody, gets nothing at all
     assert not allowed(ACL, "intruder", "ingress", "declare_subscriber", f"{R}/**")

@@ -92,8 +92,8 @@ def _attack(endpoint: str, root: str) -> dict[str, list[dict]]:
         }
         sense = {"t": "sense", "v": 1, "robot": 99, "seq": 1, "inc": 0, "start": [5, 5]}
         return {
-            "move": _ask(session, f"{root}/world/move", move),
-            "sense": _ask(session, f"{root}/world/sense", sense),
+            "move": _ask(session, f"{root}/world/move/2", move),
+            "sense": _ask(session, f"{root}/world/sense/99", sense),
         }
     finally:
         sub_tick.undeclare()

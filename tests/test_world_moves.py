@@ -62,7 +62,7 @@ class Team:
             request = SenseRequest(robot=robot, seq=1, start=STARTS[robot])
             for _ in range(50):
                 replies = await query_messages(
-                    self.robot, KEYS.world_sense(), request, timeout_s=1.0, drops=self.drops
+                    self.robot, KEYS.world_sense(robot), request, timeout_s=1.0, drops=self.drops
                 )
                 if replies:
                     assert isinstance(replies[0], SenseReply) and not replies[0].error
@@ -158,7 +158,7 @@ async def test_a_reservation_after_its_tick_closed_is_not_applied_and_a_query_sa
     assert team.server.core.world.positions[1] == START
     late = MoveRequest(robot=1, seq=3, tick=0, src=START, dst=(2, 1))
     replies = await query_messages(
-        team.robot, KEYS.world_move(), late, timeout_s=1.0, drops=team.drops
+        team.robot, KEYS.world_move(1), late, timeout_s=1.0, drops=team.drops
     )
     (reply,) = replies
     assert isinstance(reply, MoveReply) and not reply.granted and "stale tick" in reply.reason
@@ -179,7 +179,7 @@ async def test_a_repeated_reservation_is_applied_once_and_a_query_answered_alike
     # the robot's brain asks with the move it committed to (its own seq): from memory
     move = MoveRequest(robot=1, seq=3, tick=0, src=START, dst=(2, 1))
     replies = await query_messages(
-        team.robot, KEYS.world_move(), move, timeout_s=1.0, drops=team.drops
+        team.robot, KEYS.world_move(1), move, timeout_s=1.0, drops=team.drops
     )
     assert replies == list(second.moved)
     await team.close()

@@ -247,7 +247,7 @@ async def inject_garbage(run: FaultRun) -> None:
                         continue  # a sender mismatch needs a robot's key
                     await client.publish(key, payload)
                     sent[name] = sent.get(name, 0) + 1
-            for key in (keys.world_move(), keys.world_sense()):  # garbage queries too
+            for key in (keys.world_move(robot), keys.world_sense(robot)):  # garbage queries too
                 await client.query(
                     key, bytes(run.rng.integers(0, 256, 32, dtype=np.uint8)), timeout_s=0.05
                 )
