@@ -204,7 +204,13 @@ def _summary(result: dict, out: Path) -> str:
         f"{result['map']}: coverage {100 * result['coverage']:.1f}% "
         f"({result['covered_cells']}/{result['reachable_cells']} cells), "
         f"overlap {result['overlap']:.3f}, makespan {result['makespan']} steps, {metres}"
-        f"{result['collisions']} collisions, {result['wall_time_s']:.2f} s -> {out}"
+        f"{result['collisions']} collisions, {result['wall_time_s']:.2f} s"
+        + (
+            f", absent robots {', '.join(map(str, result['absent']))}"
+            if result.get("absent")
+            else ""
+        )
+        + f" -> {out}"
     )
 
 
@@ -291,8 +297,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from deploy.supervisor import RestartPolicy
 
     scenario = _scenario(args)
-    if args.step_period <= 0 or args.timeout <= 0:
-        raise UsageError("sweepteam run: error: --step-period and --timeout must be positive")
+    if args.step_period <= 0 or args.timeout <= 0 or not args.join_timeout > 0:
+        raise UsageError(
+            "sweepteam run: error: --step-period, --timeout and --join-timeout must be positive"
+        )
     _lean_robots()
     out = args.out if args.out is not None else Path("out") / f"run-{scenario.grid_map.name}"
     config = TeamConfig(
@@ -308,6 +316,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         zenoh_mode=args.zenoh_mode,
         security=args.security,
         restart=RestartPolicy(args.restart),
+        join_timeout_s=args.join_timeout,
     )
     if args.namespace:
         config.namespace = args.namespace

@@ -16,6 +16,7 @@ from bus.options import default_of
 from deploy import export_mcap
 from deploy.scenario import PLACEMENTS
 from deploy.supervisor import RESTART_POLICIES
+from sim_world.monitor_options import MonitorOptions
 
 MODES = (LOCKSTEP, FREE)
 DESCRIPTION = (
@@ -131,6 +132,14 @@ def build_parser() -> argparse.ArgumentParser:
         default="on-failure",
         help="on-failure (default): start a crashed world or monitor again, up to 3 times, "
         "0.5 s backoff doubling; never: leave it down (docs/faults.md, Supervision)",
+    )
+    p.add_argument(
+        "--join-timeout",
+        type=float,
+        default=default_of(MonitorOptions, "join_timeout_s"),
+        metavar="SECONDS",
+        help="a robot not joined this long after the start is reported absent and the team "
+        "finishes without it (default %(default)g)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress and no summary line")
     p.add_argument(

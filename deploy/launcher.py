@@ -132,6 +132,9 @@ class TeamConfig:
     roster: tuple[int, ...] = ()
     # restart a crashed world or monitor (deploy/supervisor.py); never by default here
     restart: RestartPolicy = field(default_factory=RestartPolicy)
+    # a robot not joined this long after the world answered the monitor is absent (the world
+    # also starts a lockstep clock without it by then)
+    join_timeout_s: float = default_of(MonitorOptions, "join_timeout_s")
 
     def __post_init__(self) -> None:
         if self.security not in ("none", "mtls"):
@@ -140,6 +143,8 @@ class TeamConfig:
             raise ConfigError("--security mtls needs client mode: peers talk past the router's ACL")
         if self.listen is not None:
             check_listen(self.listen, self.security)
+        if not self.join_timeout_s > 0:
+            raise ConfigError(f"--join-timeout must be positive, not {self.join_timeout_s}")
         robots = len(self.scenario.starts)
         if self.mode == "lockstep" and robots > MAX_LOCKSTEP_TEAM:
             raise ConfigError(
@@ -242,7 +247,11 @@ class Team:
         if self.pki is not None:
             router += [*self._security_args(), "--namespace", c.namespace]
         world_options = WorldOptions(
-            mode=c.mode, expected_robots=s.robots, tick_timeout_s=c.tick_timeout_s, roster=c.roster
+            mode=c.mode,
+            expected_robots=s.robots,
+            tick_timeout_s=c.tick_timeout_s,
+            roster=c.roster,
+            join_timeout_s=c.join_timeout_s,
         )
         world = [
             c.python,
@@ -262,6 +271,7 @@ class Team:
             strategy=c.strategy,
             quiet=True,
             timeout_s=c.timeout_s or 0.0,
+            join_timeout_s=c.join_timeout_s,
         )
         monitor = [
             c.python,

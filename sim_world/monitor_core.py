@@ -1,9 +1,10 @@
 """The monitor's protocol as a pure state machine: messages and a clock value in, messages out.
 
 `MonitorCore` owns the team's global model (`sim_world.monitor.GlobalModel`) and everything the
-monitor decides from it: which robot messages are current (by incarnation), who is alive, the
-gaps in the world's move log and the logs held while one is filled, the rebuild of a restarted
-monitor from the robots' models, the verdict, and `result.json`. It does no I/O and reads no
+monitor decides from it: which robot messages are current (by incarnation), who is alive, who
+on the roster never joined (absent, after the join timeout), the gaps in the world's move log
+and the logs held while one is filled, the rebuild of a restarted monitor from the robots'
+models, the verdict, and `result.json`. It does no I/O and reads no
 clock: every call takes `now` (seconds, any monotonic origin). What it wants sent waits in its
 outbox as `Publish` (a message to publish), `Ask` (a query; give the replies to `answer`) or
 `Note` (a warning for the log).
@@ -54,12 +55,18 @@ from bus.schemas import (
     WorldInfo,
     WorldLog,
 )
-from sim_world.maps import GridMap, add_metres
+from sim_world.maps import GridMap
 from sim_world.monitor import GlobalModel, move_event
+from sim_world.monitor_joins import JoinClock, absent_note, roster_of
 from sim_world.monitor_options import MonitorOptions, MonitorStartError
+from sim_world.monitor_result import run_result
 from sim_world.monitor_states import (
     FINISHED,
+    FINISHED_VERDICT,
+    JOINING,
+    NO_LIVE_ROBOT,
     REBUILDING,
+    TIMEOUT,
     TRANSITIONS,
     WAITING_INFO,
     WATCHING,
@@ -69,15 +76,10 @@ from sim_world.monitor_states import (
     Publish,
     Step,
 )
+from sim_world.monitor_states import STOPPED as STOPPED
 from sim_world.monitor_states import (
-    Phase as Phase,  # re-exported: the shell and tests read the phases here
+    Phase as Phase,  # re-exported: the shell and tests read the phases and verdicts here
 )
-
-# The reasons a run is over, as `verdict` gives them and result.json records them.
-FINISHED_VERDICT = "finished"
-NO_LIVE_ROBOT = "no live robot"
-TIMEOUT = "timeout"
-STOPPED = "stopped"  # a signal ended the monitor first
 
 # STALE (bus.plausibility): an earlier incarnation's message (a fenced or restarted sender)
 FORGED = "forged"  # a robot message in the world's name, or a world log in a robot's
@@ -86,6 +88,7 @@ MAX_HELD_UNKNOWN = 256  # messages of robots the world has not named yet, held a
 
 
 GridOf = Callable[[WorldInfo], GridMap]
+
 
 _INFO_PROBE = WorldInfo(seq=0, map_name="", map_source="", shape=(0, 0), mode="", tick=0, robots=())
 _ROBOT_MESSAGES = (Pose, GoalClaim, Status)
@@ -122,7 +125,7 @@ class MonitorCore:
         self.alive: dict[RobotId, bool] = {}
         self.refetched_logs = 0
         self.final: dict | None = None  # result.json, once finished
-        self._started = now
+        self.started = now  # the core's clock when it was made
         self.outbox: list[Outgoing] = []  # what to send, ask or log; `drain_outbox` takes it
         self._modes: dict[RobotId, str] = {}
         self._seq = 0
@@ -141,6 +144,7 @@ class MonitorCore:
         self._stale_logs = 0  # world logs refused as stale since then
         self._unknown: dict[RobotId, list[Pose | GoalClaim | Status]] = {}
         self._done_since: float | None = None  # every live robot said it is done, since
+        self.joins = JoinClock(options.join_timeout_s)  # until when robots may join
         self._now = now  # the clock of the message being handled
 
     # -- the outside's view -----------------------------------------------------------------
@@ -163,7 +167,7 @@ class MonitorCore:
 
     def _t(self, now: float) -> float:
         """Seconds since the monitor started (wall time on events, for detection times)."""
-        return round(now - self._started, 3)
+        return round(now - self.started, 3)
 
     # -- what arrives -----------------------------------------------------------------------
 
@@ -197,9 +201,9 @@ class MonitorCore:
                 return
             self._world_answers = False
             if self.phase is WAITING_INFO:
-                if now - self._started > self.options.join_timeout_s:
+                if now - self.started > self.options.world_wait_s:
                     raise MonitorStartError(
-                        f"no world answered in {self.options.join_timeout_s:.0f} s"
+                        f"no world answered in {self.options.world_wait_s:.0f} s"
                     )
                 self._probe_at = now + self.options.info_retry_s
         elif isinstance(ask.msg, LogRequest) and ask.msg.tick == self._refetching:
@@ -239,17 +243,19 @@ class MonitorCore:
             )
         self._go(Step.MODEL)
         self._release_held(now)
+        self.joins.open(now)
+        self._check_joins(now)
 
     def _on_info(self, info: WorldInfo, now: float) -> None:
         if self.phase is WAITING_INFO:
-            self._start(info)
+            self._start(info, now)
             return
         assert self.model is not None
         self.info = info
         for r, row, col in info.starts:  # who joined where
             self._know(r, (row, col))
 
-    def _start(self, info: WorldInfo) -> None:
+    def _start(self, info: WorldInfo, now: float) -> None:
         grid_map = self._grid_of(info)
         if grid_map.free.shape != tuple(info.shape):
             raise MonitorStartError(
@@ -262,11 +268,14 @@ class MonitorCore:
                 self.model.robots[robot].alive = alive
         if info.tick == 0:
             self._go(Step.INFO)
+            self.joins.open(now)
+            self._check_joins(now)
             return
         # The robots' models miss the ticks after they were read: the world's log fills them
         # in, from about the tick the world told us (a tick early: a model lags one). Logs
         # that arrive meanwhile wait, in tick order, until the model is rebuilt.
         self._go(Step.INFO_MID_RUN)
+        self.joins.mid_run = True
         self.model.full_log = False  # the moves before we came are not ours to count
         self.last_tick = max(0, info.tick - 2)
         self._held = []
@@ -420,6 +429,7 @@ class MonitorCore:
             )
         if msg.inc > 0:
             self._world_inc = msg.inc
+        self.joins.world_clock(now, msg.elapsed_s)
         if msg.tick >= self.last_tick:
             self.world_elapsed_s = msg.elapsed_s
         self.last_tick = max(self.last_tick, msg.tick)
@@ -466,6 +476,32 @@ class MonitorCore:
                 self.model.robots[robot].alive = self.alive[robot]
             self._release_unknown(robot, self._now)
 
+    # -- joining ----------------------------------------------------------------------------
+
+    def roster(self) -> frozenset[RobotId]:
+        """The robots the run waits for: `--roster`, else 1..N (`--robots`, or the world's
+        count); empty: any robot, nobody waited for."""
+        n = self.options.expected_robots or (self.info.expected_robots if self.info else 0)
+        return roster_of(self.options.roster, n)
+
+    def absent(self) -> list[RobotId]:
+        """The robots on the roster the world has not placed (not joined)."""
+        known = self.model.robots if self.model is not None else {}
+        return sorted(r for r in self.roster() if r not in known)
+
+    def _check_joins(self, now: float) -> None:
+        """JOINING ends when the whole roster joined, or at the join timeout (absent robots)."""
+        if self.phase is not JOINING:
+            return
+        missing = self.absent()
+        if not missing:
+            self._go(Step.JOINED)
+        elif self.joins.over(now):
+            self._go(Step.JOIN_TIMEOUT)
+            event = {"tick": self.last_tick, "robot": 0, "event": "absent", "absent": missing}
+            self.events.append({**event, "t_s": self._t(now)})
+            self.outbox.append(Note(absent_note(missing, self.options.join_timeout_s)))
+
     # -- timers and the verdict -------------------------------------------------------------
 
     def poll(self, now: float) -> str | None:
@@ -475,12 +511,13 @@ class MonitorCore:
                 self._probing = True
                 self.outbox.append(Ask(_INFO_PROBE, self.options.info_timeout_s))
             return None
-        if self.phase is not WATCHING:
+        if self.phase is not WATCHING and self.phase is not JOINING:
             return None
         if self._wants_refresh(now):
             self._refreshed_at = now  # who joined where (a few times a second at most)
             self._probing = True
             self.outbox.append(Ask(_INFO_PROBE, self.options.refresh_timeout_s))
+        self._check_joins(now)
         return self.verdict(now)
 
     def _wants_refresh(self, now: float) -> bool:
@@ -501,10 +538,11 @@ class MonitorCore:
         """None while the run goes on; else why it is over."""
         if self.model is None or self.info is None:
             return None
-        expected = self.options.expected_robots or self.info.expected_robots
+        if self.phase is JOINING and not self._timed_out(now):
+            return None  # robots on the roster may still join
         known = self.model.robots
-        if expected and len(known) < expected and not self._timed_out(now):
-            return None
+        if not known and self.roster():
+            return NO_LIVE_ROBOT  # the join timeout is over and nobody came
         live = [r for r in known if self.alive.get(r, True)]
         if known and not live:
             # Every token gone at once is also what our own lost link (a router restart) looks
@@ -532,7 +570,7 @@ class MonitorCore:
         return None
 
     def _timed_out(self, now: float) -> bool:
-        return bool(self.options.timeout_s) and now - self._started > self.options.timeout_s
+        return bool(self.options.timeout_s) and now - self.started > self.options.timeout_s
 
     # -- the result -------------------------------------------------------------------------
 
@@ -560,29 +598,7 @@ class MonitorCore:
 
     def result(self, reason: str, now: float, *, dropped: Mapping[str, int] = {}) -> dict:
         """result.json of a run over the bus (README, Outputs and A team over Zenoh)."""
-        assert self.info is not None
-        refused = Counter(dropped)
-        refused.update(self.dropped)
-        elapsed = self.world_elapsed_s
-        assert self.grid_map is not None
-        result = self.summary(
-            collisions=self.collisions,
-            refusals=self.refusals,
-            ticks=self.last_tick,
-            finished=reason == FINISHED_VERDICT,
-            verdict=reason,
-            map=self.info.map_name,
-            map_source=self.info.map_source,
-            mode=self.info.mode,
-            wall_time_s=round(now - self._started, 3),
-            world_elapsed_s=round(elapsed, 3),
-            ticks_per_s=round(self.last_tick / elapsed, 1) if elapsed else None,
-            dropped=dict(sorted(refused.items())),
-            seed=self.options.seed,
-            placement=self.options.placement,
-            strategy=self.options.strategy,
-        )
-        return add_metres(result, self.grid_map)
+        return run_result(self, reason, now, dropped)
 
     def summary(self, **extra: object) -> dict:
         """The model's part of result.json (coverage, lengths, robots, messages); `extra` adds

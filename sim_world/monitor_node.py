@@ -192,7 +192,7 @@ class MonitorNode:
             while not stop.is_set():
                 reason = core.poll(self.clock())
                 self._dispatch()
-                if bar is None and core.phase is Phase.WATCHING:
+                if bar is None and core.phase in (Phase.JOINING, Phase.WATCHING):
                     bar = stack.enter_context(self._start_watching())
                 if bar is not None and core.model is not None:
                     bar.update(

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from agents.options import RobotOptions
 from bus.options import default_of, option
+from sim_world.world_options import parse_roster
 
 
 class MonitorStartError(Exception):
@@ -36,8 +37,25 @@ class MonitorOptions:
         minimum=0,
         metavar="N",
     )
+    # The robots the run waits for: --roster, else ids 1..--robots (or the world's count), as
+    # the world enrolls them; one not joined within --join-timeout is `absent`.
+    roster: tuple[int, ...] = option(
+        (),
+        "--roster",
+        "the robot ids of the team, as the world's --roster (default 1..N)",
+        metavar="IDS",
+        parse=lambda text: parse_roster(text),
+        show=lambda ids: ",".join(map(str, ids)) or "1..N",
+    )
     join_timeout_s: float = option(
-        60.0, "--join-timeout", "longest wait for the world (s)", positive=True, metavar="S"
+        30.0,
+        "--join-timeout",
+        "a robot on the roster not joined this long after the world answered is absent (s)",
+        positive=True,
+        metavar="S",
+    )
+    world_wait_s: float = option(
+        60.0, "--world-wait", "longest wait for the world (s)", positive=True, metavar="S"
     )
     quiet: bool = option(False, "--quiet", "no progress line (there is none off a terminal)")
     seed: int | None = option(None, "--seed", "recorded in result.json", metavar="N")

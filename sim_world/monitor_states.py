@@ -12,19 +12,27 @@ from dataclasses import dataclass
 
 from bus.schemas import LogRequest, ModelRequest, RunResult, WorldInfo
 
+# The reasons a run is over, as `MonitorCore.verdict` gives them and result.json records them.
+FINISHED_VERDICT = "finished"
+NO_LIVE_ROBOT = "no live robot"
+TIMEOUT = "timeout"
+STOPPED = "stopped"  # a signal ended the monitor first
+
 
 class Phase(enum.Enum):
     WAITING_INFO = "waiting for world info"
     REBUILDING = "rebuilding"  # a restarted monitor reads the robots' models
-    WATCHING = "watching"
+    JOINING = "joining"  # watching, while robots on the roster may still join
+    WATCHING = "watching"  # every robot on the roster joined, or the join timeout is over
     FINISHED = "finished"
 
 
 # The phases as module names: on Python 3.11 an Enum member looked up through its class costs
 # more than the rest of `handle`, which runs for every message.
-WAITING_INFO, REBUILDING, WATCHING, FINISHED = (
+WAITING_INFO, REBUILDING, JOINING, WATCHING, FINISHED = (
     Phase.WAITING_INFO,
     Phase.REBUILDING,
+    Phase.JOINING,
     Phase.WATCHING,
     Phase.FINISHED,
 )
@@ -36,14 +44,19 @@ class Step(enum.Enum):
     INFO = "the world's info, at tick 0"
     INFO_MID_RUN = "the world's info, the run under way"
     MODEL = "the robots' models read (or nobody answered)"
+    JOINED = "every robot on the roster joined"
+    JOIN_TIMEOUT = "the join timeout is over: the robots not joined are absent"
     OVER = "finish: a verdict, or a signal"
 
 
 TRANSITIONS: Mapping[tuple[Phase, Step], Phase] = {
-    (Phase.WAITING_INFO, Step.INFO): Phase.WATCHING,
+    (Phase.WAITING_INFO, Step.INFO): Phase.JOINING,
     (Phase.WAITING_INFO, Step.INFO_MID_RUN): Phase.REBUILDING,
-    (Phase.REBUILDING, Step.MODEL): Phase.WATCHING,
+    (Phase.REBUILDING, Step.MODEL): Phase.JOINING,
     (Phase.REBUILDING, Step.OVER): Phase.FINISHED,
+    (Phase.JOINING, Step.JOINED): Phase.WATCHING,
+    (Phase.JOINING, Step.JOIN_TIMEOUT): Phase.WATCHING,
+    (Phase.JOINING, Step.OVER): Phase.FINISHED,
     (Phase.WATCHING, Step.OVER): Phase.FINISHED,
 }
 
@@ -65,7 +78,7 @@ class Ask:
 
 @dataclass(frozen=True, slots=True)
 class Note:
-    """A warning for the process log (a part of the world's log is lost)."""
+    """A warning for the process log (a part of the world's log is lost, robots are absent)."""
 
     text: str
 

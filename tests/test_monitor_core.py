@@ -132,7 +132,9 @@ def test_the_transition_table_is_the_only_way_between_phases() -> None:
     seen.append(core.phase)
     assert seen == [Phase.WAITING_INFO, Phase.REBUILDING, Phase.WATCHING, Phase.FINISHED]
     assert TRANSITIONS[(Phase.WAITING_INFO, Step.INFO_MID_RUN)] is Phase.REBUILDING
-    assert TRANSITIONS[(Phase.REBUILDING, Step.MODEL)] is Phase.WATCHING
+    assert TRANSITIONS[(Phase.REBUILDING, Step.MODEL)] is Phase.JOINING  # (nobody waited for)
+    assert TRANSITIONS[(Phase.JOINING, Step.JOINED)] is Phase.WATCHING
+    assert TRANSITIONS[(Phase.JOINING, Step.JOIN_TIMEOUT)] is Phase.WATCHING
     assert TRANSITIONS[(Phase.WATCHING, Step.OVER)] is Phase.FINISHED
     # FINISHED is final, and a run that never started has no result to finish with
     assert not [phase for phase, _step in TRANSITIONS if phase is Phase.FINISHED]
@@ -141,8 +143,8 @@ def test_the_transition_table_is_the_only_way_between_phases() -> None:
         _core().finish("stopped", 100.0)
 
 
-def test_waiting_for_the_world_asks_again_and_gives_up_after_the_join_timeout() -> None:
-    core = _core(join_timeout_s=2.0, info_retry_s=0.2)
+def test_waiting_for_the_world_asks_again_and_gives_up_after_the_world_wait() -> None:
+    core = _core(world_wait_s=2.0, info_retry_s=0.2)
     assert core.poll(100.0) is None
     (ask,) = _asks(core)
     assert isinstance(ask.msg, WorldInfo) and ask.timeout_s == 1.0
@@ -220,6 +222,95 @@ def test_the_expected_team_must_have_joined_before_it_can_finish() -> None:
     core.handle(_status(1, (1, 6)), 100.5)
     assert core.poll(100.5) is None
     assert core.poll(111.0) == "finished"  # past the timeout, the robots that came are judged
+
+
+# -- joining: the roster and the join timeout -------------------------------------------------
+
+
+def _joining(expected: int = 2, **options: object) -> MonitorCore:
+    """Robot 1 joined, the world waits for `expected`; robot 1 covers the room and is done."""
+    core = _core(join_timeout_s=30.0, **options)
+    core.handle(_info(robots=(1,), expected=expected), 100.0)
+    assert core.phase is Phase.JOINING
+    _sweep_room(core, 100.4)
+    core.handle(_status(1, (2, 1)), 100.5)
+    return core
+
+
+def test_a_robot_on_the_roster_that_never_joins_is_absent_at_the_join_timeout() -> None:
+    core = _joining()
+    assert core.poll(100.5) is None and core.poll(129.9) is None  # robot 2 may still come
+    assert core.phase is Phase.JOINING and core.absent() == [2]
+    assert core.poll(130.0) == "finished"  # the robot that came covered what it can reach
+    assert core.phase is Phase.WATCHING
+    assert Note("robot 2 did not join within 30 s: absent, the team goes on") in (
+        core.drain_outbox()
+    )
+    (event,) = [e for e in core.events if e["event"] == "absent"]
+    assert event["absent"] == [2] and event["t_s"] == 30.0
+    result = core.finish("finished", 130.0)
+    assert result["coverage"] == 1.0 and result["reachable_cells"] == 12
+    assert result["absent"] == [2] and result["join_timeout_s"] == 30.0
+    assert result["roster"] == [{"id": 1, "status": "finished"}, {"id": 2, "status": "absent"}]
+    assert [(r["id"], r["status"]) for r in result["robots"]] == [(1, "finished")]
+
+
+def test_joining_ends_as_soon_as_the_whole_roster_joined() -> None:
+    core = _joining()
+    core.handle(_info(robots=(1, 2), expected=2), 101.0)  # robot 2 came: nobody is absent
+    assert core.poll(101.0) is None  # and it still sweeps
+    assert core.phase is Phase.WATCHING and core.absent() == []
+    core.handle(_status(2, (2, 2)), 101.5)
+    assert core.poll(101.5) == "finished"
+    result = core.finish("finished", 101.5)
+    assert result["absent"] == [] and [r["status"] for r in result["roster"]] == ["finished"] * 2
+
+
+def test_a_robot_that_joins_after_the_join_timeout_is_not_absent() -> None:
+    core = _core(join_timeout_s=30.0)
+    core.handle(_info(robots=(1,), expected=2), 100.0)  # robot 1 sweeps, robot 2 is not here
+    assert core.poll(130.0) is None and core.phase is Phase.WATCHING
+    core.handle(_info(robots=(1, 2), expected=2), 131.0)  # late, but it came
+    result = core.finish("timeout", 140.0)
+    assert result["absent"] == []
+    assert result["roster"] == [{"id": 1, "status": "working"}, {"id": 2, "status": "working"}]
+
+
+def test_the_roster_flag_names_the_ids_the_run_waits_for() -> None:
+    core = _core(join_timeout_s=5.0, roster=(1, 2, 5))
+    core.handle(_info(robots=(1, 2)), 100.0)  # the world names no count
+    assert core.roster() == {1, 2, 5} and core.absent() == [5]
+    assert core.poll(104.9) is None and core.phase is Phase.JOINING
+    core.poll(105.0)
+    assert core.phase is Phase.WATCHING
+    assert core.finish("stopped", 105.0)["absent"] == [5]
+
+
+def test_without_a_count_or_a_roster_nobody_is_waited_for() -> None:
+    core = _core(join_timeout_s=5.0)
+    core.handle(_info(robots=(1,)), 100.0)
+    assert core.phase is Phase.WATCHING and core.roster() == frozenset()
+
+
+def test_nobody_joined_within_the_join_timeout_is_no_live_robot_and_nothing_covered() -> None:
+    core = _core(join_timeout_s=30.0)
+    core.handle(_info(robots=(), expected=2), 100.0)
+    assert core.poll(129.0) is None
+    assert core.poll(130.0) == "no live robot"
+    result = core.finish("no live robot", 130.0)
+    assert result["coverage"] == 0.0 and result["absent"] == [1, 2] and result["robots"] == []
+
+
+def test_a_restarted_monitor_counts_the_join_timeout_from_the_worlds_clock() -> None:
+    core = _core(join_timeout_s=30.0)
+    core.handle(_info(tick=7, robots=(1,), expected=2), 100.0)  # mid-run
+    core.on_model(None, 100.2)
+    assert core.phase is Phase.JOINING
+    core.handle(WorldLog(seq=6, inc=WORLD_INC, tick=6, elapsed_s=25.0), 100.5)  # 25 s of run
+    assert core.joins.closes_at() == pytest.approx(105.5)
+    assert core.poll(105.4) is None and core.phase is Phase.JOINING
+    core.poll(105.6)
+    assert core.phase is Phase.WATCHING and core.absent() == [2]
 
 
 def test_a_dead_robot_is_left_out_and_the_survivors_can_finish() -> None:
