@@ -18,6 +18,7 @@ from deploy import export_mcap
 from deploy.cli_parser import NODE_COMMANDS, UsageError, build_parser
 from deploy.errors import ConfigError, LaunchError
 from deploy.scenario import ScenarioError, build_scenario
+from deploy.supervisor import MONITOR_LOST
 
 __all__ = ["NODE_COMMANDS", "UsageError", "build_parser", "main"]
 
@@ -377,7 +378,9 @@ async def _run_team(team, *, quiet: bool, view: tuple[str, int] | None = None) -
         if page is not None:  # after a signal, no verdict is coming
             await page.close(verdict_wait_s=0.0 if stop.is_set() else 1.5)
         await team.close()
-    if outcome.result and not quiet:
+    if outcome.result.get("verdict") == MONITOR_LOST:
+        print(f"sweepteam run: {MONITOR_LOST}: {outcome.result['note']}", file=sys.stderr)
+    elif outcome.result and not quiet:
         print(_summary(outcome.result, team.out_dir))
     elif not outcome.result:
         print(f"sweepteam run: no result; see the logs in {team.out_dir / 'logs'}", file=sys.stderr)

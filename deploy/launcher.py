@@ -41,7 +41,7 @@ from bus.snapshot import fetch_model
 from bus.transport import Transport, TransportError
 from deploy.errors import ConfigError, LaunchError
 from deploy.scenario import Scenario, build_scenario, map_spec
-from deploy.supervisor import RestartPolicy, Supervisor
+from deploy.supervisor import RestartPolicy, Supervisor, lost_monitor_result
 from sim_world.maps import reachable_mask
 from sim_world.monitor_core import MonitorOptions
 from sim_world.world_core import WorldOptions
@@ -167,6 +167,7 @@ class Team:
         self.processes: list[ProcessInfo] = []
         self._observer: Transport | None = None
         self._coverage = 0.0
+        self.covered_seen = (0, 0.0)  # the monitor's last snapshot: (covered cells, when)
         self._poller: asyncio.Task | None = None
         self.drops = DropCounter("launcher")
         self.supervisor = Supervisor(self, config.restart)
@@ -398,7 +399,10 @@ class Team:
             except TransportError:  # closing
                 return
             if model is not None and model[0].shape == reachable.shape:
-                self._coverage = max(self._coverage, int((model[0] & reachable).sum()) / total)
+                covered = int((model[0] & reachable).sum())
+                if covered / total >= self._coverage:
+                    self._coverage = covered / total
+                    self.covered_seen = (covered, time.time())
             await asyncio.sleep(period_s)
 
     # -- watching ---------------------------------------------------------------------------
@@ -446,12 +450,26 @@ class Team:
                     f"the team did not finish within {timeout_s} s (coverage {self.coverage:.3f})"
                 )
             await asyncio.sleep(0.05)
+        self.ensure_result()
         path = self.out_dir / "result.json"
         result = json.loads(path.read_text()) if path.exists() else {}
         monitor = self.monitor
         return RunOutcome(
             exit_code=int(monitor.returncode() or 0), result=result, out_dir=self.out_dir
         )
+
+    def ensure_result(self) -> None:
+        """The monitor is gone for good without a result.json: the launcher writes one, with
+        verdict `monitor-lost` and what it knows (deploy/supervisor.py, `lost_monitor_result`)."""
+        monitor = next((p for p in reversed(self.processes) if p.role == "monitor"), None)
+        if monitor is None or monitor.returncode() is None or self.supervisor.will_restart(monitor):
+            return
+        path = self.out_dir / "result.json"
+        if path.exists() and path.stat().st_mtime >= monitor.started_at:
+            return
+        tmp = self.out_dir / "result.json.tmp"
+        tmp.write_text(json.dumps(lost_monitor_result(self), indent=2) + "\n")
+        tmp.replace(path)
 
     # -- faults, by pid -----------------------------------------------------------------------
 
@@ -498,7 +516,10 @@ class Team:
         if self._observer is not None:
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(self._observer.close(), 2.0)
-        await asyncio.to_thread(self.stop_all)
+        if self.processes:
+            self.ensure_result()  # before the robots are stopped: who still ran is known
+            await asyncio.to_thread(self.stop_all)
+            self.ensure_result()  # a monitor that died as it was stopped
 
     def stop_all(self, grace_s: float = STOP_GRACE_S) -> None:
         """SIGCONT + SIGTERM to every process we started; SIGKILL to what is left after grace_s."""

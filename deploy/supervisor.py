@@ -4,6 +4,9 @@ A world that exits non-zero or is killed while the run goes on, or a monitor tha
 writing its result.json, is started again with the same flags: at most `retries` times per role,
 after `backoff_s` doubling each time. Both recover their state after a restart (docs/faults.md).
 A monitor's exit 1 after its result.json is a verdict (coverage incomplete), not a crash.
+
+A monitor gone for good without a result.json (`--restart never`, or its restarts used up) still
+leaves one: the launcher writes it (`lost_monitor_result`), with verdict `monitor-lost`.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ if TYPE_CHECKING:
     from deploy.launcher import ProcessInfo, Team
 
 RESTART_POLICIES = ("on-failure", "never")
+MONITOR_LOST = "monitor-lost"  # the verdict of a run whose monitor died and stayed down
 SUPERVISED_ROLES = ("world", "monitor")
 
 
@@ -75,10 +79,9 @@ class Supervisor:
         role, attempt = info.role, self.restarts[info.role] + 1
         delay = self.policy.backoff_s * 2 ** (attempt - 1)
         code = info.returncode()
-        how = f"was killed by signal {-code}" if code is not None and code < 0 else f"exited {code}"
         line = (
-            f"sweepteam run: the {role} (pid {info.pid}) {how}; restarting it in {delay:g} s "
-            f"(restart {attempt} of {self.policy.retries})"
+            f"sweepteam run: the {role} (pid {info.pid}) {how_it_ended(code)}; restarting it in "
+            f"{delay:g} s (restart {attempt} of {self.policy.retries})"
         )
         print(line, file=sys.stderr, flush=True)
         with info.log_path.open("a") as log:
@@ -92,3 +95,59 @@ class Supervisor:
             {"role": role, "old_pid": info.pid, "exit": code, "pid": new.pid, "at": time.time()}
         )
         self.team.write_processes()
+
+
+def how_it_ended(code: int | None) -> str:
+    return f"was killed by signal {-code}" if code is not None and code < 0 else f"exited {code}"
+
+
+def lost_monitor_result(team: Team) -> dict:
+    """result.json of a run whose monitor is gone for good without one: verdict `monitor-lost`,
+    the coverage the monitor last served (its model snapshot, which the launcher follows), the
+    scenario, and each robot process as the launcher saw it. No figure the world's log would
+    give (path lengths, makespan, collisions): nobody kept that log."""
+    from sim_world.maps import reachable_mask
+
+    c, s = team.config, team.config.scenario
+    monitor = team.process("monitor")
+    covered, seen_at = team.covered_seen
+    reachable = int(reachable_mask(s.grid_map.free, s.starts).sum())
+    code = monitor.returncode()
+    began = team.processes[0].started_at
+    restarts = team.supervisor.restarts["monitor"]
+    why = f"after {restarts} restarts" if restarts else f"--restart {c.restart.policy}"
+    latest = {p.robot: p for p in team.processes if p.role == "robot" and p.robot is not None}
+    return {
+        "verdict": MONITOR_LOST,
+        "finished": False,
+        "written_by": "launcher",
+        "note": f"the monitor (pid {monitor.pid}) {how_it_ended(code)} and was not restarted "
+        f"({why}); coverage is the last the monitor served",
+        "coverage": round(covered / reachable, 6) if reachable else 0.0,
+        "covered_cells": covered,
+        "reachable_cells": reachable,
+        "coverage_seen_at_s": round(seen_at - began, 3) if seen_at else None,
+        "monitor": {
+            "pid": monitor.pid,
+            "exit": code,
+            "restarts": restarts,
+            "log": str(monitor.log_path),
+        },
+        "robots": [
+            {
+                "id": k,
+                "start": list(s.starts[k - 1]) if k <= len(s.starts) else None,
+                "pid": info.pid,
+                "running": info.returncode() is None,
+            }
+            for k, info in sorted(latest.items())
+        ],
+        "map": s.grid_map.name,
+        "map_source": s.grid_map.source,
+        "mode": c.mode,
+        "seed": s.seed,
+        "placement": s.placement,
+        "strategy": c.strategy,
+        "join_timeout_s": c.join_timeout_s,
+        "wall_time_s": round(time.time() - began, 3),
+    }

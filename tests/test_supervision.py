@@ -1,5 +1,6 @@
 """`sweepteam run --restart`: a world or monitor killed mid-run (SIGKILL, by pid) is started
-again and the run still ends with its result.json and verdict; with `never` it stays down.
+again and the run still ends with its result.json and verdict; with `never` it stays down, and
+a lost monitor's result.json is the launcher's (verdict `monitor-lost`).
 
 Real processes over real Zenoh on 127.0.0.1, each test on its own port and namespace.
 """
@@ -151,10 +152,26 @@ def test_sweepteam_run_restarts_a_killed_monitor_and_gives_a_verdict(tmp_path: P
 
 
 @pytest.mark.timeout(300)
-def test_restart_never_leaves_a_killed_monitor_down_and_no_result(tmp_path: Path) -> None:
-    rc, printed, _, out = run_and_kill_monitor(tmp_path, "--restart", "never")
+def test_restart_never_leaves_a_killed_monitor_down_and_writes_monitor_lost(tmp_path: Path) -> None:
+    rc, printed, monitor, out = run_and_kill_monitor(tmp_path, "--restart", "never")
     assert rc == 1
-    assert "no result; see the logs" in printed
     assert "restarting" not in printed
-    assert not (out / "result.json").exists()
+    assert (
+        f"sweepteam run: monitor-lost: the monitor (pid {monitor}) was killed by signal 9 and "
+        "was not restarted (--restart never)"
+    ) in printed
+    result = json.loads((out / "result.json").read_text())  # the launcher's
+    assert result["verdict"] == "monitor-lost" and result["finished"] is False
+    assert result["written_by"] == "launcher"
+    assert result["monitor"] == {
+        "pid": monitor,
+        "exit": -9,
+        "restarts": 0,
+        "log": str(out / "logs" / "monitor.log"),
+    }
+    assert result["reachable_cells"] == 614  # fig6 from its corners
+    assert result["covered_cells"] < result["reachable_cells"]
+    assert result["coverage"] == round(result["covered_cells"] / 614, 6)
+    # every robot was still at work when the monitor was lost (the launcher then stops them)
+    assert [(r["id"], r["running"]) for r in result["robots"]] == [(k, True) for k in (1, 2, 3, 4)]
     assert "restarts" not in processes(out)
