@@ -8,6 +8,10 @@ Run it on its own::
 
     python -m bus.router --listen tcp/127.0.0.1:7447 [--listen ...] [--config router.json5]
     python -m bus.router --listen tls/0.0.0.0:7447 --security mtls --pki pki/ [--namespace NS]
+    python -m bus.router --listen tcp/10.0.0.2:7447 --connect tcp/10.0.0.1:7447   # a mesh
+
+With ``--connect`` it joins other routers (each pair connected once is enough; Zenoh's link
+state routing finds the paths, and a lost link is dialled again until it comes back).
 
 It prints ``router listening on <endpoints>`` once ready and exits cleanly on SIGINT/SIGTERM.
 With ``--security mtls`` it accepts only clients with a certificate of the team's CA and applies
@@ -57,12 +61,14 @@ def free_tcp_port(host: str = "127.0.0.1") -> int:
 def open_router(
     listen: Sequence[str],
     *,
+    connect: Sequence[str] = (),
     config_file: str | Path | None = None,
     scouting_multicast: bool | None = False,
     settings: Mapping[str, Any] | None = None,
 ) -> zenoh.Session:
-    """A Zenoh session in router mode listening on `listen` (blocking; close it when done);
-    `settings` as in `build_config` (TLS and access control: `bus.zenoh_security.router_tls`).
+    """A Zenoh session in router mode listening on `listen` and joining the routers `connect`
+    (blocking; close it when done); `settings` as in `build_config` (TLS and access control:
+    `bus.zenoh_security.router_tls`).
 
     Raises TransportError when Zenoh cannot listen (e.g. the port is taken).
     """
@@ -71,6 +77,7 @@ def open_router(
     config = build_config(
         mode="router",
         listen=listen,
+        connect=connect,
         config_file=config_file,
         scouting_multicast=scouting_multicast,
         settings=settings,
@@ -82,13 +89,14 @@ async def run_router(
     listen: Sequence[str],
     *,
     stop: asyncio.Event,
+    connect: Sequence[str] = (),
     config_file: str | Path | None = None,
     on_ready: Callable[[zenoh.Session], None] | None = None,
     settings: Mapping[str, Any] | None = None,
 ) -> None:
     """Run a router until `stop` is set; open and close happen in worker threads."""
     session = await asyncio.to_thread(
-        open_router, listen, config_file=config_file, settings=settings
+        open_router, listen, connect=connect, config_file=config_file, settings=settings
     )
     try:
         if on_ready is not None:
@@ -108,6 +116,13 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         metavar="ENDPOINT",
         help=f"endpoint to listen on, repeatable (default {DEFAULT_LISTEN})",
+    )
+    parser.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="another router to join, repeatable (a mesh of routers; kept up, redialled)",
     )
     parser.add_argument("--config", metavar="FILE", help="a zenoh json5 config file")
     parser.add_argument(
@@ -132,7 +147,7 @@ def router_security(args: argparse.Namespace, listen: Sequence[str]) -> dict[str
     """The router's TLS and access control settings from its flags (empty with none), after
     printing the start notes; SecurityError (one line) when they cannot work."""
     security = Security(args.security, args.pki, "router" if args.security == MTLS else "")
-    security.check_endpoints(listen, zenoh_mode="router")
+    security.check_endpoints([*listen, *args.connect], zenoh_mode="router")
     security.check_files()
     for line in security_notes(security, listen=listen, zenoh_mode="router"):
         print(f"router: {line}", file=sys.stderr, flush=True)
@@ -140,7 +155,10 @@ def router_security(args: argparse.Namespace, listen: Sequence[str]) -> dict[str
 
 
 async def _serve(
-    listen: list[str], config_file: str | None, settings: Mapping[str, Any] | None = None
+    listen: list[str],
+    config_file: str | None,
+    settings: Mapping[str, Any] | None = None,
+    connect: Sequence[str] = (),
 ) -> None:
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
@@ -151,7 +169,14 @@ async def _serve(
         where = " ".join(listen) if listen else f"the endpoints of {config_file}"
         print(f"router listening on {where}", flush=True)
 
-    await run_router(listen, stop=stop, config_file=config_file, on_ready=ready, settings=settings)
+    await run_router(
+        listen,
+        stop=stop,
+        connect=connect,
+        config_file=config_file,
+        on_ready=ready,
+        settings=settings,
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -161,7 +186,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     listen = args.listen or ([] if args.config else [default])
     try:
         settings = router_security(args, listen)
-        asyncio.run(_serve(listen, args.config, settings))
+        asyncio.run(_serve(listen, args.config, settings, args.connect))
     except (TransportError, SecurityError, ValueError) as exc:
         print(f"router: {exc}", file=sys.stderr)
         return 2

@@ -237,8 +237,9 @@ def client_tls(security: Security) -> dict[str, Any]:
 
 
 def router_tls(security: Security, namespace: str) -> dict[str, Any]:
-    """What the router needs: its certificate for listening, client certificates required and
-    checked against the CA, and the access control generated from the PKI's roster."""
+    """What the router needs: its certificate for listening and for joining other routers,
+    client certificates required and checked against the CA, and the access control generated
+    from the PKI's roster."""
     if not security.enabled:
         return {}
     assert security.pki is not None
@@ -249,6 +250,9 @@ def router_tls(security: Security, namespace: str) -> dict[str, Any]:
         "transport/link/tls/root_ca_certificate": str(ca_file(pki)),
         "transport/link/tls/listen_private_key": str(key_file(pki, security.name)),
         "transport/link/tls/listen_certificate": str(cert_file(pki, security.name)),
+        "transport/link/tls/connect_private_key": str(key_file(pki, security.name)),
+        "transport/link/tls/connect_certificate": str(cert_file(pki, security.name)),
+        "transport/link/tls/verify_name_on_connect": True,
         "transport/link/tls/enable_mtls": True,
         "access_control": router_access_control(roster, KeySpace(namespace)),
     }
@@ -286,6 +290,8 @@ def router_access_control(roster: Iterable[int], keys: KeySpace) -> dict[str, An
       world/log, robot/*/model; receives everything the team publishes.
     - observer: subscribes to anything of the team and watches liveliness; queries world/info
       and monitor/model (the launcher follows the coverage through it); puts nothing.
+    - router: another router of a mesh (`sweepteam lab`) carries everything of the team both
+      ways; each router holds its own clients to their roles, so a router trusts its peers.
     """
     robots = sorted(set(roster))
     if any(isinstance(r, bool) or not isinstance(r, int) or r < 1 for r in robots):
@@ -394,6 +400,14 @@ def router_access_control(roster: Iterable[int], keys: KeySpace) -> dict[str, An
             liveliness,
             rule("observer-subscribe", IN, [SUB], [team]),
             rule("observer-query", IN, [QUERY], [keys.world_info(), keys.monitor_model()]),
+        ],
+    )
+    everything = [PUT, SUB, QUERY, REPLY, QUERYABLE, TOKEN, LIVE_SUB, LIVE_QUERY]
+    grant(
+        "router",
+        [
+            rule("router-in", IN, everything, [team]),
+            rule("router-out", OUT, everything, [team]),
         ],
     )
     return {

@@ -327,6 +327,42 @@ def _cmd_run(args: argparse.Namespace) -> int:
     )
 
 
+def _cmd_lab(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from deploy.lab import LabTeam, parse_partition, parse_placement, parse_slow
+    from deploy.lab_net import MAX_HOSTS, lab_network
+    from deploy.launcher import TeamConfig
+    from deploy.supervisor import RestartPolicy
+
+    scenario = _scenario(args)
+    if not 1 <= args.hosts <= MAX_HOSTS:
+        raise UsageError(
+            f"sweepteam lab: error: --hosts must be 1 to {MAX_HOSTS}, not {args.hosts}"
+        )
+    if args.step_period <= 0 or args.timeout <= 0:
+        raise UsageError("sweepteam lab: error: --step-period and --timeout must be positive")
+    placement = parse_placement(args.place, args.hosts, scenario.robots)
+    partitions = [parse_partition(text, args.hosts) for text in args.partition]
+    slow = dict(parse_slow(text, args.hosts) for text in args.slow)
+    out = args.out if args.out is not None else Path("out") / f"lab-{scenario.grid_map.name}"
+    config = TeamConfig(
+        scenario=scenario,
+        out_dir=out,
+        mode=args.mode,
+        step_period_s=args.step_period,
+        timeout_s=args.timeout,
+        corner_rule=args.corner_rule,
+        strategy=args.strategy,
+        security=args.security,
+        restart=RestartPolicy(args.restart),
+    )
+    with lab_network(args.hosts) as net:
+        team = LabTeam(config, net, placement, partitions=partitions, slow=slow)
+        code = asyncio.run(_run_team(team, quiet=args.quiet, command="lab"))
+    return export_mcap.record_run(out, args.record, code)
+
+
 def _view_address(text: str | None) -> tuple[str, int] | None:
     """--view HOST:PORT as (host, port); None without --view."""
     if text is None:
@@ -337,7 +373,9 @@ def _view_address(text: str | None) -> tuple[str, int] | None:
     return host.strip("[]"), int(port)
 
 
-async def _run_team(team, *, quiet: bool, view: tuple[str, int] | None = None) -> int:
+async def _run_team(
+    team, *, quiet: bool, view: tuple[str, int] | None = None, command: str = "run"
+) -> int:
     import asyncio
     import signal
 
@@ -345,7 +383,7 @@ async def _run_team(team, *, quiet: bool, view: tuple[str, int] | None = None) -
 
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
-    for sig in (signal.SIGINT, signal.SIGTERM):
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         loop.add_signal_handler(sig, stop.set)
     free_cells = team.config.scenario.grid_map.free_cells
     label = (
@@ -365,11 +403,11 @@ async def _run_team(team, *, quiet: bool, view: tuple[str, int] | None = None) -
                 progress.update(int(team.coverage * free_cells))
                 await asyncio.sleep(0.1)
         if stop.is_set():
-            print("sweepteam run: interrupted; stopping the team", file=sys.stderr)
+            print(f"sweepteam {command}: interrupted; stopping the team", file=sys.stderr)
             return 130
         if not team.over:
             print(
-                "sweepteam run: the monitor gave no verdict in time; stopping the team",
+                f"sweepteam {command}: the monitor gave no verdict in time; stopping the team",
                 file=sys.stderr,
             )
             return EXIT_INCOMPLETE
@@ -383,7 +421,10 @@ async def _run_team(team, *, quiet: bool, view: tuple[str, int] | None = None) -
     elif outcome.result and not quiet:
         print(_summary(outcome.result, team.out_dir))
     elif not outcome.result:
-        print(f"sweepteam run: no result; see the logs in {team.out_dir / 'logs'}", file=sys.stderr)
+        print(
+            f"sweepteam {command}: no result; see the logs in {team.out_dir / 'logs'}",
+            file=sys.stderr,
+        )
     return EXIT_COMPLETE if outcome.exit_code == 0 and outcome.complete else EXIT_INCOMPLETE
 
 
@@ -444,6 +485,7 @@ _COMMANDS = {
     "maps": _cmd_maps,
     "sim": _cmd_sim,
     "run": _cmd_run,
+    "lab": _cmd_lab,
     "bench": _cmd_bench,
     "check": _cmd_check,
     "faults": _cmd_faults,

@@ -151,6 +151,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="serve a live page of the team (default 127.0.0.1, a free port) and print its URL",
     )
     _add_pki_parser(sub)
+    _add_lab_parser(sub)
 
     for name, what in NODE_COMMANDS.items():
         sub.add_parser(name, help=what, add_help=False)
@@ -209,6 +210,47 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("kernels", help="compile the planner's kernels ahead of time (lean robots)")
     p.add_argument("--build", action="store_true", help="compile them now if they are missing")
     return parser
+
+
+def _add_lab_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "lab", help="a team over emulated hosts: network namespaces, a router each (root)"
+    )
+    _add_scenario_flags(p)
+    p.add_argument("--hosts", type=int, default=3, help="emulated hosts (default 3)")
+    p.add_argument("--mode", choices=MODES, default=default_of(RobotOptions, "mode"))
+    p.add_argument(
+        "--step-period",
+        type=float,
+        default=default_of(RobotOptions, "step_period_s"),
+        help="free mode: seconds per step",
+    )
+    p.add_argument(
+        "--place",
+        default=None,
+        metavar="ROLE=HOST,...",
+        help="e.g. world=host2,monitor=host3,robot4=host1 (default: world and monitor on "
+        "host1, robot k on host (k mod N)+1)",
+    )
+    p.add_argument(
+        "--partition",
+        action="append",
+        default=[],
+        metavar="HOST@T:D",
+        help="cut HOST's link T s after the first tick, for D s (repeatable)",
+    )
+    p.add_argument(
+        "--slow",
+        action="append",
+        default=[],
+        metavar="HOST[:MS]",
+        help="HOST's router-to-router links through the TCP fault proxy, MS ms each way "
+        "(default 50; repeatable)",
+    )
+    p.add_argument("--security", choices=("none", "mtls"), default="none")
+    p.add_argument("--restart", choices=RESTART_POLICIES, default="on-failure")
+    p.add_argument("--timeout", type=float, default=600.0, help="give up after this many seconds")
+    p.add_argument("--quiet", action="store_true", help="no progress and no summary line")
 
 
 def _add_pki_parser(sub: argparse._SubParsersAction) -> None:

@@ -73,6 +73,10 @@ class ProcessInfo:
     log_path: Path
     popen: subprocess.Popen | None = None
     started_at: float = 0.0
+    # on an emulated host of `sweepteam lab` (deploy/lab.py): its name, namespace and address
+    host: str | None = None
+    netns: str | None = None
+    address: str | None = None
 
     @property
     def pid(self) -> int | None:
@@ -163,6 +167,7 @@ class Team:
         self.listen = config.listen or f"{protocol}/127.0.0.1:{free_tcp_port()}"
         self.pki = config.out_dir / "pki" if config.security == "mtls" else None
         self.pki_issue_s = 0.0  # how long issuing the throw-away PKI took
+        self.router_hosts: tuple[str, ...] = ()  # names the router's certificate holds
         self.keys = KeySpace(config.namespace)
         self.processes: list[ProcessInfo] = []
         self._observer: Transport | None = None
@@ -208,7 +213,7 @@ class Team:
 
         started = time.perf_counter()
         robots = range(1, len(self.config.scenario.starts) + 1)
-        issue_pki(self.pki, robots, days=2, force=True)
+        issue_pki(self.pki, robots, router_hosts=self.router_hosts, days=2, force=True)
         self.pki_issue_s = time.perf_counter() - started
 
     def _robot_argv(self, robot: int, start: tuple[int, int] | None) -> list[str]:
@@ -234,6 +239,10 @@ class Team:
             argv += ["--start", f"{start[0]},{start[1]}"]
         return argv + list(c.robot_args.get(robot, []))
 
+    def connect_for(self, role: str) -> str | None:
+        """The router the world or the monitor connects to (None: `listen`)."""
+        return None
+
     def add_robot(self, robot: int, start: tuple[int, int]) -> ProcessInfo:
         """Start one more robot mid-run (a late joiner)."""
         log = self.out_dir / "logs" / f"robot{robot}.log"
@@ -258,7 +267,7 @@ class Team:
             c.python,
             "-m",
             "sim_world.world_node",
-            *self._bus_args(),
+            *self._bus_args(self.connect_for("world")),
             "--map",
             map_spec(s.grid_map),
             *option_argv(world_options, always=("mode", "expected_robots")),
@@ -278,7 +287,7 @@ class Team:
             c.python,
             "-m",
             "sim_world.monitor_node",
-            *self._bus_args(),
+            *self._bus_args(self.connect_for("monitor")),
             *option_argv(monitor_options),
         ]
         plan = [
@@ -316,6 +325,7 @@ class Team:
                 "role": p.role,
                 "robot": p.robot,
                 "pid": p.pid,
+                **({"host": p.host, "netns": p.netns, "address": p.address} if p.host else {}),
                 "argv": p.argv,
                 "log": str(p.log_path),
                 "started_at": round(p.started_at, 3),
@@ -323,11 +333,16 @@ class Team:
             for p in self.processes
         ]
         doc = {"namespace": self.config.namespace, "router": self.listen, "processes": rows}
+        doc.update(self.processes_extra())
         if self.supervisor.history:
             doc["restarts"] = self.supervisor.history
         tmp = self.out_dir / "processes.json.tmp"
         tmp.write_text(json.dumps(doc, indent=2) + "\n")
         tmp.replace(self.out_dir / "processes.json")
+
+    def processes_extra(self) -> dict:
+        """More of processes.json (a lab's hosts and links); nothing here."""
+        return {}
 
     async def start(self, order: list[str] | None = None) -> None:
         """Start every process; `order` (roles, e.g. ["robot", "monitor", "world", "router"])
@@ -346,13 +361,17 @@ class Team:
         self._supervising = asyncio.ensure_future(self.supervisor.run())
 
     async def _wait_router(self, timeout_s: float = 10.0) -> None:
-        protocol, address = self.listen.split("/", 1)
+        router = next(p for p in self.processes if p.role == "router")
+        await self.wait_listening(router, self.listen, timeout_s)
+
+    async def wait_listening(self, info: ProcessInfo, endpoint: str, timeout_s: float) -> None:
+        """Until process `info` (a router, a proxy) accepts connections on `endpoint`."""
+        protocol, address = endpoint.split("/", 1)
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            router = next(p for p in self.processes if p.role == "router")
-            if router.returncode() is not None:
+            if info.returncode() is not None:
                 raise LaunchError(
-                    f"the router exited with {router.returncode()}; see {router.log_path}"
+                    f"the {info.role} exited with {info.returncode()}; see {info.log_path}"
                 )
             with contextlib.suppress(OSError):
                 if protocol == "unixsock-stream":
@@ -365,7 +384,7 @@ class Team:
                 writer.close()
                 return
             await asyncio.sleep(0.05)
-        raise LaunchError(f"the router did not listen on {self.listen} within {timeout_s:.0f} s")
+        raise LaunchError(f"the {info.role} did not listen on {endpoint} within {timeout_s:.0f} s")
 
     async def _open_observer(self) -> None:
         from bus.zenoh_transport import open_zenoh
@@ -500,7 +519,8 @@ class Team:
             i = argv.index("--start") if "--start" in argv else -1
             if i >= 0:
                 del argv[i : i + 2]
-        return self.spawn(ProcessInfo(role, robot, argv, old.log_path))
+        where = {"host": old.host, "netns": old.netns, "address": old.address}
+        return self.spawn(ProcessInfo(role, robot, argv, old.log_path, **where))
 
     # -- stopping -----------------------------------------------------------------------------
 

@@ -85,7 +85,9 @@ def test_the_key_model_follows_zenoh_inclusion() -> None:
 def test_the_acl_is_default_deny_with_one_subject_per_certificate() -> None:
     assert ACL["enabled"] is True and ACL["default_permission"] == "deny"
     names = sorted(n for s in ACL["subjects"] for n in s["cert_common_names"])
-    assert names == sorted(["monitor", "observer", "robot-1", "robot-2", "robot-3", "world"])
+    assert names == sorted(
+        ["monitor", "observer", "robot-1", "robot-2", "robot-3", "router", "world"]
+    )
     rule_ids = [r["id"] for r in ACL["rules"]]
     assert len(rule_ids) == len(set(rule_ids))
     subject_ids = {s["id"] for s in ACL["subjects"]}
@@ -103,6 +105,14 @@ def test_the_acl_follows_the_roster() -> None:
     assert not allowed(acl, "robot-1", "ingress", "put", KEYS.pose(1))  # not on the roster
     with pytest.raises(SecurityError):
         router_access_control([0], KEYS)
+
+
+def test_a_router_of_a_mesh_carries_everything_of_the_team_only() -> None:
+    for flow in ("ingress", "egress"):
+        for message in ("put", "declare_subscriber", "query", "reply", "liveliness_token"):
+            assert allowed(ACL, "router", flow, message, KEYS.pose(2))
+            assert allowed(ACL, "router", flow, message, KEYS.world_tick())
+            assert not allowed(ACL, "router", flow, message, "other/team/robot/2/pose")
 
 
 ROBOT_KINDS = ("pose", "claim", "reserve", "status")
