@@ -69,6 +69,7 @@ def test_every_scenario_states_what_it_injects_and_its_criterion(
         "restart-monitor",
         "restart-router",
         "partition-robot",
+        "partition-host",
         "latency",
         "drop-10",
         "dup-reorder",

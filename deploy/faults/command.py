@@ -38,6 +38,17 @@ def run_faults_command(
     if not timeout_s > 0:
         raise FaultsError(f"--timeout must be positive, got {timeout_s}")
     selected = select_scenarios(scenarios)
+    if any(s.lab_hosts for s in selected):
+        from deploy.lab_net import capability, clean_leftovers
+
+        reason = capability()
+        named = {n.strip() for item in scenarios for n in item.split(",")}
+        if reason is not None and any(s.name in named for s in selected if s.lab_hosts):
+            raise FaultsError(reason)
+        if reason is not None:  # `all` on a machine without them: the others still run
+            print(f"sweepteam faults: skipping the scenarios over hosts: {reason}", flush=True)
+            selected = [s for s in selected if not s.lab_hosts]
+        clean_leftovers()
     try:
         build_scenario(map_name, robots=robots, placement=placement)
     except ScenarioError as err:

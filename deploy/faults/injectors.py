@@ -24,6 +24,7 @@ from deploy.faults.timing import (
     FAULT_WINDOW,
     GARBAGE_PERIOD_S,
     GARBAGE_WINDOW,
+    PARTITION_HOST_S,
     PARTITION_S,
     PAUSE_LONG_S,
     PAUSE_SHORT_S,
@@ -42,6 +43,7 @@ __all__ = [
     "inject_kill_one",
     "inject_late_join",
     "inject_partition",
+    "inject_partition_host",
     "inject_pause_long",
     "inject_pause_short",
     "inject_restart_monitor",
@@ -209,6 +211,35 @@ async def inject_partition(run: FaultRun) -> None:
     await asyncio.sleep(PARTITION_S)
     run.proxy.heal()
     run.note("heal", f"robot {robot}", robot=robot, proxy=dict(run.proxy.stats))
+
+
+async def inject_partition_host(run: FaultRun) -> None:
+    """Cut off a host that runs robots only (chosen by the seed), heal it PARTITION_HOST_S
+    later."""
+    team, lab = run.team, run.lab
+    placement = team.placement  # type: ignore[attr-defined]
+    control = {placement.world, placement.monitor}
+    hosts = [
+        k
+        for k in range(1, lab.hosts + 1)
+        if k not in control and placement.robots_on(k, len(run.robots))
+    ]
+    if not hosts:
+        raise ScenarioError("partition-host needs a host with robots and neither world nor monitor")
+    host = hosts[int(run.rng.integers(len(hosts)))]
+    robots = placement.robots_on(host, len(run.robots))
+    run.facts["partitioned_host"], run.facts["partitioned_robots"] = host, robots
+    await run.sleep_until(run.fault_time())
+    if run.stop.is_set():
+        return
+    incs = {str(r): run.observer.incarnation.get(r) for r in robots}
+    lab.partition(host)
+    run.note(
+        "partition", f"host{host}", host=host, robots=robots, seconds=PARTITION_HOST_S, incs=incs
+    )
+    await asyncio.sleep(PARTITION_HOST_S)  # not cut short: a cut host must be healed
+    lab.heal(host)
+    run.note("heal", f"host{host}", host=host, robots=robots)
 
 
 async def inject_garbage(run: FaultRun) -> None:

@@ -5,7 +5,12 @@ happened for the run to test the fault) and its checks (the scenario's pass crit
 from __future__ import annotations
 
 from deploy.faults.model import Checks, Fault, FaultRun, Row
-from deploy.faults.timing import DUPLICATE_EXIT_S, HANG_BOUND_S, PROCESS_START_S
+from deploy.faults.timing import (
+    DUPLICATE_EXIT_S,
+    HANG_BOUND_S,
+    PRESUMED_DEAD_S,
+    PROCESS_START_S,
+)
 from deploy.launcher import ProcessInfo
 
 __all__ = [
@@ -16,6 +21,7 @@ __all__ = [
     "judge_kill_all",
     "judge_late_join",
     "judge_partition",
+    "judge_partition_host",
     "judge_pause_long",
     "judge_pause_short",
     "judge_restart_robot",
@@ -197,6 +203,42 @@ def judge_partition(row: Row, run: FaultRun) -> tuple[Checks, Checks]:
         *team_completes(row, run),
         ("the cut-off robot is back after the heal", row.recover_s is not None),
         ("the cut-off robot is alive at the end", _alive_at_end(run, robot) is True),
+    ]
+
+
+def judge_partition_host(row: Row, run: FaultRun) -> tuple[Checks, Checks]:
+    robots = run.facts.get("partitioned_robots") or []
+    cut = next(iter(_faults(run, "partition")), None)
+    heal = next(iter(_faults(run, "heal")), None)
+    obs = run.observer
+    others_moved = (
+        cut is not None
+        and heal is not None
+        and any(
+            r["what"] == "move" and cut.t_s <= r["t_s"] <= heal.t_s and r["robot"] not in robots
+            for r in obs.records
+        )
+    )
+    work_after_heal = heal is not None and obs.before_result(heal.t_s + 0.5)
+    per_robot = row.detail.get("recover_by_robot") or {}
+    return [
+        *_injected(run, "partition", "heal"),
+        ("the team still had work when the host came back", work_after_heal),
+    ], [
+        *team_completes(row, run),
+        ("the rest went on without the cut-off robots", others_moved),
+        (
+            f"the cut-off robots were left out within 2 x the {PRESUMED_DEAD_S:g} s deadline",
+            row.detect_s is not None and row.detect_s <= 2 * PRESUMED_DEAD_S,
+        ),
+        (
+            "every cut-off robot rejoined with a new incarnation",
+            bool(robots) and all(per_robot.get(str(r)) == "new incarnation" for r in robots),
+        ),
+        (
+            "every cut-off robot is alive at the end",
+            bool(robots) and all(_alive_at_end(run, r) is True for r in robots),
+        ),
     ]
 
 

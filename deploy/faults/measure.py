@@ -105,6 +105,8 @@ def measure_times(row: Row, run: FaultRun) -> None:
                 row.recover_s, row.recover_by = contact - end.t_s, "back in contact"
             if moved is not None:
                 row.detail["moved_again_s"] = round(moved["t_s"] - end.t_s, 3)
+    elif name == "partition-host":
+        _measure_partition_host(row, run)
     elif name in ("restart-robot", "late-join"):
         f = next((f for f in faults if f.fault in ("restart", "join")), None)
         if f is not None:
@@ -168,6 +170,49 @@ def measure_times(row: Row, run: FaultRun) -> None:
             )
             run.facts["original_exited_at_s"] = gone["t_s"] if gone else None
             run.facts["duplicate_seen_at_s"] = dup["t_s"] if dup else None
+
+
+def _measure_partition_host(row: Row, run: FaultRun) -> None:
+    """Per cut-off robot: detect = partition -> left out of a tick (or its token lost);
+    recover = heal -> its new incarnation (or its first pose); the row has the slowest."""
+    obs = run.observer
+    cut = next((f for f in run.faults if f.fault == "partition"), None)
+    heal = next((f for f in run.faults if f.fault == "heal"), None)
+    if cut is None:
+        return
+    detects, recovers, how = {}, {}, {}
+    for robot in cut.detail["robots"]:
+        excluded = obs.first_tick_without(robot, cut.t_s)
+        lost = obs.after("lost", cut.t_s, robot=robot)
+        candidates = [(excluded, "left out of a tick")] if obs.before_result(excluded) else []
+        if lost is not None and obs.before_result(lost["t_s"]):
+            candidates.append((lost["t_s"], "token lost"))
+        if candidates:
+            t, by = min(candidates)
+            detects[str(robot)] = (round(t - cut.t_s, 3), by)
+        if heal is None:
+            continue
+        old = cut.detail["incs"].get(str(robot))
+        back = obs.after("incarnation", heal.t_s, robot=robot)
+        contact = obs.pose_after(robot, heal.t_s)
+        if back is not None and old is not None and back["inc"] > old:
+            recovers[str(robot)] = round(back["t_s"] - heal.t_s, 3)
+            how[str(robot)] = "new incarnation"
+        elif contact is not None and obs.before_result(contact):
+            recovers[str(robot)] = round(contact - heal.t_s, 3)
+            how[str(robot)] = "back in contact"
+    if detects:
+        row.detect_s, row.detect_by = max(detects.values())
+    if recovers:
+        slowest = max(recovers, key=recovers.__getitem__)
+        row.recover_s, row.recover_by = recovers[slowest], how[slowest]
+    row.detail.update(
+        detect_by_robot={r: d for r, (d, _) in detects.items()},
+        recover_s_by_robot=recovers,
+        recover_by_robot=how,
+        partitioned_host=cut.detail["host"],
+    )
+    row.injector = f"host{cut.detail['host']} cut {cut.detail['seconds']:g} s"
 
 
 def _read_chaos_stats(paths: dict[int, Path]) -> dict[str, int] | None:

@@ -78,6 +78,7 @@ class FaultRun:
     window_s: tuple[float, float]  # absolute fault window (from the run's t0)
     out_dir: Path
     proxy: FaultProxy | None = None
+    lab: Any = None  # the LabNetwork of a scenario over emulated hosts (deploy/lab_net.py)
     faults: list[Fault] = field(default_factory=list)
     facts: dict[str, Any] = field(default_factory=dict)
     busy_monitor: bool = False  # a monitor restart is under way: its exit is not the verdict
@@ -163,6 +164,7 @@ class FaultScenario:
     judge: Judge
     prepare: Prepare | None = None
     one_fewer_robot: bool = False  # late-join: the team starts without its last robot
+    lab_hosts: int = 0  # > 0: the team runs over this many emulated hosts (`sweepteam lab`)
     window: tuple[float, float] = FAULT_WINDOW  # of the baseline's makespan, in wall time
 
 

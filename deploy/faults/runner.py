@@ -95,7 +95,18 @@ async def run_one(
     if scenario.prepare is not None:
         scenario.prepare(config, plan)
     t0 = time.monotonic()
-    team = Team(config)
+    lab = None
+    if scenario.lab_hosts:  # over emulated hosts: the network first, removed in the finally
+        from deploy.lab import LabTeam
+        from deploy.lab_net import LabNetwork
+
+        lab = LabNetwork(scenario.lab_hosts).up()
+    try:
+        team = Team(config) if lab is None else LabTeam(config, lab)
+    except BaseException:
+        if lab is not None:
+            lab.down()
+        raise
     observer = Observer(team.keys, t0)
     active = (baseline or {}).get("active_s") or DEFAULT_ACTIVE_S
     rng = _fault_rng(seed, scenario.name)
@@ -109,6 +120,7 @@ async def run_one(
         window_s=(0.0, 0.0),
         out_dir=out_dir,
         proxy=proxy,
+        lab=lab,
     )
     if scenario.one_fewer_robot:
         full = build_scenario(
@@ -179,6 +191,9 @@ async def run_one(
         await team.close()
         if proxy is not None:
             await proxy.stop()
+        if lab is not None:
+            for problem in lab.down():
+                row.error = row.error or f"lab: could not remove {problem}"
     row.wall_s = round(time.monotonic() - t0, 3)
     first_tick = observer.first_tick_s
     if first_tick is not None and "verdict_at_s" in run.facts:

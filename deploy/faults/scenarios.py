@@ -11,6 +11,7 @@ from deploy.faults.injectors import (
     inject_kill_one,
     inject_late_join,
     inject_partition,
+    inject_partition_host,
     inject_pause_long,
     inject_pause_short,
     inject_restart_monitor,
@@ -28,6 +29,7 @@ from deploy.faults.judges import (
     judge_kill_all,
     judge_late_join,
     judge_partition,
+    judge_partition_host,
     judge_pause_long,
     judge_pause_short,
     judge_restart_robot,
@@ -38,6 +40,8 @@ from deploy.faults.timing import (
     GARBAGE_PERIOD_S,
     GARBAGE_WINDOW,
     HANG_BOUND_S,
+    LAB_HOSTS,
+    PARTITION_HOST_S,
     PARTITION_S,
     PAUSE_LONG_S,
     PAUSE_SHORT_S,
@@ -56,6 +60,8 @@ _COMPLETES = (
     "collision, swap, ungranted move or goal held twice"
 )
 _EARLY = (0.0, 0.2)  # faults that start a process (~3 s to start): early, so it can take part
+# a host cut early enough that the team still has work when it heals (the others go on)
+_PARTITION_WINDOW = (0.05, 0.25)
 
 SCENARIOS: dict[str, FaultScenario] = {
     s.name: s
@@ -157,6 +163,19 @@ SCENARIOS: dict[str, FaultScenario] = {
             inject_partition,
             judge_partition,
             prepare=through_proxy,
+        ),
+        FaultScenario(
+            "partition-host",
+            f"the team over {LAB_HOSTS} emulated hosts (sweepteam lab, a router each): a host "
+            f"running robots only loses its link for {PARTITION_HOST_S:g} s (ip link down), then "
+            "it heals (needs root)",
+            f"{_COMPLETES}; the others move on while it is cut off, its robots are left out "
+            "within twice the presumed-dead bound, rejoin with a new incarnation after the "
+            "heal and are alive at the end",
+            inject_partition_host,
+            judge_partition_host,
+            lab_hosts=LAB_HOSTS,
+            window=_PARTITION_WINDOW,
         ),
         FaultScenario(
             "latency",

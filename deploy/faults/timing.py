@@ -7,6 +7,10 @@ GARBAGE_WINDOW = (0.2, 0.8)  # garbage-fuzz publishes over this part of it
 PAUSE_SHORT_S = 1.0  # < the world's tick timeout (2 s) and the robot's fence bound (1.5 s)
 PAUSE_LONG_S = 6.0  # > the world's presumed-dead bound (2 missed ticks x 2 s tick timeout)
 PARTITION_S = 6.0  # blackhole this long, then heal
+# partition-host: > the presumed-dead bound (4 s), < Zenoh's lease (10 s): the link holds
+PARTITION_HOST_S = 6.0
+PRESUMED_DEAD_S = 4.0  # 2 missed tick deadlines x the world's 2 s tick timeout
+LAB_HOSTS = 3  # partition-host's emulated hosts
 RESTART_DOWN_S = 1.0  # a killed robot stays dead this long before it is started again
 PROCESS_START_S = 3.0  # a robot process starts in ~3 s on an idle machine (imports, warm-up)
 HANG_BOUND_S = 30.0  # kill-all: the verdict must come this soon after the last kill
