@@ -45,6 +45,9 @@ class LockstepRules:
         self.committed_move: MoveRequest | None = None
         self._committed_world = -1  # the world of the tick the committed move is for
         self._proposals: dict[RobotId, Reserve] = {}  # the peers' latest reservations
+        # a peer's reservation of a later tick that came while we still settle the current one
+        # (over several routers it can overtake another peer's of the current tick)
+        self._early: dict[RobotId, Reserve] = {}
         self._resend: list[Message] = []  # this tick's pose and reservation
         self._sent_at = 0.0
         self._held: tuple[Tick, float] | None = None  # a tick that came before a reservation
@@ -98,6 +101,10 @@ class LockstepRules:
         p = self.p
         assert p.my_reserve is not None
         self._resend, self._sent_at = [pose, p.my_reserve], now
+        for r, res in self._early.items():
+            if (old := self._proposals.get(r)) is None or res.tick > old.tick:
+                self._proposals[r] = res
+        self._early.clear()
         p.waiting = {
             r for r in p.expected if (res := self._proposals.get(r)) is None or res.tick != p.tick
         }
@@ -253,8 +260,13 @@ class LockstepRules:
 
     def _on_reserve(self, msg: Reserve, now: float) -> None:
         p = self.p
+        settling = p.phase in (Phase.RESERVES, Phase.HOLDING_TICK)
+        current = self._proposals.get(msg.robot)
+        if settling and msg.tick > p.tick and current is not None and current.tick == p.tick:
+            self._early[msg.robot] = msg  # the current one still counts for this tick
+            return
         self._proposals[msg.robot] = msg
-        if msg.tick == p.tick and p.phase in (Phase.RESERVES, Phase.HOLDING_TICK):
+        if msg.tick == p.tick and settling:
             p.waiting.discard(msg.robot)
             self._try_commit(now)
         elif msg.tick <= p.tick:

@@ -226,6 +226,24 @@ def test_a_tick_that_comes_before_a_peers_reservation_waits_for_it() -> None:
     assert not any(e["event"] == "tick_closed" for e in p.drain_events())
 
 
+def test_a_peers_next_reservation_overtaking_anothers_leaves_the_tick_as_it_was() -> None:
+    """Over several routers, peer 2's reservation of tick 1 can come before peer 3's of tick 0
+    (3's goes a slower way than the tick and 2's answer to it): tick 0 still settles on 2's
+    reservation of tick 0, and the one of tick 1 counts for tick 1."""
+    p = robot()
+    p.handle(tick(0, robots=(1, 2, 3)), 0.0)
+    first = reserve_of(p.drain_outbox(), 0)
+    p.handle(Reserve(robot=2, seq=1, tick=0, cell=(4, 4), next=None), 0.01)
+    p.handle(tick(1, granted(first), robots=(1, 2, 3)), 0.02)
+    assert p.phase is Phase.HOLDING_TICK
+    p.handle(Reserve(robot=2, seq=2, tick=1, cell=(4, 4), next=(4, 3)), 0.03)
+    assert p.phase is Phase.HOLDING_TICK and p.waiting == {3}
+    p.handle(Reserve(robot=3, seq=1, tick=0, cell=(4, 1), next=None), 0.04)
+    assert p.tick == 1 and p.planner.peers[2].cell == (4, 4)
+    assert p.phase is Phase.RESERVES and p.waiting == {3}  # 2's of tick 1 is in already
+    assert not any(e["event"] == "tick_closed" for e in p.drain_events())
+
+
 def test_a_held_tick_closes_the_robots_tick_after_late_reserve_s() -> None:
     """Robot 2 never reserved (lost, or skipped): the world settled tick 0 without it, so
     robot 1 commits on what it has, takes the outcome, and goes on."""
