@@ -214,7 +214,20 @@ class Planner:
             self.event(
                 "move_refused", cell=self.cell, dst=step.cell if step else None, reason=reason
             )
+            if cell != self.cell:
+                self._relocate(cell)
         self.sensed(cell, obstacles, occupied)
+
+    def _relocate(self, cell: Cell) -> None:
+        """The world has us at `cell`, not where we believed (a forged outcome we took in):
+        its word is final. We did not travel there; plan again from it."""
+        self.event("relocated", frm=self.cell, to=cell)
+        self.cell = cell
+        self.point = (float(cell[0]), float(cell[1]))
+        self.model.mark_covered(cell)
+        self.trail.append(cell)
+        del self.trail[:-TRAIL]
+        self.rejoin()
 
     def merge_model(self, covered: list[Cell], obstacles: list[Cell]) -> None:
         """Take in a snapshot of M (from the monitor or a peer) when (re)joining a run."""

@@ -6,7 +6,8 @@ leaves in its outbox, in order: publications on the robot's keys, queries to the
 and move services (with a timeout and retries; a query nobody answers is reported to the
 protocol, which then holds its position). It holds the liveliness token while the protocol says
 so, picks the incarnation the protocol rejoins with, serves its model snapshot, and stops on
-SIGINT/SIGTERM or once the monitor has published the run's result. Everything runs in one task
+SIGINT/SIGTERM or once the monitor has published the run's result and gone (a result heard while
+the monitor runs is a forgery: `bus.plausibility.ResultGate` holds it). Everything runs in one task
 group: a handler's exception ends the process (`bus.process.run_node`: one line, exit 1).
 """
 
@@ -25,6 +26,7 @@ from agents.states import Phase
 from bus.codec import DropCounter
 from bus.keys import KeySpace
 from bus.options import OptionError, add_option_flags, options_from_args
+from bus.plausibility import UNCONFIRMED_RESULT, ResultGate
 from bus.process import (
     EXIT_BAD_INPUT,
     NodeError,
@@ -34,6 +36,7 @@ from bus.process import (
     run_node,
 )
 from bus.schemas import (
+    WORLD_ID,
     GoalClaim,
     Message,
     MoveReply,
@@ -54,7 +57,15 @@ log = logging.getLogger("sweepteam.robot")
 # Zenoh can leave the paths of `sweepteam sim` for the same seed. Logged, so a divergence is
 # explained.
 _LOGGED_EVENTS = frozenset(
-    {"phase_timeout", "tick_closed", "tick_overrun", "world_restarted", "fence", "rejoin"}
+    {
+        "phase_timeout",
+        "tick_closed",
+        "tick_overrun",
+        "world_restarted",
+        "fence",
+        "rejoin",
+        "relocated",
+    }
 )
 
 
@@ -85,6 +96,8 @@ class RobotNode:
         self._out: asyncio.Queue[Message] = asyncio.Queue()
         self._queries: set[asyncio.Task] = set()
         self._result: RunResult | None = None  # a result that came before we joined
+        # the run's result is believed once the monitor that sent it is gone (not a forgery)
+        self._result_gate: ResultGate[RunResult] = ResultGate()
 
     def now(self) -> float:
         return self._loop.time()
@@ -163,11 +176,26 @@ class RobotNode:
     # -- running ----------------------------------------------------------------------------
 
     def _on_message(self, _key: str, msg: Message) -> None:
+        if isinstance(msg, RunResult):
+            self._take_result(self._result_gate.on_result(msg, self.now()))
+            return
         if self.protocol is None:
-            if isinstance(msg, RunResult):
-                self._result = msg
             return
         self.protocol.handle(msg, self.now())
+        self._flush()
+
+    def _on_monitor(self, key: str, alive: bool) -> None:
+        parsed = self.keys.parse_alive_key(key)
+        if parsed is not None and parsed[0] == WORLD_ID:
+            self._take_result(self._result_gate.on_monitor(parsed[1], alive, self.now()))
+
+    def _take_result(self, result: RunResult | None) -> None:
+        if result is None:
+            return
+        if self.protocol is None:
+            self._result = result
+            return
+        self.protocol.handle(result, self.now())
         self._flush()
 
     def _flush(self) -> None:
@@ -292,6 +320,7 @@ class RobotNode:
             subscribe_messages(
                 self.transport, keys.monitor_result(), self._on_message, drops=self.drops
             ),
+            self.transport.watch_liveliness(keys.alive_of(WORLD_ID), self._on_monitor),
         ]
         try:
             sensed = await self.join(stop)
@@ -332,7 +361,10 @@ class RobotNode:
             for reg in regs:
                 reg.close()
             if self.protocol is not None:
-                counts = dict(sorted(self.protocol.dropped.items()))
+                counts = dict(self.protocol.dropped)
+                if self._result_gate.unconfirmed:
+                    counts[UNCONFIRMED_RESULT] = self._result_gate.unconfirmed
+                counts = dict(sorted(counts.items()))
                 log.info("robot %d: not believed: %s", self.robot, counts or "nothing")
             if self.token is not None:
                 self.token.close()

@@ -16,11 +16,19 @@ everything the real sender says from then on. `Freshness` keeps those marks with
 
 Pure: the receiver passes its clock (`now`, monotonic seconds) and its wall clock in ms (None:
 unknown, e.g. the simulator, and the `inc` bound is not applied).
+
+`ResultGate` decides when a run's result is believed: the real monitor stops right after it
+publishes its verdict, so a result is taken once no monitor holds a liveliness token; one that
+comes while the monitor still runs (a forgery) waits, and is dropped if the monitor does not
+go within `RESULT_CONFIRM_S`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Generic, TypeVar
+
+T = TypeVar("T")
 
 FRESH = "fresh"
 DUPLICATE = "duplicate"  # the same message again (a re-send): dropped, not counted
@@ -28,6 +36,8 @@ STALE = "stale"  # an older incarnation's: dropped, counted
 OLD = "old"  # an older seq of this incarnation (a late copy, reordered): dropped, not counted
 IMPLAUSIBLE = "implausible"  # beyond a bound: dropped, counted
 RESYNC = "resync"  # accepted after a run of stale ones: the old marks were false
+UNCONFIRMED_RESULT = "unconfirmed_result"  # a result the monitor did not follow by leaving
+RESULT_CONFIRM_S = 5.0  # the monitor's token goes this soon after its result (it just exits)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -115,3 +125,43 @@ class Freshness:
             s.marks[tag] = _Mark(seq, now)
             return RESYNC
         return STALE if inc < s.inc else OLD
+
+
+class ResultGate(Generic[T]):
+    """When a receiver believes the run's result (`RunResult`): once no monitor holds a token.
+
+    The monitor publishes its result and exits, so its liveliness token (`alive/0/{zid}`) goes
+    right after; a result heard while a monitor runs is held, and believed when the last
+    monitor token goes within `confirm_s`. A held result that another one replaces, or that no
+    monitor's leaving confirms, is counted in `unconfirmed` and never believed. With no monitor
+    token known (none seen yet, or one is restarting) a result is believed at once.
+    """
+
+    def __init__(self, confirm_s: float = RESULT_CONFIRM_S) -> None:
+        self.confirm_s = confirm_s
+        self.unconfirmed = 0
+        self._monitors: set[str] = set()
+        self._held: tuple[float, T] | None = None
+
+    def on_monitor(self, zid: str, alive: bool, now: float) -> T | None:
+        """A monitor's token appeared or went; the result now believed, if any."""
+        if alive:
+            self._monitors.add(zid)
+            return None
+        self._monitors.discard(zid)
+        if self._monitors or self._held is None:
+            return None
+        (heard_at, result), self._held = self._held, None
+        if now - heard_at <= self.confirm_s:
+            return result
+        self.unconfirmed += 1
+        return None
+
+    def on_result(self, result: T, now: float) -> T | None:
+        """A result was heard; it, when it is believed at once."""
+        if not self._monitors:
+            return result
+        if self._held is not None:
+            self.unconfirmed += 1
+        self._held = (now, result)
+        return None

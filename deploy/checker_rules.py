@@ -312,6 +312,11 @@ def check_events(
                     positions.pop(robot, None)
                     place(robot, tick, src)
                     positions[robot] = here = src
+            if not e.get("granted"):
+                # a refusal moves nothing; the world's log lists a period's refusals after its
+                # moves, so its src may be from before a granted move of the same period
+                refused += 1
+                continue
             if here is None:  # no start known: trust the first move
                 unknown_start.add(robot)
                 positions[robot] = here = src
@@ -327,9 +332,6 @@ def check_events(
                     )
                 )
                 positions[robot] = here = src
-            if not e.get("granted"):
-                refused += 1
-                continue
             granted += 1
             if max(abs(dst[0] - src[0]), abs(dst[1] - src[1])) != 1:
                 violations.append(

@@ -27,7 +27,14 @@ from collections import Counter, deque
 
 from agents.core.grid import Cell, RobotId
 from agents.core.priority import settle_tick
-from bus.plausibility import DEFAULT_BOUNDS, IMPLAUSIBLE, Bounds, inc_plausible
+from bus.plausibility import (
+    DEFAULT_BOUNDS,
+    IMPLAUSIBLE,
+    UNCONFIRMED_RESULT,
+    Bounds,
+    ResultGate,
+    inc_plausible,
+)
 from bus.schemas import (
     WORLD_ID,
     LogRequest,
@@ -139,6 +146,8 @@ class WorldCore:
         # the session (its querier id, `bus.transport.QUERIER`) that placed each robot: only it
         # may move the robot, until that session's liveliness token goes
         self._sessions: dict[RobotId, str] = {}
+        # a RunResult stops the clock once the monitor that sent it is gone (not a forgery)
+        self._result_gate: ResultGate[RunResult] = ResultGate()
 
     # -- the interface --------------------------------------------------------------------------
 
@@ -160,7 +169,7 @@ class WorldCore:
         elif isinstance(msg, LogRequest):
             return next((e for e in reversed(self._logged) if e.tick == msg.tick), None)
         elif isinstance(msg, RunResult):
-            self._finish()
+            self._take_result(self._result_gate.on_result(msg, now))
         return None
 
     def on_alive(self, robot: RobotId, alive: bool, now: float, zid: str | None = None) -> None:
@@ -172,6 +181,7 @@ class WorldCore:
             if alive and not self._monitor_seen:
                 self._monitor_seen = True
                 log.info("the monitor is watching: robots may join")
+            self._take_result(self._result_gate.on_monitor(zid or "", alive, now))
             return
         log.info("liveliness: robot %d %s", robot, "alive" if alive else "gone")
         if alive:
@@ -238,6 +248,13 @@ class WorldCore:
         if phase not in TRANSITIONS[self.phase]:
             raise AssertionError(f"world clock: no transition {self.phase} -> {phase}")
         self.phase = phase
+
+    def _take_result(self, result: RunResult | None) -> None:
+        """The run's result, once believed (`ResultGate`: the monitor left after it), ends it."""
+        if self._result_gate.unconfirmed:
+            self.dropped[UNCONFIRMED_RESULT] = self._result_gate.unconfirmed
+        if result is not None:
+            self._finish()
 
     def _finish(self) -> None:
         if self.phase is not WorldPhase.DONE:

@@ -163,6 +163,15 @@ def test_a_swap_is_named(tmp_path: Path) -> None:
     assert "swapped (1, 1) <-> (1, 2)" in format_report(report)
 
 
+def test_a_refusal_listed_after_a_move_of_its_period_moves_nothing(tmp_path: Path) -> None:
+    """Free mode: a world log lists a period's refusals after its moves, so a refusal's src can
+    be where the robot stood before a granted move of the same period."""
+    events = [move(3, 1, (1, 1), (1, 2)), move(3, 1, (1, 1), (3, 1), granted=False)]
+    events.append(move(4, 1, (1, 2), (1, 3)))
+    run = write_run(tmp_path, events, starts={1: (1, 1)})
+    assert violated(run) == {}
+
+
 def test_following_in_one_tick_is_not_a_collision(tmp_path: Path) -> None:
     events = [move(4, 2, (1, 2), (1, 3)), move(4, 1, (1, 1), (1, 2))]
     run = write_run(tmp_path, events, starts={1: (1, 1), 2: (1, 2)})

@@ -20,6 +20,7 @@ from bus.plausibility import (
     STALE,
     Bounds,
     Freshness,
+    ResultGate,
 )
 from bus.schemas import (
     WORLD_ID,
@@ -262,3 +263,36 @@ def test_one_liar_cannot_move_a_restarted_worlds_clock() -> None:
     core.poll(0.0)
     (first,) = [m for m in core.drain_outbox() if isinstance(m, Tick)]
     assert first.tick == 482
+
+
+# --- the run's result ------------------------------------------------------------------------
+
+
+def test_a_result_is_believed_once_the_monitor_that_sent_it_is_gone() -> None:
+    gate: ResultGate[str] = ResultGate(confirm_s=5.0)
+    assert gate.on_monitor("m1", True, 0.0) is None
+    assert gate.on_result("forged", 1.0) is None  # the monitor still runs: held
+    assert gate.on_result("real", 9.0) is None  # replaces the forgery, which is counted
+    assert gate.unconfirmed == 1
+    assert gate.on_monitor("m1", False, 9.2) == "real"  # the monitor left right after it
+    assert gate.on_result("late", 10.0) == "late"  # no monitor now: believed at once
+
+
+def test_a_result_the_monitor_does_not_follow_by_leaving_is_never_believed() -> None:
+    gate: ResultGate[str] = ResultGate(confirm_s=5.0)
+    gate.on_monitor("m1", True, 0.0)
+    assert gate.on_result("forged", 1.0) is None
+    assert gate.on_monitor("m1", False, 30.0) is None  # killed much later: not its result
+    assert gate.unconfirmed == 1
+    gate.on_monitor("m2", True, 31.0)  # a restarted monitor
+    assert gate.on_result("real", 40.0) is None
+    assert gate.on_monitor("m2", False, 40.1) == "real"
+
+
+def test_a_result_waits_for_every_monitor_token() -> None:
+    gate: ResultGate[str] = ResultGate()
+    gate.on_monitor("old", True, 0.0)
+    gate.on_monitor("new", True, 0.5)  # a monitor restarted before the old token went
+    assert gate.on_result("real", 1.0) is None
+    assert gate.on_monitor("old", False, 1.1) is None
+    assert gate.on_monitor("new", False, 1.2) == "real"

@@ -163,6 +163,26 @@ def test_a_tick_without_our_outcome_means_we_did_not_move() -> None:
     assert (second.cell, second.next) == ((1, 1), (2, 1))
 
 
+def test_a_refusal_from_elsewhere_than_we_believe_puts_us_where_the_world_has_us() -> None:
+    """A forged tick told us we moved to (3, 3); the world, which has us at (2, 1), refuses our
+    next move from there: we take its cell and plan from it, with no length travelled."""
+    p = robot()
+    p.handle(tick(0), 0.0)
+    first = reserve_of(p.drain_outbox(), 0)
+    p.handle(tick(1, granted(first)), 0.1)
+    forged = MoveReply(robot=1, seq=9, tick=1, granted=True, cell=(3, 3))
+    p.handle(tick(2, forged), 0.2)
+    assert p.planner.cell == (3, 3)  # believed: nothing tells a forged tick apart
+    length = p.planner.path_length
+    bad = reserve_of(p.drain_outbox(), 2)
+    refusal = MoveReply(robot=1, seq=10, tick=2, granted=False, cell=(2, 1), reason="not_adjacent")
+    p.handle(tick(3, refusal), 0.3)
+    assert bad.cell == (3, 3) and p.planner.cell == (2, 1)
+    assert p.planner.path_length == length
+    assert any(e["event"] == "relocated" for e in p.drain_events())
+    assert reserve_of(p.drain_outbox(), 3).cell == (2, 1)
+
+
 def test_our_pose_and_reservation_go_out_again_until_the_tick_ends() -> None:
     p = robot()
     p.handle(tick(0), 0.0)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import pytest
 
+from bus.plausibility import UNCONFIRMED_RESULT
 from bus.schemas import (
     WORLD_ID,
     LogRequest,
@@ -241,6 +242,21 @@ def test_the_run_ends_on_the_result_or_after_max_ticks_and_the_last_log_goes_out
         ("WorldLog", 1),
     ]
     assert capped.phase is WorldPhase.DONE
+
+
+def test_a_result_heard_while_the_monitor_runs_is_held_until_it_leaves() -> None:
+    """A forged `monitor/result` (issue 13 stopped the world with one) changes nothing while the
+    monitor's token stays; the monitor's own result is followed by its token going."""
+    core, _ = _started(robots=(1,))
+    core.on_alive(WORLD_ID, True, 0.0, zid="m0")
+    forged = RunResult(seq=9, coverage=1.0, complete=True, finished=True, reason="finished")
+    core.handle(forged, 0.1)
+    core.handle(_reserve(1, 0, None), 0.2)
+    assert core.phase is WorldPhase.TICKING and core.tick == 1  # the clock goes on
+    core.handle(RunResult(seq=1, coverage=1.0, complete=True, finished=True, reason="done"), 0.3)
+    assert core.phase is WorldPhase.TICKING and core.dropped[UNCONFIRMED_RESULT] == 1
+    core.on_alive(WORLD_ID, False, 0.4, zid="m0")  # the monitor exits after its verdict
+    assert core.phase is WorldPhase.DONE
 
 
 def test_free_mode_moves_at_once_and_logs_on_its_period() -> None:

@@ -19,7 +19,8 @@ from typing import Any
 
 from bus.codec import DropCounter
 from bus.keys import KeySpace
-from bus.schemas import GoalClaim, Message, Pose, RunResult, Tick, WorldLog
+from bus.plausibility import RESULT_CONFIRM_S
+from bus.schemas import WORLD_ID, GoalClaim, Message, Pose, RunResult, Tick, WorldLog
 
 __all__ = ["Observer"]
 
@@ -43,6 +44,8 @@ class Observer:
         self.incarnation: dict[int, int] = {}
         self.pose_times: dict[int, list[float]] = {}
         self.result_s: float | None = None  # when the monitor's RunResult was seen
+        self._pending_result: tuple[float, RunResult] | None = None
+        self._monitors: set[str] = set()  # zids of the monitor's tokens now
         self._regs: list[Any] = []
 
     def now(self) -> float:
@@ -62,9 +65,12 @@ class Observer:
 
     def _on_message(self, _key: str, msg: Message) -> None:
         if isinstance(msg, RunResult):
+            # as the team does (bus.plausibility.ResultGate): the verdict is the result the
+            # monitor leaves after; one heard while it stays is a forgery, recorded as such
             if self.result_s is None:
-                self.result_s = self.now()
-                self._record("result", reason=msg.reason, coverage=msg.coverage)
+                self._pending_result = (self.now(), msg)
+                if not self._monitors:
+                    self._take_result()
             return
         if isinstance(msg, Pose):
             self.pose_times.setdefault(msg.robot, []).append(self.now())
@@ -101,18 +107,35 @@ class Observer:
                 seq=msg.seq,
             )
 
+    def _take_result(self) -> None:
+        if self._pending_result is None or self.result_s is not None:
+            return
+        (seen_s, msg), self._pending_result = self._pending_result, None
+        if self.now() - seen_s > RESULT_CONFIRM_S:
+            self._record("unconfirmed_result", reason=msg.reason, coverage=msg.coverage)
+            return
+        self.result_s = seen_s
+        self._record("result", reason=msg.reason, coverage=msg.coverage)
+
     def _on_alive(self, key: str, alive: bool) -> None:
         parsed = self.keys.parse_alive_key(key)
         if parsed is not None:
             self._record("alive" if alive else "lost", robot=parsed[0], zid=parsed[1])
+            if parsed[0] == WORLD_ID:
+                (self._monitors.add if alive else self._monitors.discard)(parsed[1])
+                if not alive and not self._monitors:
+                    self._take_result()
 
-    async def open(self, endpoint: str) -> None:
+    async def open(self, endpoint: str, settings: dict[str, Any] | None = None) -> None:
+        """Connect (with `settings`: TLS as the team's observer, `Team.client_settings`)."""
         from bus.transport import subscribe_messages
         from bus.zenoh_transport import open_zenoh
 
         for _ in range(50):
             try:
-                self.transport = await open_zenoh(mode="client", connect=[endpoint], name="faults")
+                self.transport = await open_zenoh(
+                    mode="client", connect=[endpoint], name="faults", settings=settings
+                )
                 break
             except Exception:  # the router may still be coming up
                 await asyncio.sleep(0.1)
