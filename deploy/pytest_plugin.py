@@ -16,13 +16,17 @@ its fixtures are there in any test of a project that has sweepteam installed:
   running.
 
 Both fixtures are plain (synchronous) fixtures, so they work with and without pytest-asyncio,
-in ``auto`` and ``strict`` mode, and with ``filterwarnings = ["error"]``. Nothing here imports
-zenoh until a fixture is used, so collecting tests stays fast.
+in ``auto`` and ``strict`` mode, and with ``filterwarnings = ["error"]``. An ``async def`` test
+that uses one of them and that no other plugin runs (no pytest-asyncio, or its strict mode
+without a marker) is run here, on a new event loop of its own: a fresh project needs no
+configuration. Nothing here imports zenoh until a fixture is used, so collecting stays fast.
 """
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
+import inspect
 import os
 import signal
 import socket
@@ -146,6 +150,24 @@ def zenoh_router(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RouterPro
         )
     finally:
         stop_process(popen)
+
+
+OUR_FIXTURES = frozenset({"zenoh_router", "sweepteam_team_factory"})
+OTHER_RUNNERS = ("anyio", "trio")  # markers of async tests another plugin runs
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_pyfunc_call(pyfuncitem: pytest.Function) -> bool | None:
+    """Run an ``async def`` test of ours that is still a coroutine function when it is called:
+    pytest-asyncio has replaced the ones it runs by then, and pytest itself would fail it."""
+    test = pyfuncitem.obj
+    if not inspect.iscoroutinefunction(test) or not OUR_FIXTURES & set(pyfuncitem.fixturenames):
+        return None
+    if any(pyfuncitem.get_closest_marker(name) for name in OTHER_RUNNERS):
+        return None
+    kwargs = {name: pyfuncitem.funcargs[name] for name in pyfuncitem._fixtureinfo.argnames}
+    asyncio.run(test(**kwargs))
+    return True
 
 
 class TeamFactory:

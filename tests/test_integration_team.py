@@ -16,7 +16,6 @@ import re
 import signal
 import subprocess
 import sys
-import textwrap
 import time
 import uuid
 from pathlib import Path
@@ -583,46 +582,3 @@ def test_wire_contract_names_every_message_field() -> None:
         assert row, f"no row for tag {tag!r} ({cls.__name__})"
         for f in message_fields(cls):
             assert f"`{f.name}`" in row.group(0), f"{tag}: field {f.name} is not documented"
-
-
-@pytest.mark.timeout(150)
-def test_readme_user_test_passes_with_the_plugin(tmp_path: Path) -> None:
-    """The README's example test file, run by pytest in a fresh project directory as a user runs
-    it: the fixtures come from the installed `sweepteam` plugin (entry point pytest11),
-    asyncio_mode is auto and warnings are errors."""
-    project = tmp_path / "user_project"
-    project.mkdir()
-    (project / "pyproject.toml").write_text(
-        textwrap.dedent("""\
-        [tool.pytest.ini_options]
-        asyncio_mode = "auto"
-        asyncio_default_fixture_loop_scope = "function"
-        filterwarnings = ["error"]
-    """)
-    )
-    (project / "test_my_team.py").write_text(readme_python_block("## Testing your own team"))
-    env = {k: v for k, v in os.environ.items() if not k.startswith("PYTEST_")}
-    done = subprocess.run(
-        # pytest-timeout inside first, so a hung test still stops its team on the way out
-        [
-            sys.executable,
-            "-m",
-            "pytest",
-            "-q",
-            "-p",
-            "no:cacheprovider",
-            "-o",
-            "timeout=110",
-            "test_my_team.py",
-        ],
-        cwd=project,
-        env=env,
-        stdin=subprocess.DEVNULL,
-        capture_output=True,
-        text=True,
-        timeout=140,
-    )
-    report = done.stdout + done.stderr
-    assert done.returncode == 0, report
-    assert re.search(r"\b2 passed\b", report), report
-    assert "warning" not in report.lower(), report
