@@ -13,6 +13,9 @@ from agents.options import RobotOptions
 from bus.options import default_of, option
 from sim_world.world_options import parse_roster
 
+# What coverage figures and map pictures may be written as (`sim_world.render`; matplotlib).
+FIGURE_FORMATS = ("png", "svg", "pdf")
+
 
 class MonitorStartError(Exception):
     """The monitor cannot start (no world, no map, a map of another shape); one line."""

@@ -1,4 +1,5 @@
-"""Pictures of maps and coverage runs (``coverage.png``; paper Figs. 5-6).
+"""Pictures of maps and coverage runs (``coverage.png``; paper Figs. 5-6), as PNG, SVG or PDF
+(the path's suffix says which).
 
 Matplotlib's object API with the Agg canvas only (``Figure`` + ``FigureCanvasAgg``, never
 ``pyplot``): no global state is touched, no display is needed, and separate threads can render
@@ -20,10 +21,13 @@ from matplotlib import colormaps
 from matplotlib import patheffects as pe
 from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.collections import LineCollection, PatchCollection
+from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
-from matplotlib.patches import Patch, Rectangle
+from matplotlib.patches import Patch, PathPatch
+from matplotlib.path import Path as MplPath
+
+from sim_world.monitor_options import FIGURE_FORMATS
 
 RGB = tuple[float, float, float]
 
@@ -116,13 +120,15 @@ def render_coverage(
     reachable: np.ndarray | None = None,
     unknown: np.ndarray | None = None,
     title: str = "",
+    missed_label: str = "missed",
     dpi: int = 150,
 ) -> None:
     """Draw `free` (True = floor) with every robot's path, as the paper's Figs. 5 and 6.
 
-    With `covered`, covered floor is tinted and reachable floor that was missed is hatched red.
-    `reachable` defaults to the floor 4-connected to some trace's start (all floor without
-    traces); free cells outside it are drawn gray and never called missed. `unknown` marks
+    With `covered`, covered floor is tinted and reachable floor that was missed is hatched red
+    (`missed_label` in the legend: a partial run's are "not covered yet"). `reachable` defaults
+    to the floor 4-connected to some trace's start (all floor without traces); free cells
+    outside it are drawn gray, keyed "unreachable" and never called missed. `unknown` marks
     obstacle cells the map does not know: drawn pale blue, and the figure is cropped to the
     known cells' bounding box.
     """
@@ -147,9 +153,14 @@ def render_coverage(
     has_dead = any(not t.alive for t in traces)
     n_missed = 0 if missed is None else int(missed.sum())
     has_unknown = unknown is not None and bool(unknown.any())
+    n_unreachable = int((free & ~reachable).sum())
     n_keys = 2 + int(has_backtrack) + int(has_dead) + int(n_missed > 0) + int(has_unknown)
+    n_keys += int(n_unreachable > 0)
     view = _known_view(free, unknown)
-    fig, ax, scale = _new_figure(*view, title=title, legend_entries=n + n_keys + 1)
+    longest = max(len(f"{missed_label} ({n_missed})"), len(f"unreachable ({n_unreachable})"))
+    fig, ax, scale = _new_figure(
+        *view, title=title, legend_entries=n + n_keys + 1, legend_chars=longest
+    )
 
     image = _map_image(free, unknown)
     if covered is not None:
@@ -178,8 +189,15 @@ def render_coverage(
             )
         )
     handles += _key_handles(
-        scale, has_backtrack=has_backtrack, has_dead=has_dead, n_missed=n_missed
+        scale,
+        has_backtrack=has_backtrack,
+        has_dead=has_dead,
+        n_missed=n_missed,
+        missed_label=missed_label,
     )
+    if n_unreachable:
+        label = f"unreachable ({n_unreachable})"
+        handles.append(Patch(facecolor=UNREACHABLE_RGB, edgecolor="none", label=label))
     if has_unknown:
         handles.append(Patch(facecolor=UNKNOWN_RGB, edgecolor="none", label="unknown"))
     _add_legend(fig, ax, handles, scale)
@@ -240,21 +258,22 @@ def _new_figure(
     *,
     title: str,
     legend_entries: int,
+    legend_chars: int = 0,
 ) -> tuple[Figure, Axes, _Scale]:
     """A figure sized in inches: the map's rows x cols cells from (row0, col0), a legend column
     on the right, a title on top."""
     margin = 0.12
     title_in = 0.0 if not title else 0.16 + 0.2 * (title.count("\n") + 1)
     scale = _Scale.for_map(rows, cols)
-    legend_w, _ = _legend_size(legend_entries, scale)
+    legend_w, _ = _legend_size(legend_entries, scale, legend_chars)
     # Shrink the map until the whole figure fits in MAX_FIGURE_IN.
     room_w = MAX_FIGURE_IN - 2 * margin - legend_w
     room_h = MAX_FIGURE_IN - 2 * margin - title_in
     if scale.map_w_in > room_w or scale.map_h_in > room_h:
         fit = min(room_w / scale.map_w_in, room_h / scale.map_h_in)
         scale = _Scale.for_map(rows, cols, max_map_in=max(scale.map_w_in, scale.map_h_in) * fit)
-        legend_w, _ = _legend_size(legend_entries, scale)
-    _, legend_h = _legend_size(legend_entries, scale)
+        legend_w, _ = _legend_size(legend_entries, scale, legend_chars)
+    _, legend_h = _legend_size(legend_entries, scale, legend_chars)
     fig_w = 2 * margin + scale.map_w_in + legend_w
     fig_h = 2 * margin + title_in + max(scale.map_h_in, legend_h if legend_entries else 0.0)
     fig = Figure(figsize=(fig_w, fig_h), facecolor="white")
@@ -328,13 +347,27 @@ def _draw_image(ax: Axes, image: np.ndarray, scale: _Scale) -> None:
 
 
 def _draw_hatch(ax: Axes, missed: np.ndarray, scale: _Scale) -> None:
-    """Hatch missed cells; one rectangle per horizontal run keeps big failures cheap."""
-    rects = [Rectangle((c0 - 0.5, r - 0.5), c1 - c0, 1.0) for r, c0, c1 in _row_runs(missed)]
-    hatch = PatchCollection(
-        rects, facecolor="none", edgecolor=MISSED_HATCH_RGB, linewidth=0.0, hatch="////", zorder=1.5
+    """Hatch missed cells: one patch whose path is a rectangle per horizontal run, so the hatch
+    is drawn once (a patch per run costs ~5 ms each: a partial run on a maze has thousands)."""
+    runs = _row_runs(missed)
+    verts = np.empty((len(runs), 5, 2))
+    for i, (r, c0, c1) in enumerate(runs):
+        x0, x1, y0, y1 = c0 - 0.5, c1 - 0.5, r - 0.5, r + 0.5
+        verts[i] = ((x0, y0), (x1, y0), (x1, y1), (x0, y1), (x0, y0))
+    codes = np.tile(
+        [MplPath.MOVETO, MplPath.LINETO, MplPath.LINETO, MplPath.LINETO, MplPath.CLOSEPOLY],
+        len(runs),
+    )
+    hatch = PathPatch(
+        MplPath(verts.reshape(-1, 2), codes),
+        facecolor="none",
+        edgecolor=MISSED_HATCH_RGB,
+        linewidth=0.0,
+        hatch="////",
+        zorder=1.5,
     )
     hatch.set_hatch_linewidth(_clamp(scale.line_w * 0.5, 0.4, 0.8))
-    ax.add_collection(hatch)
+    ax.add_artist(hatch)  # not add_patch: the limits are set, and it walks every vertex
 
 
 def _draw_trace(
@@ -425,7 +458,7 @@ def _label(
 
 
 def _key_handles(
-    scale: _Scale, *, has_backtrack: bool, has_dead: bool, n_missed: int
+    scale: _Scale, *, has_backtrack: bool, has_dead: bool, n_missed: int, missed_label: str
 ) -> list[Line2D | Patch]:
     gray = (0.35, 0.35, 0.35)
     lw = max(scale.line_w, 1.2)
@@ -459,13 +492,18 @@ def _key_handles(
                 edgecolor=MISSED_HATCH_RGB,
                 hatch="////",
                 lw=0.0,
-                label=f"missed ({n_missed})",
+                label=f"{missed_label} ({n_missed})",
             )
         )
     return keys
 
 
-def _legend_size(entries: int, scale: _Scale) -> tuple[float, float]:
+def _legend_col_in(chars: int) -> float:
+    """A legend column's width in inches: its handle and a label of `chars` 7 pt characters."""
+    return max(1.15, 0.3 + 0.058 * chars)
+
+
+def _legend_size(entries: int, scale: _Scale, chars: int = 0) -> tuple[float, float]:
     """(width, height) in inches of the legend column for `entries` rows, split in columns."""
     if entries == 0:
         return 0.0, 0.0
@@ -473,12 +511,13 @@ def _legend_size(entries: int, scale: _Scale) -> tuple[float, float]:
     per_col = max(int((max(scale.map_h_in, 3.0) - 0.25) / row_in), 1)
     ncol = math.ceil(entries / per_col)
     rows = math.ceil(entries / ncol)
-    return 0.15 + 1.15 * ncol, 0.25 + rows * row_in
+    return 0.15 + _legend_col_in(chars) * ncol, 0.25 + rows * row_in
 
 
 def _add_legend(fig: Figure, ax: Axes, handles: list[Line2D | Patch], scale: _Scale) -> None:
-    w, _ = _legend_size(len(handles), scale)
-    ncol = max(round((w - 0.15) / 1.15), 1)
+    chars = max(len(str(h.get_label())) for h in handles)
+    w, _ = _legend_size(len(handles), scale, chars)
+    ncol = max(round((w - 0.15) / _legend_col_in(chars)), 1)
     fig_w = fig.get_figwidth()
     left = ax.get_position().x1 + 0.1 / fig_w
     fig.legend(
@@ -499,12 +538,17 @@ def _add_legend(fig: Figure, ax: Axes, handles: list[Line2D | Patch], scale: _Sc
 def _save(fig: Figure, path: str | os.PathLike[str], dpi: int) -> None:
     if dpi <= 0:
         raise ValueError(f"dpi must be positive, got {dpi}")
-    fig.savefig(
-        os.fspath(path),
-        dpi=dpi,
-        facecolor="white",
-        metadata={"Software": f"sweepteam (matplotlib {matplotlib.__version__})"},
-    )
+    fmt = os.path.splitext(os.fspath(path))[1].lstrip(".").lower()
+    if fmt not in FIGURE_FORMATS:
+        raise ValueError(f"a figure is {', '.join(FIGURE_FORMATS)}, not {os.fspath(path)!r}")
+    software = f"sweepteam (matplotlib {matplotlib.__version__})"
+    # Each format names its metadata differently; no dates, so that a run's figure is its own.
+    metadata = {
+        "png": {"Software": software},
+        "svg": {"Creator": software, "Date": None},
+        "pdf": {"Creator": software, "Producer": software, "CreationDate": None},
+    }[fmt]
+    fig.savefig(os.fspath(path), dpi=dpi, facecolor="white", format=fmt, metadata=metadata)
 
 
 # --- pure helpers --------------------------------------------------------------------------

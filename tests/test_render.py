@@ -1,17 +1,17 @@
-"""coverage.png / map pictures (sim_world.render) and the progress line (sim_world.progress)."""
+"""coverage.png / map pictures (sim_world.render): PNG, SVG and PDF, and their legends."""
 
 from __future__ import annotations
 
-import io
 import subprocess
 import sys
+import xml.etree.ElementTree as ET
 from pathlib import Path
 
+import matplotlib
 import numpy as np
 import pytest
 from PIL import Image
 
-from sim_world.progress import Progress
 from sim_world.render import RobotTrace, render_coverage, render_map, robot_colors
 
 # 10 rows x 20 cols: a wall all round, one block at rows 2-3 / cols 3-4 (upper left, so a flipped
@@ -197,53 +197,52 @@ def test_render_does_not_import_pyplot() -> None:
     assert subprocess.run([sys.executable, "-c", code], cwd=root).returncode == 0
 
 
-class FakeTTY(io.StringIO):
-    def isatty(self) -> bool:
-        return True
+def _svg_texts(path: Path) -> list[str]:
+    return [t.text or "" for t in ET.parse(path).iter("{http://www.w3.org/2000/svg}text")]
 
 
-class FakeClock:
-    def __init__(self) -> None:
-        self.now = 0.0
-
-    def __call__(self) -> float:
-        return self.now
-
-
-def test_progress_is_silent_off_a_terminal() -> None:
-    stream = io.StringIO()
-    with Progress(100, label="sim", stream=stream) as p:
-        for i in range(100):
-            p.update(i + 1, tick=i)
-    assert stream.getvalue() == ""
+def _legend_svg(tmp_path: Path, free: np.ndarray, **kwargs: object) -> list[str]:
+    """The texts of an SVG coverage figure, drawn with text kept as text (not as paths)."""
+    out = tmp_path / "coverage.svg"
+    with matplotlib.rc_context({"svg.fonttype": "none"}):
+        render_coverage(out, free, two_robot_traces(free), **kwargs)  # type: ignore[arg-type]
+    return _svg_texts(out)
 
 
-def test_progress_on_a_terminal_shows_percent_and_ends_the_line() -> None:
-    stream = FakeTTY()
-    with Progress(200, label="sim", stream=stream) as p:
-        p.update(50, tick=512, robots=4)
-    text = stream.getvalue()
-    assert text.startswith("\r")
-    assert "sim" in text and "25.0%" in text and "tick=512 robots=4" in text
-    assert text.endswith("\n") and text.count("\n") == 1
+def test_unreachable_floor_has_a_legend_entry(tmp_path: Path) -> None:
+    free = parse(MAP)
+    assert not any("unreachable" in t for t in _legend_svg(tmp_path, free, covered=free))
+    free[1:9, 17] = False  # wall off column 18: 8 free cells no start reaches
+    texts = _legend_svg(tmp_path, free, covered=free)
+    assert "unreachable (8)" in texts, texts
+    assert not any(t.startswith("missed") for t in texts)
 
 
-def test_progress_redraws_at_most_ten_times_a_second() -> None:
-    stream, clock = FakeTTY(), FakeClock()
-    p = Progress(1000, label="sim", stream=stream, clock=clock)
-    for i in range(1000):
-        clock.now = i * 0.001  # 1000 updates in one second
-        p.update(i + 1)
-    p.close()
-    draws = stream.getvalue().count("\r")
-    assert 2 <= draws <= 12
-    assert "100.0%" in stream.getvalue().rsplit("\r", 1)[-1]  # close draws the final state
-    p.close()  # idempotent
-    assert stream.getvalue().count("\n") == 1
+def test_a_partial_runs_uncovered_floor_is_not_called_missed(tmp_path: Path) -> None:
+    free = parse(MAP)
+    covered = free.copy()
+    covered[4:6, 8:12] = False
+    texts = _legend_svg(tmp_path, free, covered=covered, missed_label="not covered yet")
+    assert "not covered yet (8)" in texts and not any(t.startswith("missed") for t in texts)
+    assert "missed (8)" in _legend_svg(tmp_path, free, covered=covered)
 
 
-def test_progress_forced_off_on_a_terminal() -> None:
-    stream = FakeTTY()
-    with Progress(10, label="sim", stream=stream, enabled=False) as p:
-        p.update(10)
-    assert stream.getvalue() == ""
+@pytest.mark.parametrize(("suffix", "magic"), [(".svg", b"<?xml"), (".pdf", b"%PDF-")])
+def test_figures_as_svg_and_pdf(tmp_path: Path, suffix: str, magic: bytes) -> None:
+    free = parse(MAP)
+    covered = free.copy()
+    covered[4:6, 8:12] = False
+    out = tmp_path / f"coverage{suffix}"
+    render_coverage(out, free, two_robot_traces(free), covered=covered, title="a run")
+    render_map(tmp_path / f"map{suffix}", free, title="a map")
+    for path in (out, tmp_path / f"map{suffix}"):
+        data = path.read_bytes()
+        assert data.startswith(magic), data[:20]
+        assert b"CreationDate" not in data  # no date: the same run draws the same file
+    if suffix == ".svg":
+        assert ET.parse(out).getroot().tag == "{http://www.w3.org/2000/svg}svg"
+
+
+def test_a_figure_in_another_format_is_an_error(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="png, svg, pdf"):
+        render_map(tmp_path / "map.gif", parse(MAP))
