@@ -152,7 +152,7 @@ def run_sim_cases(
     # Longest first (a rough cost model: cells x ticks), so two workers finish together.
     order = sorted(range(len(cases)), key=lambda i: -_cost_guess(cases[i]))
     with (
-        Progress(len(cases), label=label, enabled=progress) as bar,
+        Progress(len(cases), label=label, unit="runs", enabled=progress) as bar,
         ProcessPoolExecutor(
             max_workers=max(workers, 1), mp_context=context, max_tasks_per_child=1
         ) as pool,

@@ -23,6 +23,7 @@ from deploy.checker_rules import (
     Violation,
     check_events,
 )
+from sim_world.monitor_states import INTERRUPTED
 
 __all__ = [
     "DEFAULT_WINDOW_TICKS",
@@ -156,6 +157,8 @@ def format_report(report: CheckReport) -> str:
     for name in INVARIANTS:
         n = report.count(name)
         status = "ok  " if n == 0 else "FAIL"
+        if name == "coverage" and f.get("verdict") == INTERRUPTED:
+            status = "n/a "  # a partial run: see the note
         lines.append(f"  {status} {_TITLES[name]:<26} {n:>3} violations  {detail[name]}".rstrip())
         for v in [v for v in report.violations if v.invariant == name][:_EXAMPLES]:
             where = f"tick {v.tick}: " if v.tick is not None else ""

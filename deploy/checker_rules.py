@@ -30,6 +30,7 @@ loaded, for the obstacle and coverage checks):
     Every reachable cell is covered or explained: `result.json`'s ``coverage`` is 1.0, or each
     cell the replay did not cover is unreachable for the survivors (cut off by dead robots'
     bodies, or no robot survived). Cells no start can reach are not counted (``unreachable``).
+    A run whose verdict is ``interrupted`` (a signal stopped it) is not judged on coverage.
 
 World refusals (``collisions`` in `result.json`) are reported, not judged: the world refusing
 a move is the last line of defence working; `sweepteam faults` demands zero separately.
@@ -54,6 +55,7 @@ import numpy as np
 from agents.core.grid import Cell
 from deploy.checker_claims import ClaimTracker
 from deploy.checker_coverage import judge_coverage
+from sim_world.monitor_states import INTERRUPTED
 
 DEFAULT_WINDOW_TICKS = 3
 INVARIANTS = ("collision", "swap", "ungranted", "double_goal", "coverage", "authority")
@@ -391,7 +393,10 @@ def check_events(
     coverage_facts, uncovered = judge_coverage(
         result, free, starts, ends, alive_at_end, positions, covered, report.notes
     )
-    if uncovered is not None:
+    if uncovered is not None and result.get("verdict") == INTERRUPTED:
+        # A partial run (Ctrl-C, SIGTERM): the team never had the time to cover the rest.
+        report.notes.append(f"coverage: not judged, the run was interrupted ({uncovered})")
+    elif uncovered is not None:
         violations.append(
             Violation("coverage", None, tuple(coverage_facts["survivors"]), uncovered)
         )

@@ -15,6 +15,14 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from deploy import export_mcap
+from deploy.cli_output import (
+    EXIT_INTERRUPTED,
+    INTERRUPTED,
+    TIMEOUT,
+    SimStop,
+    note_cut_short,
+    print_summary,
+)
 from deploy.cli_parser import NODE_COMMANDS, UsageError, build_parser
 from deploy.errors import ConfigError, LaunchError
 from deploy.scenario import ScenarioError, build_scenario
@@ -133,7 +141,9 @@ def _cmd_maps(args: argparse.Namespace) -> int:
 
 
 def _cmd_sim(args: argparse.Namespace) -> int:
+    from sim_world.maps import reachable_mask
     from sim_world.progress import Progress
+    from sim_world.render import coverage_title
     from sim_world.simulator import SimOptions, simulate, write_outputs
 
     scenario = _scenario(args)
@@ -141,6 +151,8 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         raise UsageError(
             f"sweepteam sim: error: --max-ticks must be at least 1, got {args.max_ticks}"
         )
+    if args.timeout is not None and not args.timeout > 0:
+        raise UsageError(f"sweepteam sim: error: --timeout must be positive, got {args.timeout}")
     out = args.out if args.out is not None else Path("out") / scenario.grid_map.name
     options = SimOptions(
         seed=args.seed,
@@ -149,30 +161,49 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         max_ticks=args.max_ticks,
         placement=scenario.placement,
     )
-    free_cells = scenario.grid_map.free_cells
+    reachable = reachable_mask(scenario.grid_map.free, list(scenario.starts))
     label = f"{scenario.grid_map.name} x{scenario.robots}"
-    with Progress(free_cells, label=label, enabled=False if args.quiet else None) as progress:
+    bar = Progress(int(reachable.sum()), label=label, unit="cells", enabled=_progress(args))
+
+    def on_tick(tick: int, monitor) -> None:
+        if bar.enabled and tick % 16 == 0:
+            bar.update(int((monitor.covered & reachable).sum()), tick=tick)
+
+    with bar, SimStop(args.timeout) as stop:
         outcome = simulate(
             scenario.grid_map,
             list(scenario.starts),
             options,
-            on_tick=lambda tick, monitor: (
-                progress.update(int(monitor.covered.sum()), tick=tick) if tick % 16 == 0 else None
-            ),
+            on_tick=on_tick,
+            interrupt=stop.verdict,
             wall_clock=time.perf_counter,
         )
+        result = outcome.result
+        bar.finish(result["covered_cells"], result["reachable_cells"])
     write_outputs(
         outcome,
         out,
         free=scenario.grid_map.free,
         unknown=scenario.grid_map.unknown,
-        title=_title(outcome.result),
+        title=coverage_title(result),
+        figure_format=args.format,
     )
-    if not args.quiet:
-        print(_summary(outcome.result, out))
+    print_summary(result, out, as_json=args.json, quiet=args.quiet)
+    if result["verdict"] in (INTERRUPTED, TIMEOUT):
+        note_cut_short("sim", result, out)
+    code = EXIT_COMPLETE if outcome.complete else EXIT_INCOMPLETE
     return export_mcap.record_run(
-        out, args.record, EXIT_COMPLETE if outcome.complete else EXIT_INCOMPLETE
+        out, args.record, EXIT_INTERRUPTED if result["verdict"] == INTERRUPTED else code
     )
+
+
+def _progress(args: argparse.Namespace) -> bool | None:
+    """The bar: forced on with --progress, off with --quiet or --json, else on a terminal."""
+    if args.progress and args.quiet:
+        raise UsageError(f"sweepteam {args.command}: error: --progress and --quiet contradict")
+    if args.progress:
+        return True
+    return False if args.quiet or args.json else None
 
 
 def _scenario(args: argparse.Namespace):
@@ -184,34 +215,6 @@ def _scenario(args: argparse.Namespace):
         seed=args.seed,
         cell_size_m=args.cell_size,
         starts_from=args.starts_from,
-    )
-
-
-def _title(result: dict) -> str:
-    if "cell_size_m" in result:  # a map with a scale: lengths in metres
-        lengths = ", ".join(f"{r['path_length_m']:.1f}" for r in result["robots"])
-        lengths += f" m ({result['cell_size_m']:g} m cells)"
-    else:
-        lengths = ", ".join(f"{r['path_length']:.1f}" for r in result["robots"])
-    return (
-        f"{result['map']}: {len(result['robots'])} robots, "
-        f"coverage {100 * result['coverage']:.1f}%, path lengths {lengths}"
-    )
-
-
-def _summary(result: dict, out: Path) -> str:
-    metres = f"paths {result['total_path_length_m']:g} m, " if "cell_size_m" in result else ""
-    return (
-        f"{result['map']}: coverage {100 * result['coverage']:.1f}% "
-        f"({result['covered_cells']}/{result['reachable_cells']} cells), "
-        f"overlap {result['overlap']:.3f}, makespan {result['makespan']} steps, {metres}"
-        f"{result['collisions']} collisions, {result['wall_time_s']:.2f} s"
-        + (
-            f", absent robots {', '.join(map(str, result['absent']))}"
-            if result.get("absent")
-            else ""
-        )
-        + f" -> {out}"
     )
 
 
@@ -248,19 +251,24 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
         raise UsageError(
             f"sweepteam experiment: error: --workers must be at least 1, got {args.workers}"
         )
-    progress = False if args.quiet else None
+    progress = False if args.quiet or args.json else None
     try:
         if args.experiment == "paper":
             report = run_paper(
                 args.out, seed=args.seed, runs=args.runs, workers=args.workers, progress=progress
             )
             runs = [report.fig5, *report.fig7, report.strict]
-            if not args.quiet:
+            incomplete = sum(1 for r in runs if r["coverage"] < 1.0)
+            if args.json:
+                doc = {"experiment": "paper", "runs": len(runs), "incomplete": incomplete}
+                doc |= {"wall_time_s": report.wall_time_s, "report": str(args.out / "paper.md")}
+                print(json.dumps(doc, separators=(",", ":")))
+            elif not args.quiet:
                 print(
                     f"paper: {len(runs)} runs in {report.wall_time_s:.1f} s -> "
                     f"{args.out / 'paper.md'}"
                 )
-            return EXIT_COMPLETE if all(r["coverage"] >= 1.0 for r in runs) else EXIT_INCOMPLETE
+            return EXIT_INCOMPLETE if incomplete else EXIT_COMPLETE
         strategies = (
             known_strategies()
             if args.strategies is None
@@ -278,10 +286,14 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     except ExperimentError as err:
         print(f"sweepteam experiment {args.experiment}: error: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    if not args.quiet:
-        incomplete = sum(1 for r in rows if r["coverage"] < 1.0)
+    incomplete = sum(1 for r in rows if r["coverage"] < 1.0)
+    if args.json:
+        doc = {"experiment": "sweep", "runs": len(rows), "incomplete": incomplete}
+        doc |= {"summary": str(args.out / "summary.md"), "runs_csv": str(args.out / "runs.csv")}
+        print(json.dumps(doc, separators=(",", ":")))
+    elif not args.quiet:
         print(f"sweep: {len(rows)} runs ({incomplete} incomplete) -> {args.out / 'summary.md'}")
-    return EXIT_COMPLETE if all(r["coverage"] >= 1.0 for r in rows) else EXIT_INCOMPLETE
+    return EXIT_INCOMPLETE if incomplete else EXIT_COMPLETE
 
 
 def _lean_robots() -> None:
@@ -318,13 +330,15 @@ def _cmd_run(args: argparse.Namespace) -> int:
         security=args.security,
         restart=RestartPolicy(args.restart),
         join_timeout_s=args.join_timeout,
+        figure_format=args.format,
     )
     if args.namespace:
         config.namespace = args.namespace
     view = _view_address(args.view)
-    return export_mcap.record_run(
-        out, args.record, asyncio.run(_run_team(Team(config), quiet=args.quiet, view=view))
+    run = _run_team(
+        Team(config), quiet=args.quiet, as_json=args.json, progress=_progress(args), view=view
     )
+    return export_mcap.record_run(out, args.record, asyncio.run(run))
 
 
 def _cmd_lab(args: argparse.Namespace) -> int:
@@ -374,58 +388,91 @@ def _view_address(text: str | None) -> tuple[str, int] | None:
 
 
 async def _run_team(
-    team, *, quiet: bool, view: tuple[str, int] | None = None, command: str = "run"
+    team,
+    *,
+    quiet: bool,
+    as_json: bool = False,
+    progress: bool | None = None,
+    view: tuple[str, int] | None = None,
+    command: str = "run",
 ) -> int:
     import asyncio
     import signal
 
+    from sim_world.maps import reachable_mask
     from sim_world.progress import Progress
 
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         loop.add_signal_handler(sig, stop.set)
-    free_cells = team.config.scenario.grid_map.free_cells
-    label = (
-        f"{team.config.scenario.grid_map.name} x{team.config.scenario.robots} ({team.config.mode})"
-    )
-    page = None
+    scenario = team.config.scenario
+    reachable = int(reachable_mask(scenario.grid_map.free, list(scenario.starts)).sum())
+    label = f"{scenario.grid_map.name} x{scenario.robots} ({team.config.mode})"
+    started = time.time()
+    page = outcome = None
     try:
         await team.start()
         if view is not None:
             from deploy.view.command import open_team_view
 
             page = await open_team_view(team, host=view[0], port=view[1])
-            print(f"view: {page.url} (live: {team.config.namespace})", flush=True)
-        with Progress(free_cells, label=label, enabled=False if quiet else None) as progress:
+            print(
+                f"view: {page.url} (live: {team.config.namespace})",
+                file=sys.stderr if as_json else sys.stdout,
+                flush=True,
+            )
+        with Progress(reachable, label=label, unit="cells", enabled=progress) as bar:
             deadline = loop.time() + team.config.timeout_s + 15.0
             while not team.over and not stop.is_set() and loop.time() < deadline:
-                progress.update(int(team.coverage * free_cells))
+                bar.update(int(team.coverage * reachable))
                 await asyncio.sleep(0.1)
+            if team.over and not stop.is_set():
+                outcome = await team.wait_done(timeout_s=1.0)
+                if outcome.result:
+                    bar.finish(outcome.result["covered_cells"], outcome.result["reachable_cells"])
         if stop.is_set():
             print(f"sweepteam {command}: interrupted; stopping the team", file=sys.stderr)
-            return 130
-        if not team.over:
+        elif outcome is None:
             print(
                 f"sweepteam {command}: the monitor gave no verdict in time; stopping the team",
                 file=sys.stderr,
             )
-            return EXIT_INCOMPLETE
-        outcome = await team.wait_done(timeout_s=1.0)
     finally:
         if page is not None:  # after a signal, no verdict is coming
             await page.close(verdict_wait_s=0.0 if stop.is_set() else 1.5)
-        await team.close()
-    if outcome.result.get("verdict") == MONITOR_LOST:
-        print(f"sweepteam run: {MONITOR_LOST}: {outcome.result['note']}", file=sys.stderr)
-    elif outcome.result and not quiet:
-        print(_summary(outcome.result, team.out_dir))
-    elif not outcome.result:
+        await team.close()  # a monitor stopped by it writes the partial result first
+    result = outcome.result if outcome is not None else _result_since(team.out_dir, started)
+    if not result:
         print(
             f"sweepteam {command}: no result; see the logs in {team.out_dir / 'logs'}",
             file=sys.stderr,
         )
+        return EXIT_INTERRUPTED if stop.is_set() else EXIT_INCOMPLETE
+    if result.get("verdict") == MONITOR_LOST:
+        print(f"sweepteam {command}: {MONITOR_LOST}: {result.get('note')}", file=sys.stderr)
+        if as_json:
+            print_summary(result, team.out_dir, as_json=True, quiet=quiet)
+    else:
+        print_summary(result, team.out_dir, as_json=as_json, quiet=quiet)
+    if result.get("verdict") in (INTERRUPTED, TIMEOUT):
+        note_cut_short(command, result, team.out_dir)
+    if stop.is_set():
+        return EXIT_INTERRUPTED
+    if outcome is None:
+        return EXIT_INCOMPLETE
     return EXIT_COMPLETE if outcome.exit_code == 0 and outcome.complete else EXIT_INCOMPLETE
+
+
+def _result_since(out: Path, started: float) -> dict:
+    """OUT/result.json if this run's monitor wrote it (not a run's before it), else {}."""
+    path = out / "result.json"
+    try:
+        if path.stat().st_mtime < started:
+            return {}
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
 
 
 def _cmd_check(args: argparse.Namespace) -> int:
@@ -439,7 +486,9 @@ def _cmd_check(args: argparse.Namespace) -> int:
     except CheckerError as err:
         print(f"sweepteam check: error: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    print(json.dumps(report.as_dict(), indent=2) if args.json else format_report(report))
+    print(
+        json.dumps(report.as_dict(), separators=(",", ":")) if args.json else format_report(report)
+    )
     return EXIT_COMPLETE if report.ok else EXIT_INCOMPLETE
 
 

@@ -7,6 +7,7 @@ that belong to a role come from its options class, never restated here.
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 from pathlib import Path
 
 from agents.core.backtracking import CORNER_RULES
@@ -16,13 +17,21 @@ from bus.options import default_of
 from deploy import export_mcap
 from deploy.scenario import PLACEMENTS
 from deploy.supervisor import RESTART_POLICIES
-from sim_world.monitor_options import MonitorOptions
+from sim_world.monitor_options import FIGURE_FORMATS, MonitorOptions
 
 MODES = (LOCKSTEP, FREE)
 DESCRIPTION = (
     "Online complete coverage of an unknown floor by a team of robots: in one process (sim)"
     " or as real processes over Eclipse Zenoh (run, or router/world/monitor/robot by hand)."
 )
+
+
+def package_version() -> str:
+    """The installed package's version (pyproject.toml's), or "unknown" from a bare checkout."""
+    try:
+        return importlib.metadata.version("sweepteam")
+    except importlib.metadata.PackageNotFoundError:
+        return "unknown"
 
 
 class UsageError(Exception):
@@ -68,6 +77,26 @@ def _add_scenario_flags(p: argparse.ArgumentParser) -> None:
     export_mcap.add_record_flag(p)
 
 
+def _add_output_flags(p: argparse.ArgumentParser) -> None:
+    """sim and run: what they print and draw."""
+    p.add_argument("--quiet", action="store_true", help="no progress and no summary line")
+    p.add_argument(
+        "--json",
+        action="store_true",
+        help="print the summary as one JSON line on stdout, and nothing else there",
+    )
+    p.add_argument(
+        "--progress",
+        action="store_true",
+        help="draw the progress bar even when stderr is not a terminal (a line every 5 s)",
+    )
+    _add_format_flag(p, "the coverage figure: OUT/coverage.FORMAT")
+
+
+def _add_format_flag(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("--format", choices=FIGURE_FORMATS, default="png", help=f"{what} (default png)")
+
+
 def _add_cell_size_flag(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--cell-size",
@@ -82,6 +111,7 @@ def _add_cell_size_flag(p: argparse.ArgumentParser) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="sweepteam", description=DESCRIPTION)
+    parser.add_argument("--version", action="version", version=f"sweepteam {package_version()}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     p = sub.add_parser("maps", help="list the built-in and shipped real maps")
@@ -93,11 +123,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--map", default=None, help="with --render: draw this map (a name or a file)")
     _add_cell_size_flag(p)
-    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    _add_format_flag(p, "with --render: the pictures' format, DIR/<name>.FORMAT")
+    p.add_argument("--json", action="store_true", help="print JSON (one line) instead of a table")
 
     p = sub.add_parser("sim", help="run a whole team in one process (deterministic, no bus)")
     _add_scenario_flags(p)
-    p.add_argument("--quiet", action="store_true", help="no progress and no summary line")
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=None,
+        metavar="S",
+        help="stop after this many seconds, with a partial result (verdict timeout)",
+    )
+    _add_output_flags(p)
 
     p = sub.add_parser("run", help="a whole team as separate processes over Zenoh on this machine")
     _add_scenario_flags(p)
@@ -141,7 +179,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="a robot not joined this long after the start is reported absent and the team "
         "finishes without it (default %(default)g)",
     )
-    p.add_argument("--quiet", action="store_true", help="no progress and no summary line")
+    _add_output_flags(p)
     p.add_argument(
         "--view",
         nargs="?",
@@ -164,7 +202,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="longest a goal may be held by two live robots (default 3 ticks)",
     )
-    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.add_argument("--json", action="store_true", help="print the report as one JSON line")
     export_mcap.add_export_parser(sub)
 
     p = sub.add_parser("faults", help="fault-injection experiments on real processes (report.md)")
@@ -289,6 +327,7 @@ def _add_experiment_parser(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--runs", type=int, default=10, help="random placements in Fig. 7 (10)")
     q.add_argument("--workers", type=int, default=2, help="simulations run at a time")
     q.add_argument("--quiet", action="store_true", help="no progress and no summary line")
+    q.add_argument("--json", action="store_true", help="print the summary as one JSON line")
     q = exp.add_parser("sweep", help="every (map, team size, seed, strategy): runs.csv, plots")
     q.add_argument(
         "--maps",
@@ -323,6 +362,7 @@ def _add_experiment_parser(sub: argparse._SubParsersAction) -> None:
     )
     q.add_argument("--workers", type=int, default=2, help="simulations run at a time")
     q.add_argument("--quiet", action="store_true", help="no progress and no summary line")
+    q.add_argument("--json", action="store_true", help="print the summary as one JSON line")
 
 
 NODE_COMMANDS = {

@@ -92,7 +92,7 @@ def run_specs(
     results: list[dict[str, Any] | None] = [None] * len(specs)
     if not specs:
         return []
-    with Progress(len(specs), label=label, enabled=progress) as bar:
+    with Progress(len(specs), label=label, unit="runs", enabled=progress) as bar:
         if workers <= 1:
             for i, spec in enumerate(specs):
                 results[i] = run_spec(spec)

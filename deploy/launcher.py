@@ -48,6 +48,9 @@ from sim_world.world_core import WorldOptions
 from sim_world.world_node import MAX_LOCKSTEP_TEAM
 
 STOP_GRACE_S = 2.0
+# A monitor stopped mid-run writes the partial result first: coverage.png of a large map takes
+# a few seconds to draw.
+MONITOR_STOP_GRACE_S = 15.0
 
 
 def check_listen(endpoint: str, security: str = "none") -> str:
@@ -139,6 +142,7 @@ class TeamConfig:
     # a robot not joined this long after the world answered the monitor is absent (the world
     # also starts a lockstep clock without it by then)
     join_timeout_s: float = default_of(MonitorOptions, "join_timeout_s")
+    figure_format: str = "png"  # the monitor's coverage.<format>
 
     def __post_init__(self) -> None:
         if self.security not in ("none", "mtls"):
@@ -282,6 +286,7 @@ class Team:
             quiet=True,
             timeout_s=c.timeout_s or 0.0,
             join_timeout_s=c.join_timeout_s,
+            figure_format=c.figure_format,
         )
         monitor = [
             c.python,
@@ -541,16 +546,20 @@ class Team:
             await asyncio.to_thread(self.stop_all)
             self.ensure_result()  # a monitor that died as it was stopped
 
-    def stop_all(self, grace_s: float = STOP_GRACE_S) -> None:
-        """SIGCONT + SIGTERM to every process we started; SIGKILL to what is left after grace_s."""
+    def stop_all(
+        self, grace_s: float = STOP_GRACE_S, monitor_grace_s: float = MONITOR_STOP_GRACE_S
+    ) -> None:
+        """SIGCONT + SIGTERM to every process we started; SIGKILL to what is left after grace_s
+        (the monitor: after monitor_grace_s, once it has written its result files)."""
         live = [p for p in self.processes if p.popen is not None and p.returncode() is None]
         for p in reversed(live):  # robots first, router last
             with contextlib.suppress(ProcessLookupError):
                 os.kill(p.pid, signal.SIGCONT)  # type: ignore[arg-type]
                 os.kill(p.pid, signal.SIGTERM)  # type: ignore[arg-type]
-        deadline = time.monotonic() + grace_s
-        for p in live:
-            remaining = max(0.0, deadline - time.monotonic())
+        start = time.monotonic()
+        for p in sorted(live, key=lambda p: p.role == "monitor"):  # the monitor last
+            grace = max(grace_s, monitor_grace_s) if p.role == "monitor" else grace_s
+            remaining = max(0.0, start + grace - time.monotonic())
             try:
                 p.popen.wait(remaining)  # type: ignore[union-attr]
             except subprocess.TimeoutExpired:

@@ -17,9 +17,11 @@ def run_maps(args: argparse.Namespace) -> int:
 
     if args.map is not None or args.cell_size is not None:
         return render_one_map(args)
+    if args.format != "png" and args.render is None:
+        raise ScenarioError("maps: --format goes with --render DIR")
     maps = describe_builtin_maps()
     if args.json:
-        print(json.dumps(maps, indent=2))
+        print(json.dumps(maps, separators=(",", ":")))
     else:
         print(f"{'name':<10} {'size':>9} {'free cells':>10}  description")
         for m in maps:
@@ -34,12 +36,13 @@ def run_maps(args: argparse.Namespace) -> int:
 
         args.render.mkdir(parents=True, exist_ok=True)
         for m in maps:
-            render_map(args.render / f"{m['name']}.png", load_map(m["name"]).free, title=m["name"])
+            picture = args.render / f"{m['name']}.{args.format}"
+            render_map(picture, load_map(m["name"]).free, title=m["name"])
     return 0
 
 
 def render_one_map(args: argparse.Namespace) -> int:
-    """`maps --render OUT --map FILE [--cell-size M]`: OUT/<name>.png of a user's map."""
+    """`maps --render OUT --map FILE [--cell-size M]`: OUT/<name>.<format> of a user's map."""
     from sim_world.maps import MapError, load_map
     from sim_world.render import render_map
 
@@ -50,7 +53,7 @@ def render_one_map(args: argparse.Namespace) -> int:
     except MapError as err:
         raise ScenarioError(str(err)) from None
     args.render.mkdir(parents=True, exist_ok=True)
-    out = args.render / f"{grid.name}.png"
+    out = args.render / f"{grid.name}.{args.format}"
     scale = "" if grid.cell_size_m is None else f", {grid.cell_size_m:g} m cells"
     title = f"{grid.name}: {grid.rows}x{grid.cols}{scale}, {grid.free_cells} free cells"
     render_map(out, grid.free, unknown=grid.unknown, title=title)

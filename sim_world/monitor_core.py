@@ -76,7 +76,7 @@ from sim_world.monitor_states import (
     Publish,
     Step,
 )
-from sim_world.monitor_states import STOPPED as STOPPED
+from sim_world.monitor_states import INTERRUPTED as INTERRUPTED
 from sim_world.monitor_states import (
     Phase as Phase,  # re-exported: the shell and tests read the phases and verdicts here
 )

@@ -18,6 +18,8 @@ import sys
 import time
 from collections.abc import Callable
 
+import numpy as np
+
 from bus.codec import DropCounter
 from bus.keys import KeySpace
 from bus.options import OptionError, add_option_flags, options_from_args
@@ -40,7 +42,6 @@ from bus.transport import (
 )
 from sim_world.maps import GridMap, MapError, load_map
 from sim_world.monitor_core import (
-    STOPPED,
     Ask,
     MonitorCore,
     MonitorOptions,
@@ -49,8 +50,9 @@ from sim_world.monitor_core import (
     Phase,
     Publish,
 )
+from sim_world.monitor_states import INTERRUPTED
 from sim_world.progress import Progress
-from sim_world.render import render_coverage
+from sim_world.render import coverage_title, is_partial, render_coverage
 
 log = logging.getLogger("sweepteam.monitor")
 
@@ -92,6 +94,7 @@ class MonitorNode:
         self._tasks: asyncio.TaskGroup | None = None
         self._queries: set[asyncio.Task[None]] = set()
         self._regs: list[Closeable] = []
+        self._bar_cells: np.ndarray | None = None
 
     # -- between the core and the bus -------------------------------------------------------
 
@@ -185,7 +188,7 @@ class MonitorNode:
                 reg.close()
 
     async def _watch(self, stop: asyncio.Event) -> str:
-        """Poll the core until it gives a verdict, or `stop` is set ("stopped")."""
+        """Poll the core until it gives a verdict, or `stop` is set ("interrupted")."""
         core = self.core
         with contextlib.ExitStack() as stack:
             bar: Progress | None = None
@@ -194,9 +197,9 @@ class MonitorNode:
                 self._dispatch()
                 if bar is None and core.phase in (Phase.JOINING, Phase.WATCHING):
                     bar = stack.enter_context(self._start_watching())
-                if bar is not None and core.model is not None:
+                if bar is not None and bar.enabled and core.model is not None:
                     bar.update(
-                        int(core.model.covered.sum()),
+                        int((core.model.covered & self._bar_cells).sum()),
                         tick=core.last_tick,
                         robots=len(core.model.robots),
                     )
@@ -204,7 +207,7 @@ class MonitorNode:
                     return reason
                 with contextlib.suppress(TimeoutError):
                     await asyncio.wait_for(stop.wait(), self.options.poll_period_s)
-        return STOPPED
+        return INTERRUPTED
 
     def _start_watching(self) -> Progress:
         """Our token (the world places robots once it sees it), and the progress line."""
@@ -214,10 +217,15 @@ class MonitorNode:
             self.transport.declare_token(self.keys.alive(WORLD_ID, self.transport.zid))
         )
         enabled = False if self.options.quiet else None  # None: only on a terminal
-        return Progress(grid_map.free_cells, label=grid_map.name, enabled=enabled)
+        if enabled is False or not sys.stderr.isatty():
+            return Progress(1, label=grid_map.name, enabled=False)
+        assert self.core.model is not None
+        self._bar_cells = self.core.model.reachable()  # the cells the bar counts, once
+        total = int(self._bar_cells.sum()) or 1
+        return Progress(total, label=grid_map.name, unit="cells", enabled=enabled)
 
     def write(self, result: dict) -> None:
-        """result.json, events.jsonl and coverage.png into the --out directory."""
+        """result.json, events.jsonl and coverage.<format> into the --out directory."""
         core = self.core
         assert core.model is not None and core.grid_map is not None
         out = self.options.out_dir
@@ -226,16 +234,15 @@ class MonitorNode:
         with (out / "events.jsonl").open("w") as fh:
             for event in core.events:
                 fh.write(json.dumps(event, separators=(",", ":")) + "\n")
-        lengths = ", ".join(f"{r['path_length']:.1f}" for r in result["robots"])
         render_coverage(
-            out / "coverage.png",
+            out / f"coverage.{self.options.figure_format}",
             core.grid_map.free,
             core.model.traces(),
             covered=core.model.covered,
             reachable=core.model.reachable(),
             unknown=core.grid_map.unknown,
-            title=f"{result['map']}: {len(result['robots'])} robots, coverage "
-            f"{100 * result['coverage']:.1f}%, path lengths {lengths}",
+            title=coverage_title(result),
+            missed_label="not covered yet" if is_partial(result) else "missed",
         )
 
 

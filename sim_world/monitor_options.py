@@ -61,6 +61,13 @@ class MonitorOptions:
         60.0, "--world-wait", "longest wait for the world (s)", positive=True, metavar="S"
     )
     quiet: bool = option(False, "--quiet", "no progress line (there is none off a terminal)")
+    figure_format: str = option(
+        "png",
+        "--format",
+        "the coverage figure: OUT/coverage.FORMAT",
+        choices=FIGURE_FORMATS,
+        metavar="FORMAT",
+    )
     seed: int | None = option(None, "--seed", "recorded in result.json", metavar="N")
     placement: str | None = option(None, "--placement", "recorded in result.json", metavar="NAME")
     strategy: str = option(

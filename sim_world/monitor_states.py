@@ -12,11 +12,11 @@ from dataclasses import dataclass
 
 from bus.schemas import LogRequest, ModelRequest, RunResult, WorldInfo
 
-# The reasons a run is over, as `MonitorCore.verdict` gives them and result.json records them.
+# The reasons a run is over: result.json's `verdict`, the RunResult's `reason`.
 FINISHED_VERDICT = "finished"
 NO_LIVE_ROBOT = "no live robot"
 TIMEOUT = "timeout"
-STOPPED = "stopped"  # a signal ended the monitor first
+INTERRUPTED = "interrupted"  # a signal (Ctrl-C, SIGTERM) ended it first: a partial result
 
 
 class Phase(enum.Enum):

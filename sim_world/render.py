@@ -28,6 +28,7 @@ from matplotlib.patches import Patch, PathPatch
 from matplotlib.path import Path as MplPath
 
 from sim_world.monitor_options import FIGURE_FORMATS
+from sim_world.monitor_states import INTERRUPTED, TIMEOUT
 
 RGB = tuple[float, float, float]
 
@@ -549,6 +550,27 @@ def _save(fig: Figure, path: str | os.PathLike[str], dpi: int) -> None:
         "pdf": {"Creator": software, "Producer": software, "CreationDate": None},
     }[fmt]
     fig.savefig(os.fspath(path), dpi=dpi, facecolor="white", format=fmt, metadata=metadata)
+
+
+def coverage_title(result: dict) -> str:
+    """The coverage figure's title from result.json: the team, the coverage (and a partial
+    run's verdict), each robot's path length (in metres on a map with a scale)."""
+    if "cell_size_m" in result:
+        lengths = ", ".join(f"{r['path_length_m']:.1f}" for r in result["robots"])
+        lengths += f" m ({result['cell_size_m']:g} m cells)"
+    else:
+        lengths = ", ".join(f"{r['path_length']:.1f}" for r in result["robots"])
+    verdict = result.get("verdict")
+    cut = f" ({verdict} at tick {result.get('ticks')})" if verdict in (INTERRUPTED, TIMEOUT) else ""
+    return (
+        f"{result['map']}: {len(result['robots'])} robots, "
+        f"coverage {100 * result['coverage']:.1f}%{cut}, path lengths {lengths}"
+    )
+
+
+def is_partial(result: dict) -> bool:
+    """A run a signal or a timeout cut short: its uncovered cells are not covered *yet*."""
+    return result.get("verdict") in (INTERRUPTED, TIMEOUT)
 
 
 # --- pure helpers --------------------------------------------------------------------------

@@ -450,6 +450,13 @@ class Scheduler:
             if subs:
                 self.policy.send(self.now, peer, msg, subs, None)
 
+    def deliver_pending(self, peer: Peer) -> None:
+        """After `run`: hand `peer` what is already due to it (a run that ended mid-tick leaves
+        the world's last log on its way to the monitor); every other delivery is dropped."""
+        while (d := self.policy.pop_due(self.now)) is not None:
+            if d[0] is peer:
+                peer.deliver(d[1], self.now)
+
     def run(self, *, until: Callable[[], bool], limit_s: float = float("inf")) -> bool:
         """Deliver and poll until `until()` holds (True), or nothing is left to happen before
         `limit_s` of virtual time (False)."""

@@ -5,8 +5,9 @@ message at once, in the order sent, no time going by), so a run is a pure functi
 starts, options): the world is a `WorldCore`, which settles each tick from the reservations and
 tells every outcome in the next tick, each robot a `RobotProtocol`, and the monitor a
 `MonitorCore` fed what the robots and the world publish. The run ends
-when every robot is done, the team stalls or `max_ticks` is reached; the robots are then told
-their last outcome, as the world would answer a `world/move` query.
+when every robot is done, the team stalls, `max_ticks` is reached or the caller's `interrupt`
+says so (Ctrl-C, a timeout: a partial run); the robots are then told their last outcome, as the
+world would answer a `world/move` query. result.json's `verdict` says which.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from bus.schemas import WORLD_ID, Message, Tick, WorldInfo, WorldLog
 from sim_world.maps import GridMap, add_metres
 from sim_world.monitor import GlobalModel, move_event
 from sim_world.monitor_core import MonitorCore, MonitorOptions
-from sim_world.render import render_coverage
+from sim_world.render import is_partial, render_coverage
 from sim_world.scheduler import MonitorPeer, RobotPeer, RouterOrder, Scheduler, WorldPeer, join
 from sim_world.world import World
 from sim_world.world_core import WorldCore, WorldOptions
@@ -50,6 +51,10 @@ class SimOutcome:
     world: World
     robots: dict[RobotId, RobotProtocol]
     complete: bool = field(default=False)
+
+
+# result.json's `verdict` of a simulation (a run over the bus has the monitor's verdicts).
+FINISHED, STALLED, MAX_TICKS = "finished", "stalled", "max ticks"
 
 
 def default_max_ticks(free_cells: int, robots: int) -> int:
@@ -79,12 +84,15 @@ class _Run:
         *,
         max_ticks: int,
         on_tick: Callable[[int, GlobalModel], None] | None,
+        interrupt: Callable[[], str | None] | None,
     ) -> None:
         self.monitor, self.world, self.robots, self.events = monitor, world, robots, events
         self.max_ticks = max_ticks
         self.on_tick = on_tick
+        self.interrupt = interrupt
         self.tick = 0
         self.over = False
+        self.verdict = FINISHED
         self._signature: tuple | None = None
         self._changed_at = 0
         self._stall_limit = 200 + 2 * max(world.world.shape)
@@ -101,7 +109,11 @@ class _Run:
         if self.on_tick is not None:
             self.on_tick(self.tick, self.monitor)
         stalled = False
-        if not all(r.finished for r in self.robots.values()):
+        finished = all(r.finished for r in self.robots.values())
+        cut = None if finished or self.interrupt is None else self.interrupt()
+        if cut is not None:
+            self.verdict = cut
+        elif not finished:
             signature = (
                 int(self.monitor.covered.sum()),
                 tuple(self.world.world.positions.values()),
@@ -111,6 +123,7 @@ class _Run:
             stalled = self.tick - self._changed_at > self._stall_limit
             if not stalled and self.tick < self.max_ticks:
                 return False
+            self.verdict = STALLED if stalled else MAX_TICKS
         self.over = True
         for reply in sorted(tick.moved, key=lambda m: m.robot):
             robot = self.robots.get(reply.robot)
@@ -146,10 +159,13 @@ def simulate(
     options: SimOptions = SimOptions(),
     *,
     on_tick: Callable[[int, GlobalModel], None] | None = None,
+    interrupt: Callable[[], str | None] | None = None,
     wall_clock: Callable[[], float] | None = None,
 ) -> SimOutcome:
     """Run a team from `starts` (robot ids 1..n in that order) until it is done or stalls.
 
+    `on_tick(tick, model)` and `interrupt()` are called once a tick, when the tick before is
+    settled; `interrupt` returning a verdict ("interrupted", "timeout") ends the run there.
     `wall_clock` (e.g. `time.perf_counter`) times the run for `wall_time_s`; without one it is 0."""
     wall_clock = wall_clock or (lambda: 0.0)
     wall_start = wall_clock()
@@ -180,13 +196,17 @@ def simulate(
     robot_options = RobotOptions(corner_rule=options.corner_rule, strategy=options.strategy)
     robots = {r: join(world, r, start_of[r], robot_options) for r in ids}
     max_ticks = options.max_ticks or default_max_ticks(int(grid_map.free.sum()), len(ids))
-    run = _Run(monitor, world, robots, events, max_ticks=max_ticks, on_tick=on_tick)
+    run = _Run(
+        monitor, world, robots, events, max_ticks=max_ticks, on_tick=on_tick, interrupt=interrupt
+    )
     scheduler = Scheduler(RouterOrder())
-    scheduler.add(MonitorPeer(monitor_core))
+    monitor_peer = MonitorPeer(monitor_core)
+    scheduler.add(monitor_peer)
     for r in ids:
         scheduler.add(_SimRobot(robots[r], run, events))
     scheduler.add(WorldPeer(world, on_log=run.logged))
     scheduler.run(until=lambda: run.over)
+    scheduler.deliver_pending(monitor_peer)  # the last tick's log: the moves events.jsonl has
     tick = run.tick
     for r in ids:  # final counters, as a robot process sends them when it stops
         monitor_core.handle(robots[r].status(), scheduler.now)
@@ -197,6 +217,7 @@ def simulate(
         refusals=dict(world.world.refusals),
         ticks=tick,
         finished=finished,
+        verdict=run.verdict,
         map=grid_map.name,
         map_source=grid_map.source,
         seed=options.seed,
@@ -209,7 +230,15 @@ def simulate(
     add_metres(result, grid_map)
     for rec, robot in zip(result["robots"], (robots[r] for r in ids), strict=True):
         rec["turn_total_rad"] = round(robot.planner.turn_total, 4)
-    events.append({"tick": tick, "robot": WORLD_ID, "event": "end", "finished": finished})
+    events.append(
+        {
+            "tick": tick,
+            "robot": WORLD_ID,
+            "event": "end",
+            "finished": finished,
+            "verdict": run.verdict,
+        }
+    )
     outcome = SimOutcome(
         result=result, events=events, monitor=monitor, world=world.world, robots=robots
     )
@@ -224,19 +253,22 @@ def write_outputs(
     free: np.ndarray,
     title: str,
     unknown: np.ndarray | None = None,
+    figure_format: str = "png",
 ) -> None:
-    """result.json, events.jsonl and coverage.png into `out_dir` (the outputs the README lists)."""
+    """result.json, events.jsonl and coverage.<figure_format> into `out_dir` (the outputs the
+    README lists)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "result.json").write_text(json.dumps(outcome.result, indent=2) + "\n")
     with (out_dir / "events.jsonl").open("w") as fh:
         for event in outcome.events:
             fh.write(json.dumps(event, separators=(",", ":")) + "\n")
     render_coverage(
-        out_dir / "coverage.png",
+        out_dir / f"coverage.{figure_format}",
         free,
         outcome.monitor.traces(),
         covered=outcome.monitor.covered,
         reachable=outcome.monitor.reachable(),
         unknown=unknown,
         title=title,
+        missed_label="not covered yet" if is_partial(outcome.result) else "missed",
     )

@@ -275,6 +275,8 @@ def test_progress_is_drawn_only_on_a_terminal(
     assert main([*args, "--out", str(tmp_path / "tty")]) == 0
     drawn = terminal.getvalue()
     assert "\r" in drawn and drawn.endswith("\n")  # the same run does report on a terminal
+    last = drawn.rsplit("\r", 1)[-1]  # ends on the reachable cells, as the summary does
+    assert re.search(r"100%\|.*\| 614/614 \[\d\d:\d\d<00:00, +[\d.]+cells/s", last), last
 
 
 def test_sim_as_a_real_process_keeps_stderr_clean(tmp_path: Path) -> None:
@@ -327,6 +329,10 @@ BAD_INPUTS = [
         ["--map", "fig6", "--corner-rule", "loose"], "--corner-rule", id="bad_corner_rule"
     ),
     pytest.param(["--map", "fig6", "--max-ticks", "0"], "--max-ticks", id="zero_max_ticks"),
+    pytest.param(["--map", "fig6", "--timeout", "0"], "--timeout", id="zero_timeout"),
+    pytest.param(["--map", "fig6", "--timeout", "soon"], "--timeout", id="bad_timeout"),
+    pytest.param(["--map", "fig6", "--format", "gif"], "--format", id="bad_format"),
+    pytest.param(["--map", "fig6", "--progress", "--quiet"], "--progress", id="progress_quiet"),
     pytest.param(["--map", "{dir}/missing.txt"], "missing.txt", id="missing_map_file"),
     pytest.param(["--map", "{dir}/ragged.txt"], "ragged.txt", id="ragged_txt"),
     pytest.param(["--map", "{dir}/badchar.txt"], "badchar.txt", id="txt_bad_character"),

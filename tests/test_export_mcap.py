@@ -275,7 +275,7 @@ def test_every_other_event_is_a_log_at_its_tick(fig5_run: tuple[Path, Path]) -> 
         assert log["message"].startswith(f"tick {e['tick']}: {e['event']}")
         assert log["name"] == (f"robot{e['robot']}" if e["robot"] else "world")
         assert log["level"] in (2, 3)
-    assert logs[-1][1]["message"] == 'tick 349: end {"finished":true}'
+    assert logs[-1][1]["message"] == 'tick 349: end {"finished":true,"verdict":"finished"}'
 
 
 def test_record_on_sim_writes_the_file_export_writes(

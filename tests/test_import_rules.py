@@ -2,8 +2,8 @@
 
 Every module of `agents/core/` and the robot's protocol (`agents/protocol.py`, with its planner),
 and everything of the project they import (transitively), must not import zenoh, asyncio,
-msgpack, time, random or socket: the robot's core takes time and randomness as parameters and
-never does I/O. numpy and numba are allowed.
+msgpack, time, random, socket or tqdm (the terminal's progress bar): the robot's core takes time
+and randomness as parameters and never does I/O. numpy and numba are allowed.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-FORBIDDEN = frozenset({"zenoh", "asyncio", "msgpack", "time", "random", "socket"})
+FORBIDDEN = frozenset({"zenoh", "asyncio", "msgpack", "time", "random", "socket", "tqdm"})
 PROJECT_PACKAGES = frozenset({"agents", "bus", "sim_world", "deploy"})
 # What the pure modules may reach inside the project (docs/design.md section 2).
 PURE_PROJECT_IMPORTS = ("agents", "bus.schemas", "bus.options", "bus.plausibility")
@@ -215,7 +215,7 @@ def _top(names: set[str]) -> set[str]:
     return {n.split(".")[0] for n in names}
 
 
-@pytest.mark.parametrize("name", ["zenoh", "asyncio", "msgpack"])
+@pytest.mark.parametrize("name", ["zenoh", "asyncio", "msgpack", "tqdm"])
 def test_importing_the_robot_protocol_loads_no_transport(
     loaded_modules: dict[str, set[str]], name: str
 ) -> None:
@@ -239,7 +239,7 @@ LAYER_MAY_NOT_IMPORT = {
     "agents": {"sim_world", "deploy"},
     "sim_world": {"deploy"},
 }
-IO_MODULES = frozenset({"asyncio", "zenoh", "time", "random"})
+IO_MODULES = frozenset({"asyncio", "zenoh", "time", "random", "tqdm"})
 # The process shells (sockets, timers, signals, the terminal) and the transport; `deploy` too.
 IO_ALLOWED = frozenset(
     {
@@ -275,7 +275,7 @@ def test_every_layer_imports_only_the_layers_below_it() -> None:
     assert bad == []
 
 
-def test_asyncio_zenoh_time_and_random_only_in_shells_transport_and_deploy() -> None:
+def test_asyncio_zenoh_time_random_and_tqdm_only_in_shells_transport_and_deploy() -> None:
     bad = sorted(
         f"{module} imports {imported}"
         for module, path in _project_modules()

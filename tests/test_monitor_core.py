@@ -128,7 +128,7 @@ def test_the_transition_table_is_the_only_way_between_phases() -> None:
     assert isinstance(_asks(core)[0].msg, ModelRequest)
     core.on_model(None, 100.5)
     seen.append(core.phase)
-    core.finish("stopped", 101.0)
+    core.finish("interrupted", 101.0)
     seen.append(core.phase)
     assert seen == [Phase.WAITING_INFO, Phase.REBUILDING, Phase.WATCHING, Phase.FINISHED]
     assert TRANSITIONS[(Phase.WAITING_INFO, Step.INFO_MID_RUN)] is Phase.REBUILDING
@@ -140,7 +140,7 @@ def test_the_transition_table_is_the_only_way_between_phases() -> None:
     assert not [phase for phase, _step in TRANSITIONS if phase is Phase.FINISHED]
     assert (Phase.WAITING_INFO, Step.OVER) not in TRANSITIONS
     with pytest.raises(MonitorStartError, match="stopped before the world answered"):
-        _core().finish("stopped", 100.0)
+        _core().finish("interrupted", 100.0)
 
 
 def test_waiting_for_the_world_asks_again_and_gives_up_after_the_world_wait() -> None:
@@ -502,7 +502,7 @@ def test_an_earlier_incarnations_messages_are_dropped() -> None:
     assert rec.cell == (1, 1) and rec.mode == SWEEPING and rec.path_length == 1.0
     assert not core.model.covered[1, 5]
     assert core.poll(100.4) is None  # a stale "done" does not finish it
-    result = core.finish("stopped", 101.0, dropped={"malformed": 2})
+    result = core.finish("interrupted", 101.0, dropped={"malformed": 2})
     assert result["dropped"] == {"malformed": 2, "stale": 2}
 
 

@@ -94,7 +94,7 @@ async def test_a_monitor_fills_a_gap_in_the_log_in_tick_order(tmp_path: Path) ->
     ticks = [e["tick"] for e in node.core.events if e.get("event") == "move"]
     assert ticks == [1, 2, 3, 4, 5, 6, 7]
     assert asked == [3, 4] and node.core.refetched_logs == 2
-    assert json.loads((tmp_path / "result.json").read_text())["verdict"] == "stopped"
+    assert json.loads((tmp_path / "result.json").read_text())["verdict"] == "interrupted"
     await world_side.close()
 
 
