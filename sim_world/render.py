@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import math
 import os
-from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -29,8 +28,15 @@ from matplotlib.path import Path as MplPath
 
 from sim_world.monitor_options import FIGURE_FORMATS
 from sim_world.monitor_states import INTERRUPTED, TIMEOUT
-
-RGB = tuple[float, float, float]
+from sim_world.render_geometry import (
+    RGB,
+    as_mask,
+    clamp,
+    darker,
+    reachable_from,
+    row_runs,
+    style_runs,
+)
 
 OBSTACLE_RGB: RGB = (0.0, 0.0, 0.0)
 # Cells the map itself does not know (a ROS map's unknown pixels): obstacles to the robots,
@@ -104,11 +110,11 @@ class _Scale:
         return cls(
             map_w_in=cols * cell_in,
             map_h_in=rows * cell_in,
-            line_w=_clamp(0.12 * cell_pt, 0.45, 2.0),
-            marker=_clamp(0.62 * cell_pt, 3.0, 9.0),
-            font=_clamp(0.5 * cell_pt, 5.5, 8.5),
-            dash_on=_clamp(0.4 * cell_pt, 2.2, 5.0),
-            dash_off=_clamp(0.22 * cell_pt, 1.3, 2.6),
+            line_w=clamp(0.12 * cell_pt, 0.45, 2.0),
+            marker=clamp(0.62 * cell_pt, 3.0, 9.0),
+            font=clamp(0.5 * cell_pt, 5.5, 8.5),
+            dash_on=clamp(0.4 * cell_pt, 2.2, 5.0),
+            dash_off=clamp(0.22 * cell_pt, 1.3, 2.6),
         )
 
 
@@ -133,15 +139,15 @@ def render_coverage(
     obstacle cells the map does not know: drawn pale blue, and the figure is cropped to the
     known cells' bounding box.
     """
-    free = _as_mask(free, "free")
+    free = as_mask(free, "free")
     rows, cols = free.shape
-    unknown = None if unknown is None else _as_mask(unknown, "unknown", shape=free.shape) & ~free
+    unknown = None if unknown is None else as_mask(unknown, "unknown", shape=free.shape) & ~free
     if covered is not None:
-        covered = _as_mask(covered, "covered", shape=free.shape)
+        covered = as_mask(covered, "covered", shape=free.shape)
     if reachable is None:
-        reachable = _reachable_from(free, [t.start for t in traces]) if traces else free
+        reachable = reachable_from(free, [t.start for t in traces]) if traces else free
     else:
-        reachable = _as_mask(reachable, "reachable", shape=free.shape)
+        reachable = as_mask(reachable, "reachable", shape=free.shape)
     order = sorted(range(len(traces)), key=lambda i: traces[i].robot)
     traces = [traces[i] for i in order]
     for trace in traces:
@@ -217,8 +223,8 @@ def render_map(
     """Draw the map alone: obstacles black, floor white, `unknown` cells pale blue (cropped to
     the known cells, with a legend); `starts` marked S1, S2, ... in order (robot ids start at 1;
     0 is the world)."""
-    free = _as_mask(free, "free")
-    unknown = None if unknown is None else _as_mask(unknown, "unknown", shape=free.shape) & ~free
+    free = as_mask(free, "free")
+    unknown = None if unknown is None else as_mask(unknown, "unknown", shape=free.shape) & ~free
     keys: list[Line2D | Patch] = []
     if unknown is not None:
         keys = [
@@ -350,7 +356,7 @@ def _draw_image(ax: Axes, image: np.ndarray, scale: _Scale) -> None:
 def _draw_hatch(ax: Axes, missed: np.ndarray, scale: _Scale) -> None:
     """Hatch missed cells: one patch whose path is a rectangle per horizontal run, so the hatch
     is drawn once (a patch per run costs ~5 ms each: a partial run on a maze has thousands)."""
-    runs = _row_runs(missed)
+    runs = row_runs(missed)
     verts = np.empty((len(runs), 5, 2))
     for i, (r, c0, c1) in enumerate(runs):
         x0, x1, y0, y1 = c0 - 0.5, c1 - 0.5, r - 0.5, r + 0.5
@@ -367,7 +373,7 @@ def _draw_hatch(ax: Axes, missed: np.ndarray, scale: _Scale) -> None:
         hatch="////",
         zorder=1.5,
     )
-    hatch.set_hatch_linewidth(_clamp(scale.line_w * 0.5, 0.4, 0.8))
+    hatch.set_hatch_linewidth(clamp(scale.line_w * 0.5, 0.4, 0.8))
     ax.add_artist(hatch)  # not add_patch: the limits are set, and it walks every vertex
 
 
@@ -383,7 +389,7 @@ def _draw_trace(
     lw = scale.line_w
     back_style = (0, (scale.dash_on / lw, scale.dash_off / lw))  # dashes scale with lw
     pts = np.asarray(trace.points, dtype=float).reshape(-1, 2)
-    for a, b, is_back in _style_runs(len(pts), trace.backtrack_segments):
+    for a, b, is_back in style_runs(len(pts), trace.backtrack_segments):
         ax.plot(
             pts[a : b + 1, 1],
             pts[a : b + 1, 0],
@@ -451,7 +457,7 @@ def _label(
         va=va,
         fontsize=scale.font,
         fontweight="bold",
-        color=_darker(color),
+        color=darker(color),
         zorder=6,
         annotation_clip=False,
         path_effects=[pe.withStroke(linewidth=2.2, foreground="white")],
@@ -573,16 +579,7 @@ def is_partial(result: dict) -> bool:
     return result.get("verdict") in (INTERRUPTED, TIMEOUT)
 
 
-# --- pure helpers --------------------------------------------------------------------------
-
-
-def _as_mask(a: np.ndarray, name: str, *, shape: tuple[int, ...] | None = None) -> np.ndarray:
-    arr = np.asarray(a)
-    if arr.ndim != 2 or arr.size == 0:
-        raise ValueError(f"{name} must be a non-empty 2-D array, got shape {arr.shape}")
-    if shape is not None and arr.shape != shape:
-        raise ValueError(f"{name} has shape {arr.shape}, expected {shape}")
-    return arr.astype(bool, copy=False)
+# --- checks --------------------------------------------------------------------------------
 
 
 def _check_trace(trace: RobotTrace) -> None:
@@ -592,57 +589,3 @@ def _check_trace(trace: RobotTrace) -> None:
             raise ValueError(
                 f"robot {trace.robot}: backtrack segment ({i}, {j}) outside points[0..{n - 1}]"
             )
-
-
-def _style_runs(n_points: int, backtrack: Sequence[tuple[int, int]]) -> list[tuple[int, int, bool]]:
-    """Maximal runs ``(first, last, is_backtracking)`` of point indices with one line style."""
-    if n_points < 2:
-        return []
-    is_back = np.zeros(n_points - 1, dtype=bool)  # is_back[k]: segment points[k] -> points[k+1]
-    for i, j in backtrack:
-        is_back[i:j] = True
-    runs = []
-    start = 0
-    for k in range(1, n_points - 1):
-        if is_back[k] != is_back[start]:
-            runs.append((start, k, bool(is_back[start])))
-            start = k
-    runs.append((start, n_points - 1, bool(is_back[start])))
-    return runs
-
-
-def _row_runs(mask: np.ndarray) -> list[tuple[int, int, int]]:
-    """``(row, first_col, end_col)`` for every horizontal run of True cells (end exclusive)."""
-    padded = np.zeros((mask.shape[0], mask.shape[1] + 2), dtype=np.int8)
-    padded[:, 1:-1] = mask
-    diff = np.diff(padded, axis=1)
-    starts = np.argwhere(diff == 1)
-    ends = np.argwhere(diff == -1)
-    return [(int(r), int(c0), int(c1)) for (r, c0), (_, c1) in zip(starts, ends, strict=True)]
-
-
-def _reachable_from(free: np.ndarray, seeds: Sequence[tuple[int, int]]) -> np.ndarray:
-    """Floor cells 4-connected to any seed (seeds off the floor are ignored)."""
-    rows, cols = free.shape
-    seen = np.zeros_like(free, dtype=bool)
-    queue: deque[tuple[int, int]] = deque()
-    for r, c in seeds:
-        if 0 <= r < rows and 0 <= c < cols and free[r, c] and not seen[r, c]:
-            seen[r, c] = True
-            queue.append((r, c))
-    while queue:
-        r, c = queue.popleft()
-        for nr, nc in ((r - 1, c), (r + 1, c), (r, c + 1), (r, c - 1)):
-            if 0 <= nr < rows and 0 <= nc < cols and free[nr, nc] and not seen[nr, nc]:
-                seen[nr, nc] = True
-                queue.append((nr, nc))
-    return seen
-
-
-def _darker(color: RGB, factor: float = 0.75) -> RGB:
-    r, g, b = color
-    return (r * factor, g * factor, b * factor)
-
-
-def _clamp(x: float, lo: float, hi: float) -> float:
-    return min(max(x, lo), hi)
