@@ -70,7 +70,10 @@ class Supervisor:
     async def run(self) -> None:
         while not self.closing:
             for role in SUPERVISED_ROLES:
-                info = self.team.process(role)
+                try:
+                    info = self.team.process(role)
+                except KeyError:  # not started yet (a caller that starts the roles in turn)
+                    continue
                 if info.returncode() is not None and self.will_restart(info):
                     await self._restart(info)
             await asyncio.sleep(self.period_s)

@@ -74,6 +74,11 @@ def test_every_scenario_states_what_it_injects_and_its_criterion(
         "drop-10",
         "dup-reorder",
         "garbage-fuzz",
+        "crash-before-join",
+        "crash-world",
+        "crash-monitor",
+        "crash-world-unsupervised",
+        "crash-monitor-unsupervised",
     ):
         assert name in SCENARIOS and SCENARIOS[name].criterion
         assert f"{name} " in text
@@ -87,6 +92,9 @@ def test_every_scenario_states_what_it_injects_and_its_criterion(
         pytest.param(["--seeds", "0"], "--seeds must be at least 1", id="seeds"),
         pytest.param(["--map", "nowhere"], "nowhere", id="map"),
         pytest.param(["--robots", "1", "--scenario", "late-join"], "2 or more", id="robots"),
+        pytest.param(
+            ["--robots", "1", "--scenario", "crash-before-join"], "2 or more", id="before-join"
+        ),
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(
@@ -145,3 +153,24 @@ def test_baseline_and_garbage_fuzz_rows(tmp_path: Path, capsys: pytest.CaptureFi
     assert "| baseline | 0 | pass |" in report and "| garbage-fuzz | 0 | pass |" in report
     assert "Pass: " in report  # the criteria are stated
     assert lo < hi
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(180)
+def test_crash_world_is_restarted_by_the_supervisor(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The experiment starts the roles in turn: the supervisor watches each once it is up."""
+    out = tmp_path / "faults"
+    argv = ["faults", "--scenario", "crash-world", "--map", "fig6", "--robots", "2"]
+    code = main([*argv, "--seeds", "1", "--out", str(out), "--quiet", "--timeout", "60"])
+    capsys.readouterr()
+    rows = {row["scenario"]: row for row in json.loads((out / "report.json").read_text())["rows"]}
+    row = rows["crash-world"]
+    assert row["outcome"] == "pass", (row["failed"], row["unmet"], row["error"])
+    assert code == 0
+    doc = json.loads((Path(row["out_dir"]) / "processes.json").read_text())
+    (kill,) = [f for f in row["faults"] if f["fault"] == "kill"]
+    assert [(r["role"], r["old_pid"], r["exit"]) for r in doc["restarts"]] == [
+        ("world", kill["pid"], -9)
+    ]

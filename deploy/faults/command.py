@@ -53,8 +53,9 @@ def run_faults_command(
         build_scenario(map_name, robots=robots, placement=placement)
     except ScenarioError as err:
         raise FaultsError(str(err)) from None
-    if robots < 2 and any(s.name in ("kill-all-but-one", "late-join") for s in selected):
-        raise FaultsError("kill-all-but-one and late-join need --robots 2 or more")
+    needs_two = ("kill-all-but-one", "late-join", "crash-before-join")
+    if robots < 2 and any(s.name in needs_two for s in selected):
+        raise FaultsError(f"{', '.join(needs_two)} need --robots 2 or more")
     settings = Settings(
         map_name=map_name,
         robots=robots,

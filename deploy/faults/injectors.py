@@ -1,5 +1,6 @@
 """The faults, as real as they get: signals to the processes' pids (SIGKILL, SIGSTOP/SIGCONT),
-restarts of the world, monitor and router processes, a TCP proxy between one robot and the
+restarts of the world, monitor and router processes (by the experiment, or by the launcher's
+supervisor), a TCP proxy between one robot and the
 router (`deploy.fault_proxy`), seeded message chaos inside the robots' transports
 (``sweepteam robot --chaos``, `bus.chaos`), and garbage published onto the team's keys from the
 experiment's own Zenoh session.
@@ -32,10 +33,14 @@ from deploy.faults.timing import (
 )
 from deploy.launcher import ProcessInfo, TeamConfig
 from deploy.scenario import ScenarioError
+from deploy.supervisor import RestartPolicy
 
 __all__ = [
     "chaos_for_all",
     "garbage_payloads",
+    "inject_crash_before_join",
+    "inject_crash_monitor",
+    "inject_crash_world",
     "inject_duplicate_id",
     "inject_garbage",
     "inject_kill_all",
@@ -51,6 +56,7 @@ __all__ = [
     "inject_restart_router",
     "inject_restart_world",
     "no_fault",
+    "supervised",
     "through_proxy",
 ]
 
@@ -87,6 +93,41 @@ async def inject_kill_all(run: FaultRun) -> None:
         goal = run.observer.goal_at(robot, run.observer.now())
         pid = run.team.kill(robot)
         run.note("kill", f"robot {robot}", robot=robot, pid=pid, goal=list(goal) if goal else None)
+
+
+async def inject_crash_before_join(run: FaultRun) -> None:
+    """SIGKILL half the robots (at least one; chosen by the seed) the moment they are started:
+    their processes never get as far as joining."""
+    k = max(1, len(run.robots) // 2)
+    for robot in sorted(int(r) for r in run.rng.choice(run.robots, size=k, replace=False)):
+        pid = run.team.kill(robot)
+        run.note("kill", f"robot {robot}", robot=robot, pid=pid, before_join=True)
+
+
+async def _crash(run: FaultRun, role: str) -> None:
+    """SIGKILL the world or the monitor; under supervision, note when the supervisor has
+    started it again."""
+    await run.sleep_until(run.fault_time())
+    if run.stop.is_set():
+        return
+    pid = run.team.kill(role=role)
+    run.note("kill", role, pid=pid)
+    if run.team.config.restart.policy == "never":
+        return
+    while not run.stop.is_set():
+        info = run.team.process(role)
+        if info.pid != pid:
+            run.note("started", role, pid=info.pid, by="supervisor")
+            return
+        await asyncio.sleep(0.05)
+
+
+async def inject_crash_world(run: FaultRun) -> None:
+    await _crash(run, "world")
+
+
+async def inject_crash_monitor(run: FaultRun) -> None:
+    await _crash(run, "monitor")
 
 
 async def _pause(run: FaultRun, pause_s: float) -> None:
@@ -346,6 +387,11 @@ def chaos_for_all(spec: str) -> Prepare:
             config.robot_args[robot] = [*config.robot_args.get(robot, []), "--chaos", full]
 
     return prepare
+
+
+def supervised(config: TeamConfig, plan: RunPlan) -> None:
+    """The launcher restarts a crashed world or monitor (`sweepteam run`'s default)."""
+    config.restart = RestartPolicy("on-failure")
 
 
 def through_proxy(config: TeamConfig, plan: RunPlan) -> None:

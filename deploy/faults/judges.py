@@ -4,10 +4,14 @@ happened for the run to test the fault) and its checks (the scenario's pass crit
 
 from __future__ import annotations
 
+import json
+
 from deploy.faults.model import Checks, Fault, FaultRun, Row
 from deploy.faults.timing import (
     DUPLICATE_EXIT_S,
     HANG_BOUND_S,
+    JOIN_END_BOUND_S,
+    LOST_BOUND_S,
     PRESUMED_DEAD_S,
     PROCESS_START_S,
 )
@@ -15,6 +19,10 @@ from deploy.launcher import ProcessInfo
 
 __all__ = [
     "judge_baseline",
+    "judge_crash_before_join",
+    "judge_crash_monitor_unsupervised",
+    "judge_crash_role",
+    "judge_crash_world_unsupervised",
     "judge_duplicate",
     "judge_garbage",
     "judge_kill",
@@ -248,4 +256,107 @@ def judge_garbage(row: Row, run: FaultRun) -> tuple[Checks, Checks]:
     return [("garbage was published before the verdict", sent > 0)], [
         *team_completes(row, run),
         ("the monitor counted the garbage it dropped", sum(dropped.values()) > 0),
+    ]
+
+
+def judge_crash_before_join(row: Row, run: FaultRun) -> tuple[Checks, Checks]:
+    killed = sorted(f.detail["robot"] for f in _faults(run, "kill"))
+    obs = run.observer
+    never_joined = bool(killed) and all(
+        obs.after("alive", 0.0, robot=r) is None and not obs.pose_times.get(r) for r in killed
+    )
+    result = run.facts.get("result") or {}
+    after = row.detail.get("verdict_after_s")
+    return [
+        *_injected(run, "kill"),
+        ("the killed robots never joined (no token, no pose seen)", never_joined),
+    ], [
+        *team_completes(row, run),
+        (
+            "result.json lists the killed robots, and only them, as absent",
+            result.get("absent") == killed,
+        ),
+        (
+            f"no wait: the verdict within {JOIN_END_BOUND_S:.0f} s of the later of the last move "
+            "and the join timeout",
+            after is not None and after <= JOIN_END_BOUND_S,
+        ),
+    ]
+
+
+def _restarts(run: FaultRun) -> list[str]:
+    try:
+        doc = json.loads((run.out_dir / "processes.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return []
+    return [r["role"] for r in doc.get("restarts", [])]
+
+
+def judge_crash_role(row: Row, run: FaultRun) -> tuple[Checks, Checks]:
+    """A world or monitor killed under `--restart on-failure`: the supervisor brings it back."""
+    role = next((f.target for f in _faults(run, "kill")), "")
+    checks = [
+        *team_completes(row, run),
+        (f"the supervisor restarted the {role}, once", _restarts(run) == [role]),
+    ]
+    if role == "monitor":
+        checks.append(("the new monitor came up (its token is back)", row.recover_s is not None))
+        moving = row.detail.get("moves_while_monitor_down")
+        work_left = row.detail.get("work_left_at_restart", True)
+        checks.append(
+            ("robots kept moving while the monitor was down", bool(moving) or not work_left)
+        )
+    else:
+        checks.append((f"robots moved again after the {role} restart", row.recover_s is not None))
+    return _injected(run, "kill", "started"), checks
+
+
+def judge_crash_world_unsupervised(row: Row, run: FaultRun) -> tuple[Checks, Checks]:
+    """Nothing moves a robot without the world: the team holds, safe, until the monitor's
+    --timeout gives its verdict on what the world's log showed."""
+    counts = row.detail.get("checker_counts") or {}
+    result = run.facts.get("result") or {}
+    return _injected(run, "kill"), [
+        ("exit code 1 (coverage incomplete)", row.exit_code == 1),
+        ("result.json with the monitor's verdict 'timeout'", row.verdict == "timeout"),
+        (
+            "coverage below 1.0, as the world's log showed it (checker: result.json = the world's)",
+            row.coverage is not None and row.coverage < 1.0 and counts.get("authority") == 0,
+        ),
+        ("no world refusal", row.refusals == 0),
+        (
+            "checker: no collision, swap, ungranted move or goal held twice",
+            row.collisions == 0 and row.ungranted == 0 and row.double_goals == 0,
+        ),
+        (
+            "every robot still alive and waiting at the end (none presumed dead)",
+            bool(result.get("robots"))
+            and all(r.get("status") == "working" for r in result["robots"]),
+        ),
+    ]
+
+
+def judge_crash_monitor_unsupervised(row: Row, run: FaultRun) -> tuple[Checks, Checks]:
+    """Nobody judges the run once the monitor is gone: the launcher ends it at once and writes a
+    result.json that claims no more than the world's moves showed."""
+    result = run.facts.get("result") or {}
+    after = row.detail.get("verdict_after_kill_s")
+    starts = {tuple(r["start"]) for r in result.get("robots", []) if r.get("start")}
+    entered = starts | {tuple(rec["dst"]) for rec in run.observer.records if rec["what"] == "move"}
+    covered = result.get("covered_cells")
+    return _injected(run, "kill"), [
+        (
+            "result.json by the launcher, verdict 'monitor-lost'",
+            row.verdict == "monitor-lost" and result.get("written_by") == "launcher",
+        ),
+        ("a failing exit code (the monitor's: killed)", row.exit_code not in (0, None)),
+        (
+            f"the run ends within {LOST_BOUND_S:.0f} s of the kill (no wait for --timeout)",
+            after is not None and after <= LOST_BOUND_S,
+        ),
+        (
+            "its coverage is no more than the cells the world's moves entered",
+            isinstance(covered, int) and covered <= len(entered),
+        ),
+        ("no world refusal up to the kill", run.observer.refusals == 0),
     ]

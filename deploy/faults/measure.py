@@ -7,6 +7,10 @@
   survivor once the ticks go on without it), a paused or cut-off robot back with a new
   incarnation (else its first pose), a restarted robot's or a late joiner's first move, the
   first move after a restarted world or router, the restarted monitor's token.
+
+Crashes the team is not meant to recover from get figures of how the run ended instead: for
+crash-before-join, how long after the later of the last move and the join timeout the verdict
+came; for an unsupervised world or monitor, how long after the kill, and the moves since.
 """
 
 from __future__ import annotations
@@ -16,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from bus.schemas import WORLD_ID
-from deploy.checker import CheckReport
+from deploy.checker import INVARIANTS, CheckReport
 from deploy.faults.model import FaultRun, Row, RunPlan
 
 __all__ = ["fill_row", "measure_times"]
@@ -116,13 +120,13 @@ def measure_times(row: Row, run: FaultRun) -> None:
                 row.recover_s, row.recover_by = moved["t_s"] - f.t_s, "first move"
             elif back is not None and obs.before_result(back["t_s"]):
                 row.recover_s, row.recover_by = back["t_s"] - f.t_s, "token back (no move)"
-    elif name in ("restart-world", "restart-router"):
+    elif name in ("restart-world", "restart-router", "crash-world"):
         f = next((f for f in faults if f.fault == "started"), None)
         if f is not None:
             moved = obs.after("move", f.t_s)
             if moved is not None:
                 row.recover_s, row.recover_by = moved["t_s"] - first.t_s, "first move after restart"
-    elif name == "restart-monitor":
+    elif name in ("restart-monitor", "crash-monitor"):
         f = next((f for f in faults if f.fault == "started"), None)
         if f is not None:
             back = obs.after("alive", f.t_s, robot=WORLD_ID)
@@ -135,6 +139,15 @@ def measure_times(row: Row, run: FaultRun) -> None:
             row.detail["moves_while_monitor_down"] = len(down)
             row.detail["monitor_down_s"] = round(up_again - first.t_s, 3) if back else None
             row.detail["work_left_at_restart"] = obs.after("move", first.t_s) is not None
+    elif name == "crash-before-join":
+        _measure_join_end(row, run)
+    elif name in ("crash-world-unsupervised", "crash-monitor-unsupervised"):
+        verdict_at = run.facts.get("verdict_at_s")
+        if verdict_at is not None:
+            row.detail["verdict_after_kill_s"] = round(verdict_at - first.t_s, 3)
+        row.detail["moves_after_kill"] = sum(
+            1 for r in obs.records if r["what"] == "move" and r["t_s"] > first.t_s
+        )
     elif name == "duplicate-id":
         spawned = next((f for f in faults if f.fault == "duplicate"), None)
         f = next((f for f in faults if f.fault == "duplicate_exit"), None)
@@ -215,6 +228,21 @@ def _measure_partition_host(row: Row, run: FaultRun) -> None:
     row.injector = f"host{cut.detail['host']} cut {cut.detail['seconds']:g} s"
 
 
+def _measure_join_end(row: Row, run: FaultRun) -> None:
+    """When the run could end: the last move, and the join timeout counted from the monitor's
+    token (it watches, and robots may join, from then); the verdict's delay after the later."""
+    obs = run.observer
+    moves = [r["t_s"] for r in obs.records if r["what"] == "move"]
+    watching = obs.after("alive", 0.0, robot=WORLD_ID)
+    verdict_at = run.facts.get("verdict_at_s")
+    if not moves or watching is None or verdict_at is None:
+        return
+    join_close = watching["t_s"] + run.team.config.join_timeout_s
+    row.detail["last_move_s"] = round(max(moves), 3)
+    row.detail["join_close_s"] = round(join_close, 3)
+    row.detail["verdict_after_s"] = round(verdict_at - max(max(moves), join_close), 3)
+
+
 def _read_chaos_stats(paths: dict[int, Path]) -> dict[str, int] | None:
     totals: dict[str, int] = {}
     found = False
@@ -252,6 +280,7 @@ def fill_row(
         row.ungranted = report.count("ungranted")
         row.double_goals = report.count("double_goal")
         row.checker_violations = [f"{v.invariant}: {v.detail}" for v in report.violations[:5]]
+        row.detail["checker_counts"] = {name: report.count(name) for name in INVARIANTS}
         row.detail["checker_notes"] = report.notes[:5]
     stats = _read_chaos_stats(plan.chaos_stats)
     name = run.scenario.name

@@ -165,6 +165,7 @@ class FaultScenario:
     prepare: Prepare | None = None
     one_fewer_robot: bool = False  # late-join: the team starts without its last robot
     lab_hosts: int = 0  # > 0: the team runs over this many emulated hosts (`sweepteam lab`)
+    at_start: bool = False  # crash-before-join: injected as the team starts, not in a window
     window: tuple[float, float] = FAULT_WINDOW  # of the baseline's makespan, in wall time
 
 

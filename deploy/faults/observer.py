@@ -46,6 +46,7 @@ class Observer:
         self.result_s: float | None = None  # when the monitor's RunResult was seen
         self._pending_result: tuple[float, RunResult] | None = None
         self._monitors: set[str] = set()  # zids of the monitor's tokens now
+        self.refusals = 0  # the world's count of refused moves, as its last log said
         self._regs: list[Any] = []
 
     def now(self) -> float:
@@ -82,6 +83,7 @@ class Observer:
                 self._record("tick", robots=list(msg.robots), world_inc=msg.inc)
         elif isinstance(msg, WorldLog):
             self._see_tick(msg.tick)
+            self.refusals = max(self.refusals, msg.refusals)
             for robot, row, col in msg.positions:
                 self.positions[robot] = (row, col)
             for robot, sr, sc, dr, dc in msg.moves:

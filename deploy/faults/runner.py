@@ -140,6 +140,8 @@ async def run_one(
             for info in team.planned():
                 if info.role == role:
                     team.spawn(info)
+        if scenario.at_start:  # before any robot can have joined
+            inject = asyncio.create_task(scenario.inject(run))
         # the fault window counts from the first tick of this run
         deadline = time.monotonic() + 60.0
         while observer.first_tick_s is None and time.monotonic() < deadline:
@@ -150,11 +152,12 @@ async def run_one(
         lo, hi = scenario.window
         run.window_s = (start_s + lo * active, start_s + hi * active)
         row.fault_window_s = [round(lo * active, 3), round(hi * active, 3)]
-        inject = asyncio.create_task(scenario.inject(run))
+        if inject is None:
+            inject = asyncio.create_task(scenario.inject(run))
         limit = time.monotonic() + settings.timeout_s + 20.0
         free_cells = team_scenario.grid_map.free_cells
         while time.monotonic() < limit:
-            if team.monitor.returncode() is not None and not run.busy_monitor:
+            if team.over and not run.busy_monitor:  # (a supervised monitor may come back)
                 break
             if inject.done() and inject.exception() is not None:
                 break

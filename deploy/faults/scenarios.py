@@ -4,6 +4,9 @@ from __future__ import annotations
 
 from deploy.faults.injectors import (
     chaos_for_all,
+    inject_crash_before_join,
+    inject_crash_monitor,
+    inject_crash_world,
     inject_duplicate_id,
     inject_garbage,
     inject_kill_all,
@@ -19,10 +22,15 @@ from deploy.faults.injectors import (
     inject_restart_router,
     inject_restart_world,
     no_fault,
+    supervised,
     through_proxy,
 )
 from deploy.faults.judges import (
     judge_baseline,
+    judge_crash_before_join,
+    judge_crash_monitor_unsupervised,
+    judge_crash_role,
+    judge_crash_world_unsupervised,
     judge_duplicate,
     judge_garbage,
     judge_kill,
@@ -40,7 +48,9 @@ from deploy.faults.timing import (
     GARBAGE_PERIOD_S,
     GARBAGE_WINDOW,
     HANG_BOUND_S,
+    JOIN_END_BOUND_S,
     LAB_HOSTS,
+    LOST_BOUND_S,
     PARTITION_HOST_S,
     PARTITION_S,
     PAUSE_LONG_S,
@@ -156,6 +166,54 @@ SCENARIOS: dict[str, FaultScenario] = {
             judge_restart_role,
         ),
         FaultScenario(
+            "crash-before-join",
+            "SIGKILL half the robots (chosen by the seed) the moment they are started, before "
+            "they can join",
+            f"{_COMPLETES}, the cells counted from the starts of the robots that came; "
+            "result.json lists the killed robots as absent; the verdict within "
+            f"{JOIN_END_BOUND_S:.0f} s of the later of the last move and the join timeout (no "
+            "wait for --timeout)",
+            inject_crash_before_join,
+            judge_crash_before_join,
+            at_start=True,
+            window=(0.0, 0.0),
+        ),
+        FaultScenario(
+            "crash-world",
+            "SIGKILL the world; the launcher's supervisor starts it again (--restart on-failure)",
+            f"{_COMPLETES}; restarted once, by the supervisor; robots move again after it",
+            inject_crash_world,
+            judge_crash_role,
+            prepare=supervised,
+        ),
+        FaultScenario(
+            "crash-monitor",
+            "SIGKILL the monitor; the launcher's supervisor starts it again (--restart on-failure)",
+            f"{_COMPLETES} (from the new monitor's files); restarted once, by the supervisor; "
+            "robots keep moving while it is down; its token comes back",
+            inject_crash_monitor,
+            judge_crash_role,
+            prepare=supervised,
+        ),
+        FaultScenario(
+            "crash-world-unsupervised",
+            "SIGKILL the world, nothing restarts it (--restart never)",
+            "the team holds, safe: exit 1 with the monitor's verdict 'timeout' at --timeout, "
+            "coverage below 1.0 as the world's log showed it, no world refusal, no collision, "
+            "swap, ungranted move or goal held twice, every robot alive and waiting",
+            inject_crash_world,
+            judge_crash_world_unsupervised,
+        ),
+        FaultScenario(
+            "crash-monitor-unsupervised",
+            "SIGKILL the monitor, nothing restarts it (--restart never)",
+            "the launcher ends the run within "
+            f"{LOST_BOUND_S:.0f} s with its own result.json, verdict 'monitor-lost', a failing "
+            "exit code, and no more coverage than the world's moves entered; no world refusal",
+            inject_crash_monitor,
+            judge_crash_monitor_unsupervised,
+        ),
+        FaultScenario(
             "partition-robot",
             "one robot reaches the router through a TCP fault proxy: "
             f"blackhole {PARTITION_S:g} s, then heal",
@@ -218,11 +276,17 @@ SCENARIOS: dict[str, FaultScenario] = {
 
 def format_scenarios() -> str:
     lines = []
+    w = max(map(len, SCENARIOS)) + 1
     for s in SCENARIOS.values():
         lo, hi = s.window
-        lines.append(f"{s.name:<17} {s.what}")
-        lines.append(f"{'':<17} faults at {lo:.0%}-{hi:.0%} of the baseline's makespan (wall time)")
-        lines.append(f"{'':<17} pass: {s.criterion}")
+        when = (
+            "as the team starts"
+            if s.at_start
+            else f"at {lo:.0%}-{hi:.0%} of the baseline's makespan (wall time)"
+        )
+        lines.append(f"{s.name:<{w}} {s.what}")
+        lines.append(f"{'':<{w}} faults {when}")
+        lines.append(f"{'':<{w}} pass: {s.criterion}")
     return "\n".join(lines)
 
 

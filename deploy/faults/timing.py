@@ -17,4 +17,7 @@ HANG_BOUND_S = 30.0  # kill-all: the verdict must come this soon after the last 
 # duplicate-id: the second process must have exited by then (a loaded machine starts it slowly)
 DUPLICATE_EXIT_S = 60.0
 GARBAGE_PERIOD_S = 0.05
+# crash-before-join: the verdict this soon after the later of the last move and the join timeout
+JOIN_END_BOUND_S = 15.0
+LOST_BOUND_S = 10.0  # crash-monitor-unsupervised: the run ends this soon after the kill
 DEFAULT_ACTIVE_S = 3.0  # when no baseline could be measured
