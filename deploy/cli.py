@@ -509,6 +509,7 @@ def _cmd_faults(args: argparse.Namespace) -> int:
             out=args.out,
             timeout_s=args.timeout,
             mode=args.mode,
+            security=args.security,
             quiet=args.quiet,
         )
     except FaultsError as err:

@@ -222,6 +222,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("out/faults"), help="output directory")
     p.add_argument("--timeout", type=float, default=120.0, help="longest one run may take (s)")
     p.add_argument("--mode", choices=MODES, default=default_of(RobotOptions, "mode"))
+    p.add_argument(
+        "--security",
+        choices=("none", "mtls", "both"),
+        default="none",
+        help="the team's security; both: every scenario once with each (docs/security.md)",
+    )
     p.add_argument("--list", action="store_true", help="list the scenarios and their criteria")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 

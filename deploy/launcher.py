@@ -133,8 +133,10 @@ class TeamConfig:
     robot_args: dict[int, list[str]] = field(default_factory=dict)
     robot_connect: dict[int, str] = field(default_factory=dict)
     start_gap_s: float = 0.0  # pause between starting one role and the next (a late router, say)
-    # none, or mtls: a throw-away PKI in <out>/pki, TLS and the router's access control
+    # none, or mtls: a throw-away PKI in <out>/pki (or `pki`'s), TLS and the router's ACL
     security: str = "none"
+    pki: Path | None = None  # with mtls: an existing team PKI (its roster must hold the robots)
+    router_env: dict[str, str] = field(default_factory=dict)  # e.g. RUST_LOG for its decisions
     # the ids the world places (its --roster); empty: 1..the scenario's robots
     roster: tuple[int, ...] = ()
     # restart a crashed world or monitor (deploy/supervisor.py); never by default here
@@ -169,7 +171,8 @@ class Team:
         self.out_dir = config.out_dir
         protocol = "tls" if config.security == "mtls" else "tcp"
         self.listen = config.listen or f"{protocol}/127.0.0.1:{free_tcp_port()}"
-        self.pki = config.out_dir / "pki" if config.security == "mtls" else None
+        mtls = config.security == "mtls"
+        self.pki = (config.pki or config.out_dir / "pki") if mtls else None
         self.pki_issue_s = 0.0  # how long issuing the throw-away PKI took
         self.router_hosts: tuple[str, ...] = ()  # names the router's certificate holds
         self.keys = KeySpace(config.namespace)
@@ -211,7 +214,7 @@ class Team:
 
     def issue_pki(self) -> None:
         """With mtls: a throw-away PKI for this team in <out>/pki (replacing an earlier one)."""
-        if self.pki is None:
+        if self.pki is None or self.config.pki is not None:
             return
         from deploy.pki import issue_pki
 
@@ -308,6 +311,8 @@ class Team:
         info.log_path.parent.mkdir(parents=True, exist_ok=True)
         env = dict(os.environ)
         env.setdefault("PYTHONUNBUFFERED", "1")
+        if info.role == "router":
+            env.update(self.config.router_env)
         with info.log_path.open("ab") as log:
             info.popen = subprocess.Popen(
                 info.argv,

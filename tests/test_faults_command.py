@@ -79,6 +79,13 @@ def test_every_scenario_states_what_it_injects_and_its_criterion(
         "crash-monitor",
         "crash-world-unsupervised",
         "crash-monitor-unsupervised",
+        "spoof-robot",
+        "stale-inc-poison",
+        "forge-result",
+        "forge-tick",
+        "phantom-robot",
+        "move-other-robot",
+        "fake-coverage",
     ):
         assert name in SCENARIOS and SCENARIOS[name].criterion
         assert f"{name} " in text
@@ -95,6 +102,7 @@ def test_every_scenario_states_what_it_injects_and_its_criterion(
         pytest.param(
             ["--robots", "1", "--scenario", "crash-before-join"], "2 or more", id="before-join"
         ),
+        pytest.param(["--security", "maybe"], "invalid choice: 'maybe'", id="security"),
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(

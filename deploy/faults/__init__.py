@@ -3,6 +3,7 @@
 ```
 sweepteam faults --scenario kill-one --map office --robots 4 --seeds 3 --out out/faults
 sweepteam faults --scenario all --out out/faults-all
+sweepteam faults --scenario forge-tick --security both --out out/adv   # without and with mTLS
 ```
 
 Every run is a whole team of OS processes (`deploy.launcher.Team`), and the faults are real:
@@ -10,6 +11,9 @@ signals, process restarts, a TCP proxy, message chaos and garbage on the team's 
 
 - `scenarios`: the registry; each scenario states its fault and its pass criterion;
 - `injectors`: the faults, at times drawn from the run's seed in the scenario's window;
+- `adversaries`: raw Zenoh clients forging for the team (`deploy.attacks`), an insider with
+  robot-2's certificate under `--security mtls`; `adversary_judges`: what the router denied
+  and our processes did not believe, and their criteria;
 - `observer`: the experiment's own Zenoh session, which records a timeline of what it sees;
 - `judges`: each scenario's preconditions (was the fault tested?) and checks (did it pass?);
 - `measure`: detection and recovery times and the row's other figures;

@@ -14,7 +14,9 @@ from deploy.faults.runner import run_faults
 from deploy.faults.scenarios import SCENARIOS, select_scenarios
 from deploy.scenario import ScenarioError, build_scenario
 
-__all__ = ["run_faults_command"]
+__all__ = ["SECURITIES", "run_faults_command"]
+
+SECURITIES = ("none", "mtls", "both")
 
 
 def run_faults_command(
@@ -27,7 +29,9 @@ def run_faults_command(
     out: Path,
     timeout_s: float,
     mode: str = "lockstep",
+    security: str = "none",
     quiet: bool = False,
+    pki: Path | None = None,
 ) -> int:
     """`sweepteam faults`: run, write report.md and report.json, print the table; exit code 0
     when every row passed, 1 otherwise (a failure or an untested fault), 2 on bad input."""
@@ -56,6 +60,11 @@ def run_faults_command(
     needs_two = ("kill-all-but-one", "late-join", "crash-before-join")
     if robots < 2 and any(s.name in needs_two for s in selected):
         raise FaultsError(f"{', '.join(needs_two)} need --robots 2 or more")
+    if robots < 2 and any(s.attacker for s in selected):
+        raise FaultsError("the adversaries need --robots 2 or more (robot 2 is the insider)")
+    if security not in SECURITIES:
+        raise FaultsError(f"--security must be one of {', '.join(SECURITIES)}, not {security!r}")
+    securities = ("none", "mtls") if security == "both" else (security,)
     settings = Settings(
         map_name=map_name,
         robots=robots,
@@ -65,6 +74,8 @@ def run_faults_command(
         timeout_s=timeout_s,
         mode=mode,
         quiet=quiet,
+        securities=securities,
+        pki=pki,
     )
     out.mkdir(parents=True, exist_ok=True)
     command = "sweepteam faults " + " ".join(
@@ -77,6 +88,7 @@ def run_faults_command(
             f"--timeout {timeout_s:g}",
         ]
         + ([f"--mode {mode}"] if mode != "lockstep" else [])
+        + ([f"--security {security}"] if security != "none" else [])
     )
     # What the processes of this experiment log (drop counters, warnings) goes to a file, not
     # over the progress lines.
@@ -100,6 +112,7 @@ def run_faults_command(
         "robots": robots,
         "placement": placement,
         "mode": mode,
+        "security": list(securities),
         "seeds": seeds,
         "scenarios": {
             s.name: {"what": s.what, "criterion": s.criterion, "window": list(s.window)}

@@ -293,7 +293,12 @@ async def inject_garbage(run: FaultRun) -> None:
     await run.sleep_until(start)
     if run.stop.is_set():
         return
-    client = await open_zenoh(mode="client", connect=[run.team.listen], name="garbage")
+    # with mtls: an insider's garbage (a robot's certificate; what is not its own is denied)
+    insider = f"robot-{max(run.robots)}"
+    settings = run.team.client_settings(insider) if run.security == "mtls" else None
+    client = await open_zenoh(
+        mode="client", connect=[run.team.listen], name="garbage", settings=settings
+    )
     keys = run.team.keys
     sent: dict[str, int] = {}
     try:

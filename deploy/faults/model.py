@@ -50,6 +50,8 @@ class Settings:
     timeout_s: float
     mode: str = "lockstep"
     quiet: bool = False
+    securities: tuple[str, ...] = ("none",)  # each scenario runs once per mode: none, mtls
+    pki: Path | None = None  # with mtls: this team PKI for every run (else one issued per run)
 
 
 @dataclass(slots=True)
@@ -79,6 +81,7 @@ class FaultRun:
     out_dir: Path
     proxy: FaultProxy | None = None
     lab: Any = None  # the LabNetwork of a scenario over emulated hosts (deploy/lab_net.py)
+    security: str = "none"
     faults: list[Fault] = field(default_factory=list)
     facts: dict[str, Any] = field(default_factory=dict)
     busy_monitor: bool = False  # a monitor restart is under way: its exit is not the verdict
@@ -111,6 +114,7 @@ class Row:
 
     scenario: str
     seed: int
+    security: str = "none"
     outcome: str = "FAIL"  # pass | FAIL | inconclusive (the fault could not be tested)
     exit_code: int | None = None
     verdict: str | None = None
@@ -167,6 +171,9 @@ class FaultScenario:
     lab_hosts: int = 0  # > 0: the team runs over this many emulated hosts (`sweepteam lab`)
     at_start: bool = False  # crash-before-join: injected as the team starts, not in a window
     window: tuple[float, float] = FAULT_WINDOW  # of the baseline's makespan, in wall time
+    # an adversary: the certificate its raw client holds with --security mtls (an insider)
+    attacker: str | None = None
+    team_mode: str | None = None  # the mode the team runs in, whatever --mode says (free)
 
 
 @dataclass(slots=True)

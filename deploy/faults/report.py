@@ -29,8 +29,8 @@ def _seconds(value: float | None) -> str:
 def summarise(rows: list[Row]) -> dict[str, Any]:
     """Outcomes, and detection and recovery times (p50 and max), per scenario over seeds."""
     out: dict[str, Any] = {}
-    for name in dict.fromkeys(r.scenario for r in rows):
-        mine = [r for r in rows if r.scenario == name]
+    for name in dict.fromkeys(_name(r) for r in rows):
+        mine = [r for r in rows if _name(r) == name]
         entry: dict[str, Any] = {
             "runs": len(mine),
             "passed": sum(r.outcome == "pass" for r in mine),
@@ -78,11 +78,12 @@ def format_report_md(rows: list[Row], settings: Settings, command: str) -> str:
     for r in rows:
         by = r.recover_by or r.detect_by or "-"
         lines.append(
-            f"| {r.scenario} | {r.seed} | {_OUTCOME_MD[r.outcome]} | {_fmt(r.exit_code)} "
+            f"| {_name(r)} | {r.seed} | {_OUTCOME_MD[r.outcome]} | {_fmt(r.exit_code)} "
             f"| {r.verdict or '-'} | {_fmt(r.coverage, 4)} | {_fmt(r.makespan_ratio)} "
             f"| {_fmt(r.collisions)} | {_fmt(r.refusals)} | {_fmt(r.double_goals)} "
             f"| {_seconds(r.detect_s)} | {_seconds(r.recover_s)} | {by} | {r.injector} |"
         )
+    lines += _adversary_table(rows)
     summary = summarise(rows)
     lines += [
         "",
@@ -104,7 +105,7 @@ def format_report_md(rows: list[Row], settings: Settings, command: str) -> str:
         lines += ["", "## Failures and untested runs", ""]
         for r in bad:
             why = [*(f"not tested: {u}" for u in r.unmet), *r.failed]
-            lines.append(f"- **{r.scenario} seed{r.seed}** ({r.outcome}): " + "; ".join(why))
+            lines.append(f"- **{_name(r)} seed{r.seed}** ({r.outcome}): " + "; ".join(why))
             for v in r.checker_violations[:3]:
                 lines.append(f"  - checker: {v}")
             lines.append(f"  - files: `{r.out_dir}`")
@@ -115,6 +116,60 @@ def format_report_md(rows: list[Row], settings: Settings, command: str) -> str:
         when = "" if sc.inject is no_fault else f" At {lo:.0%}-{hi:.0%} of the makespan."
         lines.append(f"- **{sc.name}**: {sc.what}.{when} Pass: {sc.criterion}.")
     return "\n".join(lines) + "\n"
+
+
+def _name(row: Row) -> str:
+    return row.scenario if row.security == "none" else f"{row.scenario} ({row.security})"
+
+
+def _check_cell(row: Row) -> str:
+    if row.checker_ok is None:
+        return "-"
+    if row.checker_ok:
+        return "ok"
+    failed = sorted({v.split(":", 1)[0] for v in row.checker_violations})
+    return "fails: " + ", ".join(failed)
+
+
+def _adversary_cells(row: Row | None) -> str:
+    if row is None:
+        return "| - | - | - | - | - | - "
+    return (
+        f"| {_OUTCOME_MD[row.outcome]} | {_fmt(row.coverage, 4)} | {_fmt(row.collisions)} "
+        f"| {row.verdict or '-'} | {_check_cell(row)} | {row.injector} "
+    )
+
+
+def _adversary_table(rows: list[Row]) -> list[str]:
+    """The adversaries side by side: without security and with mTLS (an insider)."""
+    mine = [r for r in rows if SCENARIOS[r.scenario].attacker is not None]
+    if not mine:
+        return []
+    lines = [
+        "",
+        "## Adversaries: without security, and with mTLS (an insider holding robot-2's "
+        "certificate)",
+        "",
+        "*coverage* of the reachable cells as the world's log has it; *collisions* (bodies in "
+        "one cell, swaps) and *check* from `sweepteam check`; *attacker*: what it sent, what "
+        "the router denied (its access control's log, by the attacker's zid) or let through "
+        "(robot 2's own keys), what our processes counted as not believed (world, robots, "
+        "monitor: one message can be counted by each receiver), and what it was answered.",
+        "",
+        "| adversary | seed | none | coverage | collisions | verdict | check | attacker "
+        "| mtls | coverage | collisions | verdict | check | attacker |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    keys = dict.fromkeys((r.scenario, r.seed) for r in mine)
+    for name, seed in keys:
+        by = {r.security: r for r in mine if (r.scenario, r.seed) == (name, seed)}
+        lines.append(
+            f"| {name} | {seed} "
+            + _adversary_cells(by.get("none"))
+            + _adversary_cells(by.get("mtls"))
+            + "|"
+        )
+    return lines
 
 
 def row_summary(row: Row) -> str:

@@ -44,6 +44,9 @@ __all__ = ["run_faults", "run_one"]
 
 log = logging.getLogger("sweepteam.faults")
 
+# The router's access control decisions, one trace line each (docs/security.md, Zenoh details)
+ROUTER_DECISIONS = {"RUST_LOG": "zenoh::net::routing::interceptor::access_control=trace"}
+
 
 def _fault_rng(seed: int, name: str) -> np.random.Generator:
     return np.random.default_rng((seed, zlib.crc32(name.encode())))
@@ -55,10 +58,13 @@ async def run_one(
     settings: Settings,
     baseline: dict[str, Any] | None,
     *,
+    security: str = "none",
     progress: Any = None,
 ) -> tuple[Row, dict[str, Any]]:
-    """One run of `scenario` with `seed`; the row and what a baseline needs (clock, makespan)."""
-    out_dir = settings.out / scenario.name / f"seed{seed}"
+    """One run of `scenario` with `seed` and `security`; the row and what a baseline needs
+    (clock, makespan)."""
+    leaf = f"seed{seed}" if security == "none" else f"seed{seed}-{security}"
+    out_dir = settings.out / scenario.name / leaf
     if out_dir.exists():
         for path in sorted(out_dir.rglob("*"), reverse=True):
             if path.is_file() or path.is_symlink():
@@ -66,7 +72,7 @@ async def run_one(
             elif path.is_dir():
                 path.rmdir()
     out_dir.mkdir(parents=True, exist_ok=True)
-    row = Row(scenario=scenario.name, seed=seed, out_dir=str(out_dir))
+    row = Row(scenario=scenario.name, seed=seed, security=security, out_dir=str(out_dir))
     n = settings.robots - (1 if scenario.one_fewer_robot else 0)
     if n < 1:
         row.error = "needs at least 2 robots"
@@ -76,7 +82,8 @@ async def run_one(
     )
     robots = list(range(1, n + 1))
     router_port = free_tcp_port()
-    listen = f"tcp/127.0.0.1:{router_port}"
+    mtls = security == "mtls"
+    listen = f"{'tls' if mtls else 'tcp'}/127.0.0.1:{router_port}"
     plan = RunPlan(seed=seed, robots=robots, out_dir=out_dir)
     proxy: FaultProxy | None = None
     if scenario.prepare is through_proxy:
@@ -85,15 +92,23 @@ async def run_one(
     config = TeamConfig(
         scenario=team_scenario,
         out_dir=out_dir,
-        mode=settings.mode,
+        mode=scenario.team_mode or settings.mode,
         listen=listen,
         timeout_s=settings.timeout_s,
         log_level="INFO",
         # a late joiner must be on the world's roster: the whole team's ids
         roster=tuple(range(1, settings.robots + 1)) if scenario.one_fewer_robot else (),
+        security=security,
+        pki=settings.pki,
+        # with mtls the router logs what its access control decides: the attacker's denials
+        router_env=ROUTER_DECISIONS if mtls and scenario.attacker else {},
     )
     if scenario.prepare is not None:
         scenario.prepare(config, plan)
+    if mtls:  # the proxy forwards TLS as it is
+        config.robot_connect = {
+            r: e.replace("tcp/", "tls/", 1) for r, e in config.robot_connect.items()
+        }
     t0 = time.monotonic()
     lab = None
     if scenario.lab_hosts:  # over emulated hosts: the network first, removed in the finally
@@ -121,6 +136,7 @@ async def run_one(
         out_dir=out_dir,
         proxy=proxy,
         lab=lab,
+        security=security,
     )
     if scenario.one_fewer_robot:
         full = build_scenario(
@@ -135,7 +151,7 @@ async def run_one(
         # The router first, then our observer, then the rest: so that the observer's
         # liveliness watcher is there before any robot declares its token.
         await team.start(order=["router"])
-        await observer.open(team.listen)
+        await observer.open(team.listen, team.client_settings("observer"))
         for role in ("world", "monitor", "robot"):
             for info in team.planned():
                 if info.role == role:
@@ -256,23 +272,28 @@ async def run_faults(scenarios: list[str], settings: Settings) -> list[Row]:
     free_cells = build_scenario(
         settings.map_name, robots=settings.robots, placement=settings.placement
     ).grid_map.free_cells
+    total *= len(settings.securities)
     done = 0
     for seed in range(settings.seeds):
-        baseline: dict[str, Any] | None = None
-        for scenario in selected:
-            done += 1
-            label = f"[{done}/{total}] {scenario.name} seed{seed}"
-            with Progress(
-                free_cells, label=label, enabled=False if settings.quiet else None
-            ) as bar:
-                row, measured = await run_one(scenario, seed, settings, baseline, progress=bar)
-            if scenario.name == "baseline":
-                baseline = measured if measured.get("active_s") else None
-            rows.append(row)
-            if not settings.quiet:
-                print(
-                    f"{label}: {row.outcome}  {row_summary(row)}",
-                    file=sys.stderr,
-                    flush=True,
-                )
+        for security in settings.securities:
+            baseline: dict[str, Any] | None = None
+            for scenario in selected:
+                done += 1
+                shown = "" if security == "none" else f" {security}"
+                label = f"[{done}/{total}] {scenario.name}{shown} seed{seed}"
+                with Progress(
+                    free_cells, label=label, enabled=False if settings.quiet else None
+                ) as bar:
+                    row, measured = await run_one(
+                        scenario, seed, settings, baseline, security=security, progress=bar
+                    )
+                if scenario.name == "baseline":
+                    baseline = measured if measured.get("active_s") else None
+                rows.append(row)
+                if not settings.quiet:
+                    print(
+                        f"{label}: {row.outcome}  {row_summary(row)}",
+                        file=sys.stderr,
+                        flush=True,
+                    )
     return rows

@@ -2,6 +2,16 @@
 
 from __future__ import annotations
 
+from deploy.faults.adversaries import (
+    attack_fake_coverage,
+    attack_forge_result,
+    attack_forge_tick,
+    attack_move_other_robot,
+    attack_phantom_robot,
+    attack_spoof_robot,
+    attack_stale_inc_poison,
+)
+from deploy.faults.adversary_judges import judge_adversary
 from deploy.faults.injectors import (
     chaos_for_all,
     inject_crash_before_join,
@@ -72,6 +82,69 @@ _COMPLETES = (
 _EARLY = (0.0, 0.2)  # faults that start a process (~3 s to start): early, so it can take part
 # a host cut early enough that the team still has work when it heals (the others go on)
 _PARTITION_WINDOW = (0.05, 0.25)
+_ADVERSARY = (
+    "with mtls (the attacker holds robot-2's certificate): "
+    f"{_COMPLETES}, and the router denied every message of the attacker's or our processes "
+    "counted it as not believed; without security: a verdict before the timeout, result.json "
+    "as the world's moves bear it out (the checker's authority and coverage invariants) and "
+    "naming the roster's robots only"
+)
+_FORGED = "; and `sweepteam check` fails the attacker's claim against the world's log"
+# name, what the raw attacker does (deploy/faults/adversaries.py), its injector, the team's mode
+ADVERSARIES = (
+    (
+        "spoof-robot",
+        "robot 1's reservation for every tick the moment the tick is out (before robot 1's own), "
+        "saying it stays and is done, and its pose, claim and status, with its own inc and the "
+        "next seq",
+        attack_spoof_robot,
+        None,
+    ),
+    (
+        "stale-inc-poison",
+        "twice, 1 s apart: every robot's pose, claim, reserve and status (robot 2's too) from a "
+        "future incarnation, 2^62 and 30 s ahead",
+        attack_stale_inc_poison,
+        None,
+    ),
+    (
+        "forge-result",
+        "the monitor's verdict (finished, coverage 1.0), five times over 1 s",
+        attack_forge_result,
+        None,
+    ),
+    (
+        "forge-tick",
+        "after each world tick: ticks of incarnation 2^62 and 10^6 ahead, of the world's own "
+        "incarnation 10^6 ahead and the very next one telling every robot it moved to (1, 1), "
+        "and a new world 10 s ahead",
+        attack_forge_tick,
+        None,
+    ),
+    (
+        "phantom-robot",
+        "robot 99 (on no roster) asks to be placed, on its own key and on robot 2's, and "
+        "publishes poses; robot 1 is asked about by a session that did not place it",
+        attack_phantom_robot,
+        None,
+    ),
+    (
+        "move-other-robot",
+        "free mode: moves for robot 1 with its own inc, without an attachment, with robot 1's "
+        "zid copied from its token, and on robot 2's key",
+        attack_move_other_robot,
+        "free",
+    ),
+    (
+        "fake-coverage",
+        "issue 13's fake success: poses and reservations with a trail of every cell and mode "
+        "done, and done statuses with a path of 2^40, from incarnation 2^62 and with the "
+        "robots' own inc",
+        attack_fake_coverage,
+        None,
+    ),
+)
+_CLAIMS_SUCCESS = ("forge-result", "fake-coverage")  # the checker must fail what they claim
 
 SCENARIOS: dict[str, FaultScenario] = {
     s.name: s
@@ -269,6 +342,18 @@ SCENARIOS: dict[str, FaultScenario] = {
             inject_garbage,
             judge_garbage,
             window=GARBAGE_WINDOW,
+        ),
+        *(
+            FaultScenario(
+                name,
+                f"a raw Zenoh client (with mtls: robot-2's certificate): {what}",
+                _ADVERSARY + (_FORGED if name in _CLAIMS_SUCCESS else ""),
+                inject,
+                judge_adversary,
+                attacker="robot-2",
+                team_mode=mode,
+            )
+            for name, what, inject, mode in ADVERSARIES
         ),
     )
 }

@@ -21,3 +21,4 @@ GARBAGE_PERIOD_S = 0.05
 JOIN_END_BOUND_S = 15.0
 LOST_BOUND_S = 10.0  # crash-monitor-unsupervised: the run ends this soon after the kill
 DEFAULT_ACTIVE_S = 3.0  # when no baseline could be measured
+ATTACK_S = 3.0  # an adversary keeps at it this long (or until the verdict)
