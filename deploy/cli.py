@@ -354,8 +354,10 @@ def _cmd_lab(args: argparse.Namespace) -> int:
         raise UsageError(
             f"sweepteam lab: error: --hosts must be 1 to {MAX_HOSTS}, not {args.hosts}"
         )
-    if args.step_period <= 0 or args.timeout <= 0:
-        raise UsageError("sweepteam lab: error: --step-period and --timeout must be positive")
+    if args.step_period <= 0 or args.timeout <= 0 or not args.join_timeout > 0:
+        raise UsageError(
+            "sweepteam lab: error: --step-period, --timeout and --join-timeout must be positive"
+        )
     placement = parse_placement(args.place, args.hosts, scenario.robots)
     partitions = [parse_partition(text, args.hosts) for text in args.partition]
     slow = dict(parse_slow(text, args.hosts) for text in args.slow)
@@ -370,6 +372,7 @@ def _cmd_lab(args: argparse.Namespace) -> int:
         strategy=args.strategy,
         security=args.security,
         restart=RestartPolicy(args.restart),
+        join_timeout_s=args.join_timeout,
     )
     with lab_network(args.hosts) as net:
         team = LabTeam(config, net, placement, partitions=partitions, slow=slow)

@@ -97,6 +97,17 @@ def _add_format_flag(p: argparse.ArgumentParser, what: str) -> None:
     p.add_argument("--format", choices=FIGURE_FORMATS, default="png", help=f"{what} (default png)")
 
 
+def _add_join_timeout_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--join-timeout",
+        type=float,
+        default=default_of(MonitorOptions, "join_timeout_s"),
+        metavar="SECONDS",
+        help="a robot not joined this long after the start is reported absent and the team "
+        "finishes without it (default %(default)g)",
+    )
+
+
 def _add_cell_size_flag(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--cell-size",
@@ -171,14 +182,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="on-failure (default): start a crashed world or monitor again, up to 3 times, "
         "0.5 s backoff doubling; never: leave it down (docs/faults.md, Supervision)",
     )
-    p.add_argument(
-        "--join-timeout",
-        type=float,
-        default=default_of(MonitorOptions, "join_timeout_s"),
-        metavar="SECONDS",
-        help="a robot not joined this long after the start is reported absent and the team "
-        "finishes without it (default %(default)g)",
-    )
+    _add_join_timeout_flag(p)
     _add_output_flags(p)
     p.add_argument(
         "--view",
@@ -293,6 +297,7 @@ def _add_lab_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--security", choices=("none", "mtls"), default="none")
     p.add_argument("--restart", choices=RESTART_POLICIES, default="on-failure")
+    _add_join_timeout_flag(p)
     p.add_argument("--timeout", type=float, default=600.0, help="give up after this many seconds")
     p.add_argument("--quiet", action="store_true", help="no progress and no summary line")
 
