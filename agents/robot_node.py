@@ -48,6 +48,7 @@ from bus.schemas import (
     SenseRequest,
     Status,
 )
+from bus.shedding import refused
 from bus.snapshot import fetch_model, serve_model
 from bus.transport import Transport, publish_message, query_messages, subscribe_messages
 
@@ -360,12 +361,17 @@ class RobotNode:
         finally:
             for reg in regs:
                 reg.close()
+            shed = self.transport.shed_counts()
             if self.protocol is not None:
                 counts = dict(self.protocol.dropped)
                 if self._result_gate.unconfirmed:
                     counts[UNCONFIRMED_RESULT] = self._result_gate.unconfirmed
+                more = [self.drops.as_dict(), refused(shed)]
+                for reason, n in (item for counted in more for item in counted.items()):
+                    counts[reason] = counts.get(reason, 0) + n
                 counts = dict(sorted(counts.items()))
                 log.info("robot %d: not believed: %s", self.robot, counts or "nothing")
+            log.info("robot %d: load shed: %s", self.robot, shed)
             if self.token is not None:
                 self.token.close()
                 self.token = None

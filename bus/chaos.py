@@ -470,6 +470,9 @@ class ChaosTransport:
         assert self._error is not None
         raise self._error
 
+    def shed_counts(self) -> dict[str, int]:
+        return self._inner.shed_counts()
+
     def subscribe(
         self, keyexpr: str, handler: SampleHandler, *, remote_only: bool = False
     ) -> Closeable:

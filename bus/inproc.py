@@ -265,6 +265,9 @@ class InProcTransport:
     async def raise_handler_errors(self) -> NoReturn:
         await self._bridge.raise_handler_errors()
 
+    def shed_counts(self) -> dict[str, int]:
+        return self._bridge.shed_counts()  # nothing is shed here: all zeros
+
     async def publish(self, key: str, payload: bytes) -> None:
         self._bridge.check_open()
         validate_keyexpr(key)

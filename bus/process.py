@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import ctypes
 import logging
 import os
 import signal
@@ -154,6 +155,25 @@ def check_out_dir(path: Path, what: str = "--out") -> None:
         raise NodeError(f"{what} {path}: {existing} is not writable")
 
 
+MALLOC_ARENAS = 2
+_M_ARENA_MAX = -8  # glibc's mallopt parameter
+
+
+def limit_malloc_arenas(arenas: int = MALLOC_ARENAS) -> bool:
+    """At most `arenas` glibc malloc arenas for this process, unless MALLOC_ARENA_MAX says.
+
+    Zenoh's threads each take an arena of their own, and the 64 KiB buffers of a flood that
+    they free stay in it: issue 13's flood for 25 s grew every process by ~40 MB, ~20 MB with
+    two arenas (docs/security.md, load shedding). Call it before the Zenoh session is opened;
+    True if it took (False without glibc, or when the environment sets it)."""
+    if "MALLOC_ARENA_MAX" in os.environ:
+        return False
+    try:
+        return ctypes.CDLL(None).mallopt(_M_ARENA_MAX, arenas) == 1
+    except (OSError, AttributeError):  # no glibc (musl, macOS)
+        return False
+
+
 def event_loop_factory() -> Callable[[], asyncio.AbstractEventLoop] | None:
     """The event loop the processes run on: uvloop where it is installed, else asyncio's own.
 
@@ -174,6 +194,7 @@ def event_loop_factory() -> Callable[[], asyncio.AbstractEventLoop] | None:
 
 def run_node(args: argparse.Namespace, body: NodeBody, *, name: str) -> int:
     """Run `body` in a fresh event loop with the process's transport; return its exit code."""
+    limit_malloc_arenas()
     logging.basicConfig(
         level=getattr(logging, str(args.log_level).upper(), logging.WARNING),
         format=f"%(asctime)s {name} %(levelname)s %(message)s",

@@ -33,6 +33,7 @@ from typing import Any
 
 import zenoh
 
+from bus.process import limit_malloc_arenas
 from bus.transport import TransportError
 from bus.zenoh_security import (
     MTLS,
@@ -180,6 +181,7 @@ async def _serve(
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    limit_malloc_arenas()  # before the session's threads start
     args = build_parser().parse_args(argv)
     args.security = security_mode(args.security, args.pki)
     default = DEFAULT_LISTEN_TLS if args.security == MTLS else DEFAULT_LISTEN

@@ -22,6 +22,7 @@ Interface (all handlers run on the event loop thread, never on a Zenoh thread)::
         async def alive_tokens(keyexpr, *, timeout_s) -> list[str]   # sorted keys
         handler_error: BaseException | None                # property; first handler exception
         async def raise_handler_errors() -> NoReturn       # raises the first handler exception
+        def shed_counts() -> dict[str, int]                # what the receive path shed, by reason
         async def close() -> None                          # idempotent
 
 Typed helpers (messages instead of bytes; a payload that does not decode is counted in a
@@ -46,6 +47,11 @@ Semantics common to both implementations:
   a `watch_liveliness` already reported the token. Retry; track liveliness with the watcher.
 - A query reply carries the query's key (or the server's key expression when the query key
   has wildcards and the server's has none).
+- What a session receives waits for the loop in a bounded `bus.shedding.Inbox`: a payload
+  over its tag's size, beyond its sender's rate, or with the inbox full is dropped before it
+  is copied or decoded, and a state message (pose, status) replaces its sender's unread one;
+  `shed_counts()` says how many, per reason (docs/security.md, load shedding). The in-process
+  bus delivers everything.
 - A handler that raises is our bug: the exception is logged, kept in `handler_error`, and
   re-raised by `raise_handler_errors()`; run that in the process's TaskGroup so a handler bug
   ends the process instead of leaving it half alive. Delivery to other handlers goes on.
@@ -60,13 +66,15 @@ import asyncio
 import contextvars
 import inspect
 import logging
-from collections import deque
+import threading
+import time
 from collections.abc import Awaitable, Callable, Coroutine
 from typing import Any, NoReturn, Protocol, TypeVar, runtime_checkable
 
 from bus.codec import DropCounter, encode
 from bus.keys import KeySpace
 from bus.schemas import Message
+from bus.shedding import ACCEPTED, SAMPLE, DrainPacer, Inbox, ShedLimits
 
 __all__ = [
     "Closeable",
@@ -149,6 +157,8 @@ class Transport(Protocol):
 
     async def raise_handler_errors(self) -> NoReturn: ...
 
+    def shed_counts(self) -> dict[str, int]: ...
+
     async def close(self) -> None: ...
 
 
@@ -207,10 +217,16 @@ class Registration:
 class LoopBridge:
     """Loop-side bookkeeping shared by the transports: registrations, handler calls, tasks.
 
-    Everything here runs on the loop thread; the Zenoh transport gets there through `post`.
+    Everything here runs on the loop thread but `post` and `offer`, which the Zenoh transport's
+    threads call to get there: they put into one bounded `bus.shedding.Inbox` under a lock, and
+    the loop takes from it in batches of `DRAIN_BATCH`.
     """
 
-    def __init__(self, loop: asyncio.AbstractEventLoop, name: str) -> None:
+    DRAIN_BATCH = 256  # entries handled before the loop runs its other callbacks again
+
+    def __init__(
+        self, loop: asyncio.AbstractEventLoop, name: str, limits: ShedLimits | None = None
+    ) -> None:
         self.loop = loop
         self.name = name
         self.closed = False
@@ -218,20 +234,61 @@ class LoopBridge:
         self._tasks: set[asyncio.Task[Any]] = set()
         self._error: BaseException | None = None
         self._error_event = asyncio.Event()
-        self._inbox: deque[tuple[Callable[..., None], tuple[Any, ...]]] = deque()
+        self._lock = threading.Lock()
+        self._inbox = Inbox(limits) if limits is not None else Inbox()
+        self.limits = self._inbox.limits
+        self._pacer = DrainPacer()
         self._wake_pending = False
 
     # --- thread side ---
     def post(self, fn: Callable[..., None], *args: Any) -> bool:
-        """Schedule fn(*args) on the loop from any thread, in order; False if the loop is gone.
+        """Schedule fn(*args) on the loop from any thread, in order, never shed (our own
+        callbacks); False if the loop is gone.
 
         Posts that arrive while the loop has not yet woken up for an earlier one ride along with
         it: one wake-up (a write to the loop's self-pipe) per burst, not per message.
         """
-        self._inbox.append((fn, args))
-        if self._wake_pending:
-            return True
-        self._wake_pending = True
+        with self._lock:
+            self._inbox.put_control((fn, args))
+            wake, self._wake_pending = not self._wake_pending, True
+        return self._wake() if wake else True
+
+    def offer(
+        self,
+        make: Callable[[], tuple[Callable[..., None], tuple[Any, ...]]],
+        *,
+        key: str,
+        size: int,
+        zid: str = "",
+        kind: str = SAMPLE,
+        channel: Registration | None = None,
+    ) -> str:
+        """What a peer sent, `size` bytes on `key` (from session `zid`) for registration
+        `channel`: `make()` gives the (fn, args) to run on the loop, and is called only if the
+        inbox lets it in. Returns `bus.shedding.ACCEPTED` or the reason it was shed."""
+        now = time.monotonic()
+        where = None if channel is None else id(channel)
+        with self._lock:
+            verdict = self._inbox.offer(
+                make, key=key, size=size, zid=zid, now=now, kind=kind, channel=where
+            )
+            wake = verdict == ACCEPTED and not self._wake_pending
+            if wake:
+                self._wake_pending = True
+        if wake:
+            self._wake()
+        return verdict
+
+    def count_shed(self, reason: str) -> None:
+        """A receive the transport refused itself (e.g. a query's replies beyond the bound)."""
+        with self._lock:
+            self._inbox.counts[reason] += 1
+
+    def shed_counts(self) -> dict[str, int]:
+        with self._lock:
+            return self._inbox.as_dict()
+
+    def _wake(self) -> bool:
         try:
             self.loop.call_soon_threadsafe(self._drain_inbox)
         except RuntimeError:  # loop closed: the process is shutting down, nothing to deliver to
@@ -239,15 +296,20 @@ class LoopBridge:
         return True
 
     def _drain_inbox(self) -> None:
-        # Reset first: a post racing with this drain schedules another one (at worst empty).
-        self._wake_pending = False
-        inbox = self._inbox
-        while inbox:
-            fn, args = inbox.popleft()
+        with self._lock:
+            batch = self._inbox.take(self.DRAIN_BATCH)
+            again = self._pacer.after_drain(self.loop.time(), len(batch), len(self._inbox))
+            if again is None:  # a post racing with this drain wakes the loop again
+                self._wake_pending = False
+        for fn, args in batch:
             try:
                 fn(*args)
             except Exception as exc:  # one bad callback must not strand the ones behind it
                 self.record(exc, "a callback from a Zenoh thread")
+        if again == 0.0:  # the rest after the loop's other callbacks (timers, our own tasks)
+            self.loop.call_soon(self._drain_inbox)
+        elif again is not None:  # busy: arrivals wait for the next paced drain
+            self.loop.call_later(again, self._drain_inbox)
 
     # --- loop side ---
     def check_open(self) -> None:

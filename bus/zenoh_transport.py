@@ -3,9 +3,13 @@ asyncio (the key space and wire contract: docs/wire.md).
 
 zenoh-python has no asyncio API and runs callbacks on its own threads. The rules kept here:
 
-- A Zenoh callback only copies the key and the bytes out of the sample (or query) and hands them
-  to the loop with ``loop.call_soon_threadsafe``; it makes no Zenoh call and never blocks. The
-  handlers run on the loop thread.
+- A Zenoh callback only reads the key, the payload's length and the sender's attached session
+  id, offers them to the bridge's bounded inbox (`bus.shedding`: size, rate and queue bounds,
+  applied before anything is copied or decoded), copies the bytes out if they are let in, and
+  wakes the loop with ``loop.call_soon_threadsafe``; it makes no Zenoh call but dropping a shed
+  query, and never blocks. The handlers run on the loop thread.
+- Every publication and query carries the session's zid as its attachment, so that a receiver
+  gives each session its own rate bound (a client without one shares a bound with the others).
 - ``zenoh.open`` and ``Session.close`` block for a while: they run in a worker thread.
 - Publishers are declared once per key, cached, with ``CongestionControl.DROP``.
 - Every ``get`` (queries and liveliness queries) has an explicit timeout and uses a callback
@@ -33,6 +37,7 @@ from __future__ import annotations
 
 import asyncio
 import inspect
+import itertools
 import json
 import logging
 from collections.abc import Awaitable, Mapping, Sequence
@@ -41,6 +46,7 @@ from typing import Any, Literal, NoReturn
 
 import zenoh
 
+from bus.shedding import ACCEPTED, ALIVE, OVERSIZE, QUERY, RATE, ShedLimits
 from bus.transport import (
     Closeable,
     LivelinessHandler,
@@ -62,6 +68,7 @@ Mode = Literal["peer", "client", "router"]
 _MODES = ("peer", "client", "router")
 # How long past its own timeout we wait for Zenoh to report a get as finished.
 _GET_GRACE_S = 0.5
+_MAX_ZID = 64  # characters of an attached session id we keep
 _logging_initialised = False
 
 
@@ -165,12 +172,19 @@ class ZenohTransport:
     """A Zenoh session seen through the `bus.transport.Transport` interface."""
 
     def __init__(
-        self, session: zenoh.Session, loop: asyncio.AbstractEventLoop, *, name: str | None = None
+        self,
+        session: zenoh.Session,
+        loop: asyncio.AbstractEventLoop,
+        *,
+        name: str | None = None,
+        limits: ShedLimits | None = None,
     ) -> None:
         self._session = session
         self._zid = str(session.zid())
+        self._attachment = self._zid.encode()
         self.name = name or f"zenoh-{self._zid[:8]}"
-        self._bridge = LoopBridge(loop, self.name)
+        self._bridge = LoopBridge(loop, self.name, limits)
+        self._limits = self._bridge.limits
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._closing: asyncio.Task[None] | None = None
 
@@ -188,6 +202,9 @@ class ZenohTransport:
     async def raise_handler_errors(self) -> NoReturn:
         await self._bridge.raise_handler_errors()
 
+    def shed_counts(self) -> dict[str, int]:
+        return self._bridge.shed_counts()
+
     # --- pub/sub ---
 
     async def publish(self, key: str, payload: bytes) -> None:
@@ -199,7 +216,7 @@ class ZenohTransport:
                     key, congestion_control=zenoh.CongestionControl.DROP
                 )
                 self._publishers[key] = publisher
-            publisher.put(payload)
+            publisher.put(payload, attachment=self._attachment)
         except zenoh.ZError as exc:
             raise TransportError(f"{self.name}: cannot publish on {key!r}: {exc}") from None
 
@@ -209,8 +226,15 @@ class ZenohTransport:
         bridge = self._bridge
         reg = bridge.register(f"subscription {keyexpr}")
 
-        def on_sample(sample: zenoh.Sample) -> None:  # a Zenoh thread: copy, hand over, return
-            bridge.post(bridge.call, reg, handler, str(sample.key_expr), sample.payload.to_bytes())
+        def on_sample(sample: zenoh.Sample) -> None:  # a Zenoh thread: offer, copy, return
+            key, payload = str(sample.key_expr), sample.payload
+            bridge.offer(
+                lambda: (bridge.call, (reg, handler, key, payload.to_bytes())),
+                key=key,
+                size=len(payload),
+                zid=_attached(sample.attachment),
+                channel=reg,
+            )
 
         origin = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
         sub = self._declare(
@@ -230,6 +254,7 @@ class ZenohTransport:
         timeout_s = check_timeout(timeout_s)
         done = bridge.loop.create_future()
         replies: list[tuple[str, bytes]] = []
+        taken = _Counter()
 
         def add(item: tuple[str, bytes]) -> None:
             if not done.done():
@@ -239,10 +264,17 @@ class ZenohTransport:
             if not done.done():
                 done.set_result(None)
 
-        def on_reply(reply: zenoh.Reply) -> None:  # a Zenoh thread
+        def on_reply(reply: zenoh.Reply) -> None:  # a Zenoh thread: bounded, then copied
             ok = reply.ok
-            if ok is not None:
-                bridge.post(add, (str(ok.key_expr), ok.payload.to_bytes()))
+            if ok is None:
+                return
+            payload = ok.payload
+            if len(payload) > self._limits.default_max_bytes:
+                bridge.count_shed(OVERSIZE)
+            elif taken.next() > self._limits.replies_per_query:
+                bridge.count_shed(RATE)
+            else:
+                bridge.post(add, (str(ok.key_expr), payload.to_bytes()))
 
         def on_done() -> None:  # a Zenoh thread, after the last reply
             bridge.post(finish)
@@ -252,7 +284,7 @@ class ZenohTransport:
                 key,
                 _direct(on_reply, on_done),
                 payload=payload,
-                attachment=self._zid.encode(),  # who asks (QUERIER on the answering side)
+                attachment=self._attachment,  # who asks (QUERIER on the answering side)
                 timeout=timeout_s,
                 target=zenoh.QueryTarget.ALL,
                 consolidation=zenoh.ConsolidationMode.NONE,
@@ -270,12 +302,23 @@ class ZenohTransport:
         bridge = self._bridge
         reg = bridge.register(f"queryable {keyexpr}")
 
-        def on_query(query: zenoh.Query) -> None:  # a Zenoh thread: copy, hand over, return
-            body = query.payload
-            data = body.to_bytes() if body is not None else b""
+        def on_query(query: zenoh.Query) -> None:  # a Zenoh thread: offer, copy, return
+            body, key = query.payload, str(query.key_expr)
+            querier = _attached(query.attachment)
             # The Query object travels to the loop: it is what we reply through, and dropping it
             # there finalizes the query. If the loop is gone, it is finalized when freed here.
-            bridge.post(self._on_query, reg, keyexpr, handler, query, str(query.key_expr), data)
+            verdict = bridge.offer(
+                lambda: (
+                    self._on_query,
+                    (reg, keyexpr, handler, query, key, body.to_bytes() if body else b"", querier),
+                ),
+                key=key,
+                size=len(body) if body is not None else 0,
+                zid=querier,
+                kind=QUERY,
+            )
+            if verdict != ACCEPTED:  # the querier hears the end of its query now
+                _drop_query(query)
 
         queryable = self._declare(
             reg, lambda: self._session.declare_queryable(keyexpr, _direct(on_query))
@@ -291,12 +334,11 @@ class ZenohTransport:
         query: zenoh.Query,
         key: str,
         data: bytes,
+        querier: str,
     ) -> None:
         if not reg.active or self._bridge.closed:
             _drop_query(query)
             return
-        attached = query.attachment
-        querier = attached.to_bytes().decode("utf-8", "replace")[:64] if attached else ""
         try:
             reply = call_with_querier(querier, handler, key, data)
         except Exception as exc:
@@ -358,8 +400,15 @@ class ZenohTransport:
         reg = bridge.register(f"liveliness watcher {keyexpr}")
 
         def on_sample(sample: zenoh.Sample) -> None:  # a Zenoh thread
-            alive = sample.kind == zenoh.SampleKind.PUT
-            bridge.post(bridge.call, reg, handler, str(sample.key_expr), alive)
+            key, alive = str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT
+            # the latest state of each token waits; its appearance and its end both count
+            bridge.offer(
+                lambda: (bridge.call, (reg, handler, key, alive)),
+                key=key,
+                size=0,
+                kind=ALIVE,
+                channel=reg,
+            )
 
         sub = self._declare(
             reg,
@@ -376,6 +425,7 @@ class ZenohTransport:
         timeout_s = check_timeout(timeout_s)
         done = bridge.loop.create_future()
         keys: set[str] = set()
+        taken = _Counter()
 
         def add(key: str) -> None:
             if not done.done():
@@ -387,7 +437,11 @@ class ZenohTransport:
 
         def on_reply(reply: zenoh.Reply) -> None:  # a Zenoh thread
             ok = reply.ok
-            if ok is not None:
+            if ok is None:
+                return
+            if taken.next() > self._limits.max_tokens_per_query:
+                bridge.count_shed(RATE)
+            else:
                 bridge.post(add, str(ok.key_expr))
 
         def on_done() -> None:  # a Zenoh thread
@@ -440,6 +494,25 @@ def _direct(callback: Any, drop: Any = None) -> zenoh.handlers.Callback:
     they are safe to run where the data arrives.
     """
     return zenoh.handlers.Callback(callback, drop, indirect=False)
+
+
+def _attached(attachment: zenoh.ZBytes | None) -> str:
+    """The session id a sender attached (ours do), or ""."""
+    if attachment is None or len(attachment) > _MAX_ZID:
+        return ""
+    return attachment.to_bytes().decode("ascii", "replace")
+
+
+class _Counter:
+    """A count that Zenoh's threads may bump concurrently (the GIL makes `next` atomic)."""
+
+    __slots__ = ("_it",)
+
+    def __init__(self) -> None:
+        self._it = itertools.count(1)
+
+    def next(self) -> int:
+        return next(self._it)
 
 
 def _drop_query(query: zenoh.Query) -> None:

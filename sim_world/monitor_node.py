@@ -32,6 +32,7 @@ from bus.process import (
     run_node,
 )
 from bus.schemas import WORLD_ID, LogRequest, Message, ModelRequest, WorldInfo
+from bus.shedding import refused
 from bus.snapshot import fetch_model, serve_model
 from bus.transport import (
     Closeable,
@@ -171,7 +172,14 @@ class MonitorNode:
                 errors = tasks.create_task(self.transport.raise_handler_errors())
                 try:
                     reason = await self._watch(stop)
-                    result = self.core.finish(reason, self.clock(), dropped=self.drops.as_dict())
+                    shed = self.transport.shed_counts()
+                    dropped = self.drops.as_dict()
+                    for why, n in refused(shed).items():  # never reached the decoder
+                        dropped[why] = dropped.get(why, 0) + n
+                    result = self.core.finish(
+                        reason, self.clock(), dropped=dict(sorted(dropped.items()))
+                    )
+                    result["shed"] = shed
                     self.write(result)
                     for out in self.core.drain_outbox():  # the RunResult, after the files
                         if isinstance(out, Publish):

@@ -34,6 +34,7 @@ from bus.schemas import (
     Tick,
     WorldLog,
 )
+from bus.shedding import refused
 from bus.transport import (
     QUERIER,
     Transport,
@@ -159,11 +160,14 @@ class WorldNode:
             for reg in regs:
                 reg.close()
             log.info("not believed: %s", self.not_believed() or "nothing")
+            log.info("load shed: %s", self.transport.shed_counts())
 
     def not_believed(self) -> dict[str, int]:
-        """What the world refused to believe (the core's reasons) or could not decode."""
+        """What the world refused to believe (the core's reasons), could not decode, or its
+        transport shed unread (bus.shedding)."""
         counts = dict(self.core.dropped)
-        for reason, n in self.drops.as_dict().items():
+        more = [self.drops.as_dict(), refused(self.transport.shed_counts())]
+        for reason, n in (item for counted in more for item in counted.items()):
             counts[reason] = counts.get(reason, 0) + n
         return dict(sorted(counts.items()))
 

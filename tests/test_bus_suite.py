@@ -136,11 +136,13 @@ async def test_payload_bytes_arrive_intact(transports: TransportFactory, keys: K
     b = await transports.make()
     payloads = [b"", bytes(range(256)), b"\x00" * 10_000]
     got: list[bytes] = []
-    b.subscribe(keys.pose(1), lambda key, payload: got.append(payload))
+    # a key of no tag we know: no state to keep the latest of, the codec's size cap
+    key = f"{keys.root}/test/bytes"
+    b.subscribe(key, lambda key, payload: got.append(payload))
 
     async def publish_all() -> None:
         for p in payloads:
-            await a.publish(keys.pose(1), p)
+            await a.publish(key, p)
 
     await eventually(lambda: set(payloads) <= set(got), poke=publish_all, what="payloads")
     assert all(type(p) is bytes for p in got)

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from bus.process import NodeError, check_out_dir, event_loop_factory
+from bus.process import NodeError, check_out_dir, event_loop_factory, limit_malloc_arenas
 
 
 @pytest.mark.skipif(sys.platform == "win32", reason="uvloop is not installed on Windows")
@@ -23,6 +23,18 @@ def test_processes_run_on_uvloop_unless_asked_not_to(monkeypatch: pytest.MonkeyP
         assert isinstance(runner.get_loop(), uvloop.Loop)
     monkeypatch.setenv("SWEEPTEAM_LOOP", "asyncio")
     assert event_loop_factory() is None
+
+
+def test_malloc_arenas_are_bounded_unless_the_environment_says(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import ctypes.util
+
+    glibc = sys.platform == "linux" and "libc.so.6" in (ctypes.util.find_library("c") or "")
+    monkeypatch.delenv("MALLOC_ARENA_MAX", raising=False)
+    assert limit_malloc_arenas() is glibc
+    monkeypatch.setenv("MALLOC_ARENA_MAX", "8")  # glibc reads that itself: we leave it be
+    assert limit_malloc_arenas() is False
 
 
 def test_out_dir_check_names_what_is_in_the_way_and_creates_nothing(tmp_path: Path) -> None:
