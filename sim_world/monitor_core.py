@@ -139,8 +139,10 @@ class MonitorCore:
         # for, and the gap's end (the first tick that came)
         self._held: list[WorldLog] | None = None
         self._refetching: int | None = None
+        self._log_asked_at: float | None = None  # when the tick being refetched was first asked
         self._gap_end = 0
-        self._log_at = now  # when the last world log was applied
+        self._log_at = now  # when the last world log was believed
+        self._log_high = 0  # the highest tick of a log believed (they may wait, out of order)
         self._stale_logs = 0  # world logs refused as stale since then
         self._unknown: dict[RobotId, list[Pose | GoalClaim | Status]] = {}
         self._done_since: float | None = None  # every live robot said it is done, since
@@ -337,11 +339,13 @@ class MonitorCore:
 
     # -- the world's log --------------------------------------------------------------------
 
-    def _on_world_log(self, msg: WorldLog, now: float) -> None:
+    def _on_world_log(self, msg: WorldLog, now: float, *, believed: bool = False) -> None:
+        # believed (or not) when it comes, not when a held one is let go: a long gap filled
+        # must not make the logs held meanwhile look like a jump of the world's clock
+        if not believed and not self._believe_log(msg, now):
+            return
         if self._held is not None:  # a gap is being filled: the events stay in tick order
             self._held.append(msg)
-            return
-        if not self._believe_log(msg, now):
             return
         if self._world_inc in (None, msg.inc) and msg.tick > self.last_tick + 1:
             # we missed some (a router restart, a dropped sample): ask the world for them
@@ -361,8 +365,9 @@ class MonitorCore:
         if (known is None or msg.inc > known) and not inc_plausible(msg.inc, self._wall_ms(now), b):
             self.dropped[IMPLAUSIBLE] += 1
             return False
-        if msg.tick > self.last_tick and not jump_plausible(
-            msg.tick - self.last_tick, now - self._log_at, b.tick_slack, b.tick_rate
+        high = max(self.last_tick, self._log_high)
+        if msg.tick > high and not jump_plausible(
+            msg.tick - high, now - self._log_at, b.tick_slack, b.tick_rate
         ):
             self.dropped[IMPLAUSIBLE] += 1
             return False
@@ -373,17 +378,25 @@ class MonitorCore:
                 return False
             self.dropped[RESYNC] += 1
             self._world_inc = msg.inc
+            self._log_high = msg.tick
         self._stale_logs = 0
         self._log_at = now
+        self._log_high = max(self._log_high, msg.tick)
         return True
 
-    def _ask_log(self, tick: int) -> None:
+    def _ask_log(self, tick: int, first_asked: float | None = None) -> None:
         """One tick of the gap at a time, in order: the events stay in tick order."""
         self._refetching = tick
+        self._log_asked_at = first_asked
         self.outbox.append(Ask(LogRequest(seq=tick, tick=tick), self.options.log_timeout_s))
 
     def _on_refetched(self, tick: int, replies: list[Message], now: float) -> None:
         self._refetching = None
+        if self._log_asked_at is None:
+            self._log_asked_at = now - self.options.log_timeout_s
+        if not replies and now - self._log_asked_at < self.options.log_patience_s:
+            self._ask_log(tick, self._log_asked_at)  # no answer at all: lost on the way?
+            return
         found = [r for r in replies if isinstance(r, WorldLog) and r.tick == tick]
         if not found or found[0].inc != self._world_inc:
             # the world no longer has it (or is gone): later ones would wait as long, so the
@@ -406,7 +419,7 @@ class MonitorCore:
         them may open the next gap, which holds the rest again."""
         held, self._held = self._held or [], None
         for msg in held:
-            self._on_world_log(msg, now)
+            self._on_world_log(msg, now, believed=True)
 
     def _apply_world(self, msg: WorldLog, now: float) -> None:
         assert self.model is not None
@@ -558,10 +571,10 @@ class MonitorCore:
             # their word must hold `done_grace_s` (a floor they cannot finish, a lost log).
             if self._done_since is None:
                 self._done_since = now
+            # (not while a gap in the log is being filled: what it holds may cover the rest)
             if (
-                now - self._done_since >= self.options.done_grace_s
-                or self.model.figures()["coverage"] >= 1.0
-            ):
+                now - self._done_since >= self.options.done_grace_s and not self.filling
+            ) or self.model.figures()["coverage"] >= 1.0:
                 return FINISHED_VERDICT
         else:
             self._done_since = None

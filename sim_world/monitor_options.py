@@ -85,5 +85,8 @@ class MonitorOptions:
     refresh_period_s: float = 0.25  # asking the world who joined where, at most this often
     refresh_timeout_s: float = 0.5
     log_timeout_s: float = 0.5  # a query for one tick's log
+    # ... asked again while nobody answers (the question or the answer was lost on a congested
+    # link, a flood) for this long; then the world is taken not to have it
+    log_patience_s: float = 30.0
     model_timeout_s: float = 1.0  # reading the robots' models, per band
     max_refetch: int = 512  # ticks of the world's log asked for again at most, per gap

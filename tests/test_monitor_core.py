@@ -413,11 +413,52 @@ def test_a_log_the_world_no_longer_has_is_reported_lost_and_the_rest_goes_on() -
     core = _watching()
     core.handle(_log(1), 100.0)
     core.handle(_log(4), 100.1)
-    (ask,) = _asks(core)
-    core.answer(ask, [], 100.6)  # nobody answered
-    assert core.drain_outbox() == [Note("the world's log of ticks 2-3 is lost")]
+    now = 100.1
+    out = core.drain_outbox()
+    while out and isinstance(out[0], Ask):  # a question or its answer lost: asked again
+        (ask,) = out
+        assert ask.msg.tick == 2 and core.filling
+        now += ask.timeout_s
+        core.answer(ask, [], now)  # nobody answered
+        out = core.drain_outbox()
+    assert out == [Note("the world's log of ticks 2-3 is lost")]
+    assert now - 100.1 == pytest.approx(MonitorOptions().log_patience_s, abs=0.6)
     assert not core.filling
     assert _moves(core) == [1, 4]
+
+
+def test_logs_held_while_a_long_gap_is_filled_are_judged_when_they_came() -> None:
+    """A flood delays the refetch; the logs that keep coming are held, with gaps of their own
+    wider than the tick bound's slack: none of them is taken for a jump of the world's clock."""
+    core = _watching()
+    kept = {t: _log(t) for t in range(1, 361)}
+    now = 100.0
+    for tick in range(1, 11):
+        now += 0.01
+        core.handle(kept[tick], now)
+    arriving = [*range(201, 250), 360]  # 11-199 and 250-359 lost on the way
+    now += 1.0
+    core.handle(kept[200], now)
+    asked = []
+    while asks := _asks(core):
+        (ask,) = asks
+        asked.append(ask.msg.tick)
+        now += 0.05  # each answer is slow to come
+        if arriving:  # meanwhile, the world goes on
+            core.handle(kept[arriving.pop(0)], now)
+        core.answer(ask, [kept[ask.msg.tick]], now)
+    assert asked == [*range(11, 200), *range(250, 360)]
+    assert _moves(core) == list(range(1, 361)) and core.dropped["implausible"] == 0
+    assert not arriving
+
+
+def test_a_log_of_another_world_is_not_asked_for_again() -> None:
+    core = _watching()
+    core.handle(_log(1), 100.0)
+    core.handle(_log(4), 100.1)
+    (ask,) = _asks(core)
+    core.answer(ask, [_log(2, inc=WORLD_INC + 5)], 100.6)  # a restarted world answered
+    assert core.drain_outbox() == [Note("the world's log of ticks 2-3 is lost")]
 
 
 def test_a_gap_asks_for_at_most_max_refetch_ticks() -> None:
