@@ -1,0 +1,295 @@
+"""What issue 13's flood does to a running team: `python -m deploy.bench_flood`.
+
+    python -m deploy.bench_flood [--map office] [--robots 4] [--baseline-s 6] [--flood-s 25]
+                                 [--after-s 10] [--pace-ms 10] [--out DIR]
+
+A lockstep team over a real router (`launch_team`), and beside it, as processes of their own,
+the flood of `deploy.faults.flood` (one raw Zenoh client) and a raw tick watcher. It measures:
+
+- the world's tick rate: before the flood (the baseline), during it, and when it is back: the
+  time from the flood's end until the rate over a 1 s window is at least 90% of the baseline;
+- the longest gap between two ticks during the flood (the team kept ticking, or froze);
+- each process's VmRSS: the median over the baseline window, the peak from the flood's start
+  to the end of the measurement, and the difference;
+- what was shed and refused: the monitor's `dropped` (result.json) and the robots' and the
+  world's `not believed:` lines.
+
+`--pace-ms` delays every robot's reservation by that much (seeded chaos on `reserve`, which
+leaves a lockstep team's paths as they are), so that the team runs long enough to see the
+flood's end; 0 lets it run flat out. Prints one table and writes flood.json into `--out`.
+Linux only (/proc).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import re
+import statistics
+import sys
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from deploy.bench_bus import _vm_rss_mb
+from deploy.faults.flood import FloodSpec, raw_session, read_flood_report, start_flood_process
+from deploy.launcher import Team, launch_team
+
+RECOVERED = 0.9  # back to baseline: a 1 s window at 90% of the baseline rate or more
+WINDOW_S = 1.0
+
+
+class TickWatcher:
+    """A raw Zenoh subscriber to `world/tick`: (wall time, tick) of the real world's ticks.
+
+    Payloads over 4 KiB or that are not the world's tick are skipped before any unpacking cost
+    that matters; the first world incarnation seen is the real one (the flood sends no ticks)."""
+
+    def __init__(self, endpoint: str, root: str) -> None:
+        import msgpack
+        import zenoh
+
+        self._lock = threading.Lock()
+        self.ticks: list[tuple[float, int]] = []
+        self._inc: int | None = None
+        self._session = raw_session(endpoint, None)
+
+        def on_sample(sample: Any) -> None:
+            if len(sample.payload) > 4096:
+                return
+            try:
+                body = msgpack.unpackb(sample.payload.to_bytes())
+            except Exception:
+                return
+            if not isinstance(body, dict) or body.get("t") != "tick":
+                return
+            with self._lock:
+                if self._inc is None:
+                    self._inc = body.get("inc")
+                if body.get("inc") == self._inc and isinstance(body.get("tick"), int):
+                    self.ticks.append((time.time(), body["tick"]))
+
+        self._sub = self._session.declare_subscriber(
+            f"{root}/world/tick", zenoh.handlers.Callback(on_sample, indirect=False)
+        )
+
+    def snapshot(self) -> list[tuple[float, int]]:
+        with self._lock:
+            return list(self.ticks)
+
+    def close(self) -> None:
+        self._sub.undeclare()
+        self._session.close()
+
+
+def tick_at(ticks: list[tuple[float, int]], t: float) -> int:
+    """The highest tick seen by wall time `t` (0 before any)."""
+    best = 0
+    for at, tick in ticks:
+        if at > t:
+            break
+        best = max(best, tick)
+    return best
+
+
+def rate(ticks: list[tuple[float, int]], t0: float, t1: float) -> float:
+    return (tick_at(ticks, t1) - tick_at(ticks, t0)) / (t1 - t0) if t1 > t0 else 0.0
+
+
+def longest_gap(ticks: list[tuple[float, int]], t0: float, t1: float) -> float:
+    """The longest time in [t0, t1] without a new tick."""
+    last, best, high = t0, 0.0, tick_at(ticks, t0)
+    for at, tick in ticks:
+        if at <= t0 or tick <= high:
+            continue
+        if at > t1:
+            break
+        best = max(best, at - last)
+        last, high = at, tick
+    return max(best, t1 - last)
+
+
+def recovery_s(ticks: list[tuple[float, int]], end: float, baseline: float, until: float) -> float:
+    """Seconds from `end` to the start of the first 1 s window at >= 90% of `baseline`
+    (inf: not within the measurement)."""
+    t = end
+    while t + WINDOW_S <= until:
+        if rate(ticks, t, t + WINDOW_S) >= RECOVERED * baseline:
+            return round(t - end, 2)
+        t += 0.1
+    return float("inf")
+
+
+def _not_believed(log: Path) -> dict[str, int]:
+    if not log.exists():
+        return {}
+    found = re.findall(r"not believed: (\{[^}]*\})", log.read_text(errors="replace"))
+    return {k: int(v) for k, v in re.findall(r"'(\w+)': (\d+)", found[-1])} if found else {}
+
+
+async def _sample_rss(team: Team, samples: list[tuple[float, dict[str, float]]]) -> None:
+    while True:
+        row = {}
+        for p in team.processes:
+            name = f"robot{p.robot}" if p.role == "robot" else p.role
+            rss = _vm_rss_mb(p.pid) if p.returncode() is None else None
+            if rss is not None:
+                row[name] = rss
+        samples.append((time.time(), row))
+        await asyncio.sleep(0.2)
+
+
+def rss_figures(
+    samples: list[tuple[float, dict[str, float]]], t0: float, t_flood: float, t_end: float
+) -> dict[str, dict[str, float]]:
+    """Per process: baseline (median over [t0, t_flood)), peak over [t_flood, t_end], growth."""
+    out: dict[str, dict[str, float]] = {}
+    names = sorted({n for _, row in samples for n in row})
+    for name in names:
+        before = [row[name] for at, row in samples if t0 <= at < t_flood and name in row]
+        during = [row[name] for at, row in samples if t_flood <= at <= t_end and name in row]
+        if not before or not during:
+            continue
+        base = statistics.median(before)
+        out[name] = {"baseline_mb": base, "peak_mb": max(during), "growth_mb": max(during) - base}
+    return out
+
+
+async def run_flood_bench(
+    *,
+    map_name: str = "office",
+    robots: int = 4,
+    baseline_s: float = 6.0,
+    after_s: float = 10.0,
+    pace_ms: float = 10.0,
+    spec: FloodSpec | None = None,
+    out: Path,
+) -> dict[str, Any]:
+    """One team, one flood: the figures of the module docstring, as a dict (flood.json)."""
+    spec = replace(spec or FloodSpec(), robots=tuple(range(1, robots + 1)))
+    pace = {}
+    if pace_ms > 0:
+        d = pace_ms / 1000.0
+        pace = {
+            r: ["--chaos", f"delay={d:g}-{d:g},families=reserve,seed={r}"]
+            for r in range(1, robots + 1)
+        }
+    samples: list[tuple[float, dict[str, float]]] = []
+    async with launch_team(
+        map=map_name,
+        robots=robots,
+        out=out / "team",
+        timeout_s=baseline_s + spec.duration_s + after_s + 60,
+        robot_args=pace,
+    ) as team:
+        watcher = await asyncio.to_thread(TickWatcher, team.listen, team.keys.root)
+        sampler = asyncio.ensure_future(_sample_rss(team, samples))
+        try:
+            while not watcher.snapshot():  # the team ticks
+                if team.over:
+                    raise RuntimeError("the team ended before it ticked")
+                await asyncio.sleep(0.05)
+            t0 = time.time()
+            await asyncio.sleep(baseline_s)
+            flood_log = out / "flood.log"
+            proc = start_flood_process(team.listen, team.keys.root, spec, log_path=flood_log)
+            await asyncio.to_thread(proc.wait)
+            report = read_flood_report(flood_log)
+            await asyncio.sleep(after_s)
+            t_end = time.time()
+            ticks = watcher.snapshot()
+            finished_in_window = team.over
+            outcome = await team.wait_done(timeout_s=300)
+        finally:
+            sampler.cancel()
+            await asyncio.to_thread(watcher.close)
+    t_flood, t_flood_end = report["started_wall"], report["ended_wall"]
+    baseline = rate(ticks, t0, t_flood)
+    last_tick_at = ticks[-1][0] if ticks else t_end
+    # a team that finished stops ticking: that is not a stall
+    until = last_tick_at if outcome.result.get("verdict") == "finished" else t_end
+    logs = out / "team" / "logs"
+    return {
+        "map": map_name,
+        "robots": robots,
+        "pace_ms": pace_ms,
+        "flood": report,
+        "ticks_per_s": {
+            "baseline": round(baseline, 1),
+            "flood": round(rate(ticks, t_flood, t_flood_end), 1),
+            "after": round(rate(ticks, t_flood_end, until), 1) if until > t_flood_end else None,
+        },
+        "longest_gap_in_flood_s": round(longest_gap(ticks, t_flood, min(t_flood_end, until)), 3),
+        "ticks_in_flood": tick_at(ticks, t_flood_end) - tick_at(ticks, t_flood),
+        "recovery_s": recovery_s(ticks, t_flood_end, baseline, until),
+        "finished_before_end_of_measurement": finished_in_window,
+        "rss": rss_figures(samples, t0, t_flood, t_end),
+        "result": {
+            k: outcome.result.get(k) for k in ("coverage", "collisions", "verdict", "ticks")
+        },
+        "dropped_monitor": outcome.result.get("dropped", {}),
+        "not_believed": {
+            p.name.removesuffix(".log"): _not_believed(p)
+            for p in sorted(logs.glob("*.log"))
+            if p.stem in ("world",) or p.stem.startswith("robot")
+        },
+    }
+
+
+def format_flood_table(doc: dict[str, Any]) -> str:
+    t, f = doc["ticks_per_s"], doc["flood"]
+    rates = ", ".join(f"{k} {v:,.0f}/s" for k, v in f["rates"].items() if k != "token")
+    lines = [
+        f"flood bench: {doc['map']} x{doc['robots']}, lockstep, reserves paced "
+        f"{doc['pace_ms']:g} ms; flood {f['duration_s']:.1f} s: {rates}, "
+        f"{f['sent'].get('token', 0)} tokens, {f['bytes_sent'] / 2**20:,.0f} MiB",
+        f"ticks/s: baseline {t['baseline']}, during the flood {t['flood']}, after "
+        f"{t['after']}; longest gap in the flood {doc['longest_gap_in_flood_s']} s; back to 90% "
+        f"of baseline {doc['recovery_s']} s after the flood's end",
+        f"result: {doc['result']}",
+        f"{'process':>9} {'base MB':>8} {'peak MB':>8} {'growth':>7}",
+    ]
+    for name, r in doc["rss"].items():
+        lines.append(
+            f"{name:>9} {r['baseline_mb']:>8.1f} {r['peak_mb']:>8.1f} {r['growth_mb']:>+7.1f}"
+        )
+    lines.append(f"monitor dropped: {doc['dropped_monitor']}")
+    for name, counts in doc["not_believed"].items():
+        lines.append(f"{name} not believed: {counts}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m deploy.bench_flood", description=__doc__)
+    p.add_argument("--map", default="office")
+    p.add_argument("--robots", type=int, default=4)
+    p.add_argument("--baseline-s", type=float, default=6.0)
+    p.add_argument("--flood-s", type=float, default=25.0)
+    p.add_argument("--after-s", type=float, default=10.0)
+    p.add_argument("--pace-ms", type=float, default=10.0)
+    p.add_argument("--poses-per-s", type=float, default=FloodSpec().poses_per_s)
+    p.add_argument("--out", type=Path, default=Path("out") / "bench-flood")
+    args = p.parse_args(argv)
+    spec = FloodSpec(duration_s=args.flood_s, poses_per_s=args.poses_per_s)
+    doc = asyncio.run(
+        run_flood_bench(
+            map_name=args.map,
+            robots=args.robots,
+            baseline_s=args.baseline_s,
+            after_s=args.after_s,
+            pace_ms=args.pace_ms,
+            spec=spec,
+            out=args.out,
+        )
+    )
+    print(format_flood_table(doc))
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "flood.json").write_text(json.dumps(doc, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
