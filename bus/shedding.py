@@ -116,7 +116,8 @@ def refused(shed: Mapping[str, int]) -> dict[str, int]:
 def classify(key: str) -> tuple[str, str]:
     """(sender, tag) of a key, from its last chunks (docs/wire.md's key space):
     ``.../robot/3/pose`` -> ("robot 3", "pose"), ``.../world/tick`` -> ("world", "tick"),
-    ``.../monitor/result`` -> ("monitor", "result"), ``.../alive/3/ZID`` -> ("alive 3", ZID);
+    ``.../world/move/3`` -> ("world", "move"), ``.../monitor/result`` -> ("monitor", "result"),
+    ``.../alive/3/ZID`` -> ("alive 3", ZID);
     anything else ("other", its last chunk)."""
     parts = key.rsplit("/", 3)
     if len(parts) == 4:
@@ -124,6 +125,8 @@ def classify(key: str) -> tuple[str, str]:
             return f"robot {parts[2]}", parts[3]
         if parts[1] == "alive":
             return f"alive {parts[2]}", parts[3]
+        if parts[1] == "world":  # world/sense/{id}, world/move/{id}: one queryable per robot
+            return "world", parts[2]
     if len(parts) >= 2 and parts[-2] in ("world", "monitor"):
         return parts[-2], parts[-1]
     return "other", parts[-1]

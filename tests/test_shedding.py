@@ -37,6 +37,7 @@ def test_keys_name_their_sender_and_tag() -> None:
     assert classify(POSE) == ("robot 2", "pose")
     assert classify("lab/robot/x/v1/robot/17/reserve") == ("robot 17", "reserve")
     assert classify(TICK) == ("world", "tick")
+    assert classify(f"{ROOT}/world/sense/3") == ("world", "sense")
     assert classify(f"{ROOT}/monitor/result") == ("monitor", "result")
     assert classify(f"{ROOT}/alive/3/abc") == ("alive 3", "abc")
     assert classify("x") == ("other", "x")
