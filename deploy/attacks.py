@@ -53,6 +53,15 @@ def _order(doc: dict[str, Any]) -> tuple[int, int]:
     return (inc if isinstance(inc, int) else 0, seq if isinstance(seq, int) else 0)
 
 
+def _answer_kind(doc: dict[str, Any]) -> str:
+    """A reply, in a word: `error` (a sense refused), `granted` or `refused` (a move), its tag."""
+    if doc.get("error"):
+        return "error"
+    if doc.get("t") == "moved":
+        return "granted" if doc.get("granted") else "refused"
+    return str(doc.get("t"))
+
+
 class Sightings:
     """What the attacker has seen of the team (from Zenoh's threads): the last world tick, each
     robot's last message per tag, and the zids on each robot's liveliness tokens."""
@@ -119,7 +128,7 @@ class Sightings:
 class RawAttacker:
     """One raw Zenoh client session of the attacker on `endpoint`, for the team under `root`
     (`{ns}/v1`): `put`, `ask`, and what it saw in `seen`. `sent` counts by key (relative to
-    the root), `answers` the replies by tag (or `error`)."""
+    the root), `answers` the replies by kind (`_answer_kind`; `none`: a query nobody answered)."""
 
     def __init__(
         self,
@@ -190,7 +199,7 @@ class RawAttacker:
             doc = _unpack(reply.ok.payload.to_bytes()) if reply.ok is not None else None
             if doc is not None:
                 out.append(doc)
-                self.answers["error" if doc.get("error") else str(doc.get("t"))] += 1
+                self.answers[_answer_kind(doc)] += 1
         if not out:
             self.answers["none"] += 1
         return out

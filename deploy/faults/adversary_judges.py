@@ -223,4 +223,5 @@ def judge_adversary(row: Row, run: FaultRun) -> tuple[Checks, Checks]:
         checks = _authority(row, run)
     if forged:
         checks += _forged_claim_fails(run)
+        row.detail["forged_check"] = run.facts.get("forged_check")
     return _attacked(run), checks

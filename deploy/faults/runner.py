@@ -232,6 +232,8 @@ async def run_one(
     except CheckerError as err:
         row.checker_violations = [f"unreadable: {err}"]
     fill_row(row, run, report, result, baseline, plan)
+    if scenario.team_mode not in (None, settings.mode):  # another mode than its baseline's
+        row.makespan_ratio = None
     if first_tick is not None and row.makespan:
         seen = [t for tick, t in observer.tick_seen.items() if tick <= row.makespan]
         if seen:
