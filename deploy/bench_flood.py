@@ -28,99 +28,15 @@ import json
 import re
 import statistics
 import sys
-import threading
 import time
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 from deploy.bench_bus import _vm_rss_mb
-from deploy.faults.flood import FloodSpec, raw_session, read_flood_report, start_flood_process
+from deploy.faults.flood import FloodSpec, read_flood_report, start_flood_process
+from deploy.faults.tick_watch import TickWatcher, longest_gap, rate, recovery_s, tick_at
 from deploy.launcher import Team, launch_team
-
-RECOVERED = 0.9  # back to baseline: a 1 s window at 90% of the baseline rate or more
-WINDOW_S = 1.0
-
-
-class TickWatcher:
-    """A raw Zenoh subscriber to `world/tick`: (wall time, tick) of the real world's ticks.
-
-    Payloads over 4 KiB or that are not the world's tick are skipped before any unpacking cost
-    that matters; the first world incarnation seen is the real one (the flood sends no ticks)."""
-
-    def __init__(self, endpoint: str, root: str) -> None:
-        import msgpack
-        import zenoh
-
-        self._lock = threading.Lock()
-        self.ticks: list[tuple[float, int]] = []
-        self._inc: int | None = None
-        self._session = raw_session(endpoint, None)
-
-        def on_sample(sample: Any) -> None:
-            if len(sample.payload) > 4096:
-                return
-            try:
-                body = msgpack.unpackb(sample.payload.to_bytes())
-            except Exception:
-                return
-            if not isinstance(body, dict) or body.get("t") != "tick":
-                return
-            with self._lock:
-                if self._inc is None:
-                    self._inc = body.get("inc")
-                if body.get("inc") == self._inc and isinstance(body.get("tick"), int):
-                    self.ticks.append((time.time(), body["tick"]))
-
-        self._sub = self._session.declare_subscriber(
-            f"{root}/world/tick", zenoh.handlers.Callback(on_sample, indirect=False)
-        )
-
-    def snapshot(self) -> list[tuple[float, int]]:
-        with self._lock:
-            return list(self.ticks)
-
-    def close(self) -> None:
-        self._sub.undeclare()
-        self._session.close()
-
-
-def tick_at(ticks: list[tuple[float, int]], t: float) -> int:
-    """The highest tick seen by wall time `t` (0 before any)."""
-    best = 0
-    for at, tick in ticks:
-        if at > t:
-            break
-        best = max(best, tick)
-    return best
-
-
-def rate(ticks: list[tuple[float, int]], t0: float, t1: float) -> float:
-    return (tick_at(ticks, t1) - tick_at(ticks, t0)) / (t1 - t0) if t1 > t0 else 0.0
-
-
-def longest_gap(ticks: list[tuple[float, int]], t0: float, t1: float) -> float:
-    """The longest time in [t0, t1] without a new tick."""
-    last, best, high = t0, 0.0, tick_at(ticks, t0)
-    for at, tick in ticks:
-        if at <= t0 or tick <= high:
-            continue
-        if at > t1:
-            break
-        best = max(best, at - last)
-        last, high = at, tick
-    return max(best, t1 - last)
-
-
-def recovery_s(ticks: list[tuple[float, int]], end: float, baseline: float, until: float) -> float:
-    """Seconds from `end` to the start of the first 1 s window at >= 90% of `baseline`
-    (inf: not within the measurement)."""
-    t = end
-    while t + WINDOW_S <= until:
-        if rate(ticks, t, t + WINDOW_S) >= RECOVERED * baseline:
-            return round(t - end, 2)
-        t += 0.1
-    return float("inf")
 
 
 def _not_believed(log: Path) -> dict[str, int]:

@@ -20,7 +20,8 @@ from deploy.faults import SCENARIOS, Row, Settings, format_report_md, run_one
 from deploy.pki import issue_pki
 
 ROBOTS = 2
-ADVERSARIES = [name for name, s in SCENARIOS.items() if s.attacker is not None]
+# the forgers (the router logs its decisions on them); the flood is judged on its own below
+ADVERSARIES = [n for n, s in SCENARIOS.items() if s.attacker is not None and s.router_trace]
 # what a fig5 x2 lockstep baseline measures: its first tick to its last move, in seconds
 BASELINE = {"active_s": 1.5, "makespan": 600}
 
@@ -93,6 +94,21 @@ async def test_without_security_a_forged_success_is_not_believed(
         assert refusals.get("unconfirmed_result", 0) >= 5 * (ROBOTS + 1)
     else:
         assert refusals.get("implausible", 0) > 0
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(180)
+async def test_an_insiders_flood_is_shed_and_the_team_ticks_through_it(
+    tmp_path: Path, pki: Path
+) -> None:
+    row = await _run("flood", "mtls", tmp_path, pki)
+    assert row.passed, (row.failed, row.unmet, row.injector)
+    assert row.coverage == 1.0 and row.collisions == 0 and row.verdict == "finished"
+    flood = row.detail["flood"]
+    assert flood["cert"] == "robot-2" and flood["report"]["sent"]["pose"] > 10_000
+    assert flood["ticks"]["longest_gap_s"] < 2.0 and flood["ticks"]["back_s"] <= 5.0
+    assert all(p["growth_mb"] <= 50.0 for p in flood["rss"].values()), flood["rss"]
+    assert {"world", "monitor", "robot1", "robot2"} <= set(flood["rss"])
 
 
 def test_the_report_shows_each_adversary_without_and_with_security(tmp_path: Path) -> None:

@@ -17,7 +17,6 @@ import pytest
 from bus.codec import MAX_LIST_LEN, MAX_PAYLOAD_BYTES, DecodeError, decode
 from bus.schemas import Pose, Reserve
 from bus.shedding import DEFAULT_LIMITS
-from deploy.bench_flood import TickWatcher, tick_at
 from deploy.checker import check_run, format_report
 from deploy.faults.flood import (
     MAX_CELLS,
@@ -26,6 +25,7 @@ from deploy.faults.flood import (
     read_flood_report,
     start_flood_process,
 )
+from deploy.faults.tick_watch import TickWatcher, tick_at
 from deploy.launcher import launch_team
 
 ROBOTS = 4

@@ -174,6 +174,7 @@ class FaultScenario:
     # an adversary: the certificate its raw client holds with --security mtls (an insider)
     attacker: str | None = None
     team_mode: str | None = None  # the mode the team runs in, whatever --mode says (free)
+    router_trace: bool = True  # an attacker's run: the router logs its access decisions
 
 
 @dataclass(slots=True)

@@ -101,7 +101,7 @@ async def run_one(
         security=security,
         pki=settings.pki,
         # with mtls the router logs what its access control decides: the attacker's denials
-        router_env=ROUTER_DECISIONS if mtls and scenario.attacker else {},
+        router_env=ROUTER_DECISIONS if mtls and scenario.attacker and scenario.router_trace else {},
     )
     if scenario.prepare is not None:
         scenario.prepare(config, plan)

@@ -12,6 +12,14 @@ from deploy.faults.adversaries import (
     attack_stale_inc_poison,
 )
 from deploy.faults.adversary_judges import judge_adversary
+from deploy.faults.flood_attack import (
+    FLOOD_S,
+    MAX_TICK_GAP_S,
+    RSS_BOUND_MB,
+    attack_flood,
+    judge_flood,
+)
+from deploy.faults.flood_attack import PACE as FLOOD_PACE
 from deploy.faults.injectors import (
     chaos_for_all,
     inject_crash_before_join,
@@ -354,6 +362,22 @@ SCENARIOS: dict[str, FaultScenario] = {
                 team_mode=mode,
             )
             for name, what, inject, mode in ADVERSARIES
+        ),
+        FaultScenario(
+            "flood",
+            f"issue 13's flood for {FLOOD_S:.0f} s from one raw Zenoh client (with mtls: "
+            "robot-2's certificate): ~50,000 stale poses/s, 64 KiB junk on every key the team "
+            "hears, 16,384-cell reservations, 500 fake liveliness tokens; every reservation "
+            "60 ms late (seeded chaos: the same paths), so that the run outlasts the flood",
+            f"{_COMPLETES}; the team kept ticking through it (no gap of {MAX_TICK_GAP_S:.0f} s), "
+            f"no process grew by more than {RSS_BOUND_MB:.0f} MB, the monitor counted "
+            "what it shed, and the tick rate was back to 90% of the rate before within 5 s of "
+            "the flood's end",
+            attack_flood,
+            judge_flood,
+            prepare=chaos_for_all(FLOOD_PACE),
+            attacker="robot-2",
+            router_trace=False,  # a trace line per flood message would load the router itself
         ),
     )
 }
