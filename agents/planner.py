@@ -134,13 +134,17 @@ class Planner:
     ) -> None:
         """What a peer's report of `tick` tells M: its cell is covered (and its trail, if we
         missed some of its reports), the obstacles it sensed; a body we sensed there was it."""
+        model = self.model
         if tick > peer.pose_tick + 1:
             for c in trail:
-                self.model.mark_covered(c)
-        peer.pose_tick = max(peer.pose_tick, tick)
-        self.model.mark_covered(cell)
+                model.mark_covered(c)
+            peer.pose_tick = tick
+        elif tick > peer.pose_tick:
+            peer.pose_tick = tick
+        model.mark_covered(cell)
         self.bodies.discard(cell)
-        self.model.merge_obstacles(obstacles)
+        if obstacles:
+            model.merge_obstacles(obstacles)
 
     def peer_reserved(
         self,

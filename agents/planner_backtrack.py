@@ -9,9 +9,11 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from agents.core.backtracking import exclude_candidates, find_frontier_points
+import numpy as np
+
+from agents.core.backtracking import exclude_indices
 from agents.core.grid import Cell, RobotId
-from agents.core.theta_star import plan_to_nearest
+from agents.core.theta_star import plan_to_nearest_indices
 from agents.states import Mode
 
 if TYPE_CHECKING:
@@ -35,18 +37,22 @@ def needs_check(planner: Planner, others: dict[RobotId, PeerState]) -> bool:
 
 def candidates(
     planner: Planner, others: dict[RobotId, PeerState], occupied: set[Cell]
-) -> tuple[list[Cell], list[Cell]]:
-    """Eq. 4's list L, and the completeness fallback's list, both after exclusions."""
+) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. 4's list L, and the completeness fallback's list, both after exclusions, as sorted
+    flat indices (r * cols + c)."""
     sweeping = [p.cell for p in others.values() if p.mode == Mode.SWEEPING]
     claimed = [p.goal for p in others.values() if p.goal is not None]
     claimed += [g for g, until in planner.avoid_goals.items() if until >= planner.tick]
-    frontier = find_frontier_points(planner.model)
-    corners = planner.strategy.corner_points(planner.model, planner.corner_rule, frontier)
-    points = exclude_candidates(corners, sweeping=sweeping, claimed=claimed, occupied=occupied)
-    fallback = exclude_candidates(frontier, sweeping=sweeping, claimed=claimed, occupied=occupied)
+    model = planner.model
+    cols = model.shape[1]
+    frontier = model.frontier_indices()
+    corners = planner.strategy.corner_points(model, planner.corner_rule, frontier)
+    excluded = {"sweeping": sweeping, "claimed": claimed, "occupied": occupied}
+    points = exclude_indices(corners, cols, **excluded)
+    fallback = exclude_indices(frontier, cols, **excluded)
     idle_ticks = planner.tick - planner.idle_since if planner.mode == Mode.IDLE else 0
     points, fallback, planner.left_to_sweepers = planner.strategy.keep_candidates(
-        planner.model, planner.cell, others, points, fallback, idle_ticks
+        model, planner.cell, others, points, fallback, idle_ticks
     )
     return points, fallback
 
@@ -59,13 +65,13 @@ def begin_backtrack(
     plan = None
     used_fallback = False
     for goals, is_fallback in ((points, False), (fallback, True)):
-        if not goals:
+        if not len(goals):
             continue
         # around every robot first; else through live ones (they move or step aside), never
         # through a dead robot's body
         bodies = occupied - {p.cell for p in others.values()}
         for blocked in (occupied, bodies):
-            plan = plan_to_nearest(planner.passable(blocked), planner.cell, goals)
+            plan = plan_to_nearest_indices(planner.passable(blocked), planner.cell, goals)
             if plan is not None:
                 break
         if plan is not None:

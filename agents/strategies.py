@@ -23,6 +23,8 @@ from typing import TYPE_CHECKING, Protocol
 from bus.schemas import BACKTRACKING, SWEEPING
 
 if TYPE_CHECKING:
+    import numpy as np
+
     from agents.core.grid import Cell, CoverageModel, RobotId
     from agents.planner import PeerState
 
@@ -35,7 +37,8 @@ IDLE_HELP_TICKS = 3
 # robots serve only where none of them is nearer than this to its goal.
 JOIN_MARGIN_CELLS = 10.0
 
-Candidates = tuple[list["Cell"], list["Cell"], bool]  # (corner goals, fallback goals, left some)
+# (corner goals, fallback goals, left some); goals as sorted flat indices r * cols + c
+Candidates = tuple["np.ndarray", "np.ndarray", bool]
 
 
 class Strategy(Protocol):
@@ -51,10 +54,10 @@ class Strategy(Protocol):
         ...
 
     def corner_points(
-        self, model: CoverageModel, corner_rule: str, frontier: list[Cell]
-    ) -> list[Cell]:
+        self, model: CoverageModel, corner_rule: str, frontier: np.ndarray
+    ) -> np.ndarray:
         """The backtracking points of M (Eq. 4's list L before its exclusions); `frontier` is
-        every covered cell next to an uncovered one."""
+        every covered cell next to an uncovered one. Both as sorted flat indices."""
         ...
 
     def keep_candidates(
@@ -62,8 +65,8 @@ class Strategy(Protocol):
         model: CoverageModel,
         cell: Cell,
         others: Mapping[RobotId, PeerState],
-        points: list[Cell],
-        fallback: list[Cell],
+        points: np.ndarray,
+        fallback: np.ndarray,
         idle_ticks: int,
     ) -> Candidates:
         """The goals of `points` and `fallback` that this robot may go for, and whether it left
@@ -79,11 +82,11 @@ class PaperStrategy:
 
     def __init__(self) -> None:
         # loaded here, not with the module: the planner's kernels are compiled (numba)
-        from agents.core.backtracking import find_backtracking_points
+        from agents.core.backtracking import backtracking_indices
         from agents.core.boustrophedon import next_boustrophedon_cell
 
         self._step = next_boustrophedon_cell
-        self._corners = find_backtracking_points
+        self._corners = backtracking_indices
 
     def sweep_step(
         self, model: CoverageModel, cell: Cell, occupied: Collection[Cell], last_step: Cell
@@ -91,8 +94,8 @@ class PaperStrategy:
         return self._step(model, cell, occupied)
 
     def corner_points(
-        self, model: CoverageModel, corner_rule: str, frontier: list[Cell]
-    ) -> list[Cell]:
+        self, model: CoverageModel, corner_rule: str, frontier: np.ndarray
+    ) -> np.ndarray:
         return self._corners(model, corner_rule)
 
     def keep_candidates(
@@ -100,8 +103,8 @@ class PaperStrategy:
         model: CoverageModel,
         cell: Cell,
         others: Mapping[RobotId, PeerState],
-        points: list[Cell],
-        fallback: list[Cell],
+        points: np.ndarray,
+        fallback: np.ndarray,
         idle_ticks: int,
     ) -> Candidates:
         return points, fallback, False
@@ -124,8 +127,8 @@ class GreedyStrategy(PaperStrategy):
         return self._greedy_step(model, cell, last_step, occupied)
 
     def corner_points(
-        self, model: CoverageModel, corner_rule: str, frontier: list[Cell]
-    ) -> list[Cell]:
+        self, model: CoverageModel, corner_rule: str, frontier: np.ndarray
+    ) -> np.ndarray:
         return frontier
 
 
@@ -154,10 +157,36 @@ class ImprovedStrategy(PaperStrategy):
         model: CoverageModel,
         cell: Cell,
         others: Mapping[RobotId, PeerState],
+        points: np.ndarray,
+        fallback: np.ndarray,
+        idle_ticks: int,
+    ) -> Candidates:
+        import numpy as np
+
+        cols = model.shape[1]
+        kept_points, kept_fallback, left = self._keep_cells(
+            model,
+            cell,
+            others,
+            [divmod(i, cols) for i in points.tolist()],
+            [divmod(i, cols) for i in fallback.tolist()],
+            idle_ticks,
+        )
+
+        def flat(cells: list[Cell]) -> np.ndarray:
+            return np.array([r * cols + c for r, c in cells], dtype=np.int64)
+
+        return flat(kept_points), flat(kept_fallback), left
+
+    def _keep_cells(
+        self,
+        model: CoverageModel,
+        cell: Cell,
+        others: Mapping[RobotId, PeerState],
         points: list[Cell],
         fallback: list[Cell],
         idle_ticks: int,
-    ) -> Candidates:
+    ) -> tuple[list[Cell], list[Cell], bool]:
         left = False
         sweeping = [p.cell for p in others.values() if p.mode == SWEEPING]
         if sweeping and idle_ticks < IDLE_HELP_TICKS:

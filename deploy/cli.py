@@ -167,7 +167,8 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
     def on_tick(tick: int, monitor) -> None:
         if bar.enabled and tick % 16 == 0:
-            bar.update(int((monitor.covered & reachable).sum()), tick=tick)
+            # in sim every covered cell is a reachable one (robots enter nothing else)
+            bar.update(monitor.covered_count, tick=tick)
 
     with bar, SimStop(args.timeout) as stop:
         outcome = simulate(

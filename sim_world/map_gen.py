@@ -304,7 +304,9 @@ def check_builtin(name: str, free: np.ndarray) -> None:
 
 def generate_all() -> dict[str, str]:
     """name -> the text of its `.txt` file, each map checked."""
-    if set(GENERATORS) != set(BUILTIN_MAPS):
+    from sim_world.maps_large import GENERATED  # generated when loaded, not written
+
+    if set(GENERATORS) | set(GENERATED) != set(BUILTIN_MAPS):
         raise RuntimeError("GENERATORS and maps.BUILTIN_MAPS name different maps")
     texts = {}
     for name in sorted(GENERATORS):

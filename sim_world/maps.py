@@ -39,7 +39,9 @@ BUILTIN_MAPS: dict[str, str] = {
     "fig5": "30x30 closed room with four rectangular obstacles (paper Fig. 5; two robots)",
     "fig6": "30x30 room with L shapes, bars and blocks (paper Fig. 6; four robots in corners)",
     "maze": "256x256 maze: 3-cell corridors, 1-cell walls (recursive backtracker)",
+    "cave1024": "1024x1024 cellular-automaton cave (as cave), its largest part; for scale runs",
     "office": "80x120 office: rooms off three corridors, 2-3 cell doorways, desks",
+    "office1024": "1024x1024 office: room bands off long corridors and cross corridors, desks",
     "open256": "256x256 open floor with scattered pillars, for scale runs",
     "warehouse": "100x160 warehouse: long shelf rows, 2-3 cell aisles, cross aisles, docks",
 }
@@ -253,6 +255,11 @@ def _known() -> str:
 
 def _load_builtin(name: str) -> GridMap:
     source = f"builtin:{name}"
+    from sim_world.maps_large import GENERATED, generated_map  # imports this module
+
+    if name in GENERATED:  # generated when loaded, from a fixed seed
+        free = generated_map(name)
+        return GridMap(name=name, free=free, source=source, description=BUILTIN_MAPS[name])
     try:
         text = (resources.files("sim_world") / "maps" / f"{name}.txt").read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:

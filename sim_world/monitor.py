@@ -80,6 +80,7 @@ class GlobalModel:
     def __init__(self, free: np.ndarray, starts: dict[RobotId, Cell]) -> None:
         self.free = np.asarray(free, dtype=bool)
         self.covered = np.zeros(self.free.shape, dtype=bool)
+        self.covered_count = 0  # cells of `covered`, kept as they are covered (no scan per tick)
         self.obstacle = np.zeros(self.free.shape, dtype=bool)  # as the robots sensed them
         self.robots: dict[RobotId, RobotRecord] = {}
         self.starts = dict(starts)
@@ -102,7 +103,9 @@ class GlobalModel:
         """A cell a robot entered, as the world's log tells."""
         r, c = cell
         if 0 <= r < self.covered.shape[0] and 0 <= c < self.covered.shape[1]:
-            self.covered[r, c] = True
+            if not self.covered[r, c]:
+                self.covered[r, c] = True
+                self.covered_count += 1
 
     def world_move(self, tick: int, robot: RobotId, src: Cell, dst: Cell) -> None:
         """A move the world granted in tick `tick`: the cell is covered, the robot moved."""
@@ -193,6 +196,7 @@ class GlobalModel:
     def merge_model(self, covered: np.ndarray, obstacle: np.ndarray) -> None:
         """A restarted monitor takes in what the robots know."""
         self.covered |= covered & self.free
+        self.covered_count = int(self.covered.sum())
         self.obstacle |= obstacle
 
     def path_length(self, rec: RobotRecord) -> float:

@@ -115,7 +115,7 @@ class _Run:
             self.verdict = cut
         elif not finished:
             signature = (
-                int(self.monitor.covered.sum()),
+                self.monitor.covered_count,
                 tuple(self.world.world.positions.values()),
             )
             if signature != self._signature:

@@ -3,6 +3,7 @@ sim_world.map_files, sim_world.map_gen)."""
 
 from __future__ import annotations
 
+import hashlib
 from collections import deque
 from pathlib import Path
 
@@ -12,7 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from PIL import Image
 
-from sim_world import map_gen
+from sim_world import map_gen, maps_large
 from sim_world.map_files import format_ascii_map, parse_ascii_map
 from sim_world.maps import (
     GridMap,
@@ -404,10 +405,12 @@ def test_grid_map_owns_a_read_only_copy() -> None:
 
 SIZES = {
     "cave": (128, 128),
+    "cave1024": (1024, 1024),
     "fig5": (30, 30),
     "fig6": (30, 30),
     "maze": (256, 256),
     "office": (80, 120),
+    "office1024": (1024, 1024),
     "open256": (256, 256),
     "warehouse": (100, 160),
 }
@@ -444,6 +447,19 @@ def test_builtin_files_are_exactly_what_the_generator_writes() -> None:
     for name, text in texts.items():
         committed = (map_gen.MAPS_DIR / f"{name}.txt").read_text(encoding="utf-8")
         assert committed == text, f"{name}.txt is stale: run python -m sim_world.map_gen"
+
+
+# sha256 of the packed cells: a change to a generator (or to numpy's generator) shows here
+GENERATED_DIGESTS = {"cave1024": "c58b748964a00db2", "office1024": "0a9bc9716122a00c"}
+
+
+@pytest.mark.parametrize("name", sorted(maps_large.GENERATED))
+def test_generated_builtins_are_the_same_grid_every_time(name: str) -> None:
+    # generated when loaded from a fixed seed: a fresh generation gives the very same cells
+    fresh = maps_large.GENERATED[name]()
+    assert np.array_equal(fresh, load_map(name).free)
+    assert fresh.sum() > 0.6 * fresh.size
+    assert hashlib.sha256(np.packbits(fresh).tobytes()).hexdigest()[:16] == GENERATED_DIGESTS[name]
 
 
 def test_paper_workspaces_fit_their_placements() -> None:

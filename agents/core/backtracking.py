@@ -44,21 +44,28 @@ def find_backtracking_points(model: CoverageModel, rule: str = RELAXED) -> list[
     Only frontier cells can qualify (mu(s) >= 1 needs an uncovered 4-neighbour), so the scan is
     over the model's frontier, not the whole grid.
     """
+    cols = model.shape[1]
+    return [divmod(i, cols) for i in backtracking_indices(model, rule).tolist()]
+
+
+def backtracking_indices(model: CoverageModel, rule: str = RELAXED) -> np.ndarray:
+    """`find_backtracking_points` as sorted flat indices (r * cols + c)."""
     if rule not in CORNER_RULES:
         raise ValueError(f"unknown corner rule {rule!r}; expected one of {CORNER_RULES}")
-    frontier = model.frontier()
-    if not frontier:
-        return []
-    # corner_score for every frontier cell at once (the same sum, vectorised)
-    uncovered = np.pad(model.grid == UNCOVERED_STATE, 1, constant_values=False)  # outside: wall
-    cells = np.asarray(frontier, dtype=np.intp) + 1
-    rows, cols = cells[:, 0], cells[:, 1]
-    around = [uncovered[rows + dr, cols + dc] for dr, dc in _OFFSETS]
+    frontier = model.frontier_indices()
+    if not len(frontier):
+        return frontier
+    # corner_score for every frontier cell at once (the same sum, vectorised), on the padded
+    # state (its border is wall)
+    cols, w = model.shape[1], model.padded_cols
+    padded = model.padded.reshape(-1)
+    centre = frontier + 2 * (frontier // cols) + w + 1
+    around = [padded[centre + dr * w + dc] == UNCOVERED_STATE for dr, dc in _OFFSETS]
     score = np.zeros(len(frontier), dtype=np.int8)
     for a, b in _EQ2_PAIRS:
         score += around[a] & ~around[b]
     keep = score > 1 if rule == STRICT else score >= 1
-    return [frontier[i] for i in np.flatnonzero(keep)]
+    return frontier[keep]
 
 
 def find_frontier_points(model: CoverageModel) -> list[Cell]:
@@ -89,3 +96,21 @@ def exclude_candidates(
     for cell in sweeping:
         removed |= sweeping_exclusion(cell)
     return [p for p in points if p not in removed]
+
+
+def exclude_indices(
+    points: np.ndarray,
+    cols: int,
+    *,
+    sweeping: Iterable[Cell] = (),
+    claimed: Iterable[Cell] = (),
+    occupied: Collection[Cell] = (),
+) -> np.ndarray:
+    """`exclude_candidates` on flat indices (r * cols + c, the grid's width `cols`), in order."""
+    removed: set[Cell] = set(claimed) | set(occupied)
+    for cell in sweeping:
+        removed |= sweeping_exclusion(cell)
+    flat = [r * cols + c for r, c in removed if 0 <= c < cols]
+    if not flat or not len(points):
+        return points
+    return points[~np.isin(points, np.asarray(flat, dtype=np.int64))]

@@ -54,7 +54,10 @@ class CoverageModel:
     uncovered 4-neighbour), so the planner never scans the whole grid.
 
     Cell states live in a flat ``bytearray`` (per-cell reads in the brain's hot loop are several
-    times cheaper than numpy scalar indexing); `grid` is a zero-copy numpy view of it.
+    times cheaper than numpy scalar indexing); `grid` is a zero-copy numpy view of it. A second
+    copy with a one-cell wall border (`padded`) lets the frontier updates and the corner scores
+    read neighbours without bounds checks; `covered` is kept as a byte mask, so that M as an
+    array is a copy, not a scan.
     """
 
     def __init__(self, shape: tuple[int, int]) -> None:
@@ -65,7 +68,16 @@ class CoverageModel:
         self._rows, self._cols = self.shape
         self._state = bytearray(self._rows * self._cols)  # UNCOVERED / COVERED_STATE / OBSTACLE
         self.grid = np.frombuffer(self._state, dtype=np.uint8).reshape(self.shape)
-        self._frontier: set[Cell] = set()
+        self.padded_cols = self._cols + 2
+        pad = np.full((self._rows + 2, self.padded_cols), OBSTACLE_STATE, dtype=np.uint8)
+        pad[1:-1, 1:-1] = UNCOVERED_STATE
+        self._pad = bytearray(pad.tobytes())
+        self.padded = np.frombuffer(self._pad, dtype=np.uint8).reshape(pad.shape)
+        self._covered = bytearray(self._rows * self._cols)  # 1 where covered
+        self._covered_view = np.frombuffer(self._covered, dtype=np.bool_).reshape(self.shape)
+        self._count = 0
+        self._frontier: set[int] = set()  # flat indices r * cols + c
+        self._frontier_cache: tuple[int, np.ndarray] | None = None  # (version, sorted indices)
         self.version = 0  # bumped on every change, so callers can cache derived data
 
     # -- queries ---------------------------------------------------------------------------
@@ -98,7 +110,7 @@ class CoverageModel:
     @property
     def covered(self) -> np.ndarray:
         """M as a bool array (a new array)."""
-        return self.grid == COVERED_STATE
+        return self._covered_view.copy()
 
     @property
     def obstacle(self) -> np.ndarray:
@@ -107,10 +119,21 @@ class CoverageModel:
 
     def frontier(self) -> list[Cell]:
         """Covered cells with an uncovered 4-neighbour, sorted (deterministic)."""
-        return sorted(self._frontier)
+        cols = self._cols
+        return [divmod(i, cols) for i in self.frontier_indices().tolist()]
+
+    def frontier_indices(self) -> np.ndarray:
+        """The frontier as sorted flat indices (r * cols + c); do not modify the array."""
+        cached = self._frontier_cache
+        if cached is not None and cached[0] == self.version:
+            return cached[1]
+        indices = np.fromiter(self._frontier, dtype=np.int64, count=len(self._frontier))
+        indices.sort()
+        self._frontier_cache = (self.version, indices)
+        return indices
 
     def covered_count(self) -> int:
-        return int(np.count_nonzero(self.grid == COVERED_STATE))
+        return self._count
 
     # -- updates ---------------------------------------------------------------------------
 
@@ -120,50 +143,67 @@ class CoverageModel:
         A robot stood there, so it is free whatever was believed before.
         """
         r, c = cell
-        if not (0 <= r < self._rows and 0 <= c < self._cols):
+        cols = self._cols
+        if not (0 <= r < self._rows and 0 <= c < cols):
             return False
-        i = r * self._cols + c
+        i = r * cols + c
         if self._state[i] == COVERED_STATE:
             return False
         self._state[i] = COVERED_STATE
+        self._covered[i] = 1
+        self._count += 1
         self.version += 1
-        self._refresh_frontier(cell)
-        for dr, dc in FOUR_OFFSETS:
-            self._refresh_frontier((r + dr, c + dc))
+        pad, w = self._pad, self.padded_cols
+        j = i + 2 * r + w + 1  # (r + 1) * w + (c + 1)
+        pad[j] = COVERED_STATE
+        front = self._frontier
+        if not (pad[j + 1] and pad[j - w] and pad[j - 1] and pad[j + w]):
+            front.add(i)
+        # covered 4-neighbours may have lost their last uncovered neighbour (this cell)
+        if pad[j + 1] == COVERED_STATE:
+            self._refresh(i + 1, j + 1)
+        if pad[j - w] == COVERED_STATE:
+            self._refresh(i - cols, j - w)
+        if pad[j - 1] == COVERED_STATE:
+            self._refresh(i - 1, j - 1)
+        if pad[j + w] == COVERED_STATE:
+            self._refresh(i + cols, j + w)
         return True
 
     def mark_obstacle(self, cell: Cell) -> bool:
         r, c = cell
-        if not (0 <= r < self._rows and 0 <= c < self._cols):
+        cols = self._cols
+        if not (0 <= r < self._rows and 0 <= c < cols):
             return False
-        i = r * self._cols + c
+        i = r * cols + c
         if self._state[i] != UNCOVERED_STATE:
             return False
         self._state[i] = OBSTACLE_STATE
         self.version += 1
-        for dr, dc in FOUR_OFFSETS:
-            self._refresh_frontier((r + dr, c + dc))
+        pad, w = self._pad, self.padded_cols
+        j = i + 2 * r + w + 1
+        pad[j] = OBSTACLE_STATE
+        if pad[j + 1] == COVERED_STATE:
+            self._refresh(i + 1, j + 1)
+        if pad[j - w] == COVERED_STATE:
+            self._refresh(i - cols, j - w)
+        if pad[j - 1] == COVERED_STATE:
+            self._refresh(i - 1, j - 1)
+        if pad[j + w] == COVERED_STATE:
+            self._refresh(i + cols, j + w)
         return True
 
     def merge_obstacles(self, cells: Iterable[Cell]) -> int:
         return sum(self.mark_obstacle(c) for c in cells)
 
-    def _refresh_frontier(self, cell: Cell) -> None:
-        if self._get(cell) != COVERED_STATE:
-            self._frontier.discard(cell)
-            return
-        r, c = cell
-        get = self._get
-        if (
-            get((r, c + 1)) == UNCOVERED_STATE
-            or get((r - 1, c)) == UNCOVERED_STATE
-            or get((r, c - 1)) == UNCOVERED_STATE
-            or get((r + 1, c)) == UNCOVERED_STATE
-        ):
-            self._frontier.add(cell)
+    def _refresh(self, i: int, j: int) -> None:
+        """Frontier membership of the covered cell at flat index `i` (padded index `j`)."""
+        pad, w = self._pad, self.padded_cols
+        if pad[j + 1] and pad[j - w] and pad[j - 1] and pad[j + w]:
+            self._frontier.discard(i)
         else:
-            self._frontier.discard(cell)
+            self._frontier.add(i)
 
     def covered_cells(self) -> Iterator[Cell]:
-        for r, c in zip(*np.nonzero(self.grid == COVERED_STATE), strict=True):
+        for r, c in zip(*np.nonzero(self._covered_view), strict=True):
             yield (int(r), int(c))

@@ -97,6 +97,15 @@ def plan_to_nearest(passable: np.ndarray, start: Cell, goals: Sequence[Cell]) ->
     None when `start` is not passable or no goal is reachable from it.
     """
     grid = _as_grid(passable)
+    return _search(grid, start, _flat_goals(grid.shape, goals))
+
+
+def plan_to_nearest_indices(passable: np.ndarray, start: Cell, goals: np.ndarray) -> Plan | None:
+    """`plan_to_nearest` with the goals as flat indices (r * cols + c) inside the grid."""
+    return _search(_as_grid(passable), start, np.ascontiguousarray(goals, dtype=np.int64))
+
+
+def _search(grid: np.ndarray, start: Cell, goals: np.ndarray) -> Plan | None:
     rows, cols = grid.shape
     sr, sc = int(start[0]), int(start[1])
     if not (0 <= sr < rows and 0 <= sc < cols) or not grid[sr, sc]:
@@ -109,7 +118,7 @@ def plan_to_nearest(passable: np.ndarray, start: Cell, goals: Sequence[Cell]) ->
         rows,
         cols,
         sr * cols + sc,
-        _flat_goals((rows, cols), goals),
+        goals,
         ws.mark,
         ws.goal_mark,
         sid,
