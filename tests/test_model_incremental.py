@@ -1,0 +1,109 @@
+"""The coverage model's incremental structures equal their from-scratch computation.
+
+After any sequence of updates: the padded state is the grid inside a wall border, the covered
+mask and count are those of the grid, the frontier's flat indices are a scan's, and the flat
+backtracking points and exclusions equal the list functions written cell by cell.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from agents.core.backtracking import (
+    RELAXED,
+    STRICT,
+    backtracking_indices,
+    corner_score,
+    exclude_candidates,
+    exclude_indices,
+)
+from agents.core.grid import COVERED_STATE, OBSTACLE_STATE, UNCOVERED_STATE, CoverageModel
+from agents.core.theta_star import plan_to_nearest, plan_to_nearest_indices
+
+UPDATES = st.lists(
+    st.tuples(st.sampled_from(["covered", "obstacle"]), st.integers(-1, 9), st.integers(-1, 9)),
+    max_size=90,
+)
+
+
+def scan_frontier(grid: np.ndarray) -> list[int]:
+    """Covered cells with an uncovered 4-neighbour, by a scan of every cell (flat, sorted)."""
+    rows, cols = grid.shape
+    out = []
+    for r in range(rows):
+        for c in range(cols):
+            if grid[r, c] != COVERED_STATE:
+                continue
+            around = ((r, c + 1), (r - 1, c), (r, c - 1), (r + 1, c))
+            if any(
+                0 <= a < rows and 0 <= b < cols and grid[a, b] == UNCOVERED_STATE
+                for a, b in around
+            ):
+                out.append(r * cols + c)
+    return out
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    updates=UPDATES,
+    shape=st.tuples(st.integers(1, 9), st.integers(1, 9)),
+    rule=st.sampled_from([RELAXED, STRICT]),
+)
+def test_incremental_structures_equal_a_scan_after_random_updates(
+    updates: list, shape: tuple[int, int], rule: str
+) -> None:
+    model = CoverageModel(shape)
+    rows, cols = shape
+    for op, r, c in updates:
+        if op == "covered":
+            model.mark_covered((r, c))
+        else:
+            model.mark_obstacle((r, c))
+        grid = model.grid.copy()
+        walled = np.pad(grid, 1, constant_values=OBSTACLE_STATE)
+        assert np.array_equal(model.padded, walled)
+        assert np.array_equal(model.covered, grid == COVERED_STATE)
+        assert model.covered_count() == int((grid == COVERED_STATE).sum())
+        frontier = scan_frontier(grid)
+        assert model.frontier_indices().tolist() == frontier
+        assert model.frontier() == [divmod(i, cols) for i in frontier]
+        threshold = 2 if rule == STRICT else 1
+        corners = [i for i in frontier if corner_score(model, divmod(i, cols)) >= threshold]
+        assert backtracking_indices(model, rule).tolist() == corners
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    cols=st.integers(1, 8),
+    points=st.lists(st.integers(0, 63), unique=True),
+    sweeping=st.lists(st.tuples(st.integers(-2, 9), st.integers(-2, 9)), max_size=3),
+    claimed=st.lists(st.tuples(st.integers(-2, 9), st.integers(-2, 9)), max_size=3),
+    occupied=st.sets(st.tuples(st.integers(-2, 9), st.integers(-2, 9)), max_size=3),
+)
+def test_exclude_indices_equals_exclude_candidates(
+    cols: int, points: list[int], sweeping: list, claimed: list, occupied: set
+) -> None:
+    points = sorted(points)
+    cells = [divmod(i, cols) for i in points]
+    kept = exclude_candidates(cells, sweeping=sweeping, claimed=claimed, occupied=occupied)
+    flat = exclude_indices(
+        np.asarray(points, dtype=np.int64),
+        cols,
+        sweeping=sweeping,
+        claimed=claimed,
+        occupied=occupied,
+    )
+    assert [divmod(i, cols) for i in flat.tolist()] == kept
+
+
+def test_plan_to_flat_goals_is_the_plan_to_the_same_cells() -> None:
+    passable = np.ones((12, 15), dtype=bool)
+    passable[3:9, 6] = False
+    goals = [(2, 13), (10, 11), (11, 2)]
+    flat = np.array([r * 15 + c for r, c in goals], dtype=np.int64)
+    assert plan_to_nearest_indices(passable, (5, 1), flat) == plan_to_nearest(
+        passable, (5, 1), goals
+    )
+    assert plan_to_nearest_indices(passable, (5, 1), flat[:0]) is None
