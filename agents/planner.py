@@ -182,22 +182,26 @@ class Planner:
         # the cell it reserved this tick (it may have just moved there).
         r, c = cell
         around = {(r + dr, c + dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1)} - {cell}
-        live = [self.peers[p] for p in self.team if p in self.peers]
-        explained = {p.cell for p in live}
-        for p in live:  # the world may answer us before or after it moves that peer
-            if p.reserved is not None:
-                explained |= set(p.reserved) - {None}
-        unexplained = {o for o in occupied if o not in explained}
-        self.bodies -= around
+        unexplained: set[Cell] = set()
+        if occupied:
+            live = [self.peers[p] for p in self.team if p in self.peers]
+            explained = {p.cell for p in live}
+            for p in live:  # the world may answer us before or after it moves that peer
+                if p.reserved is not None:
+                    explained |= set(p.reserved) - {None}
+            unexplained = {o for o in occupied if o not in explained}
+        if self.bodies:
+            self.bodies -= around
         self.bodies |= unexplained
         for o in unexplained:  # a robot stands there, so it has been covered
             self.model.mark_covered(o)
         # A peer that left the team is not moving; if we see its cell empty, it died before the
         # move we settled for it (its body is then one of the unexplained ones)
-        seen = set(occupied)
-        for r, p in self.peers.items():
-            if r not in self.team and p.cell in around and p.cell not in seen:
-                p.cell = NOWHERE
+        if not self.peers.keys() <= self.team:  # some peer has left the team
+            seen = set(occupied)
+            for r, p in self.peers.items():
+                if r not in self.team and p.cell in around and p.cell not in seen:
+                    p.cell = NOWHERE
 
     def moved(
         self,

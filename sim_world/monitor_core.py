@@ -447,8 +447,10 @@ class MonitorCore:
             self.world_elapsed_s = msg.elapsed_s
         self.last_tick = max(self.last_tick, msg.tick)
         self.collisions = max(self.collisions, msg.refusals)
+        log_moves = self.options.log_moves
         for robot, sr, sc, dr, dc in msg.moves:  # the world's word: covered cells, moves
-            self.events.append(move_event(msg.tick, robot, (sr, sc), (dr, dc), granted=True))
+            if log_moves:
+                self.events.append(move_event(msg.tick, robot, (sr, sc), (dr, dc), granted=True))
             self._know(robot, (sr, sc))
             self.model.world_move(msg.tick, robot, (sr, sc), (dr, dc))
         if msg.tick >= self.last_tick:  # and where every body is
@@ -457,9 +459,10 @@ class MonitorCore:
             self.model.world_positions({r: (row, col) for r, row, col in msg.positions})
         for (robot, sr, sc, dr, dc), reason in zip(msg.refused, msg.reasons, strict=False):
             self.refusals[reason] = self.refusals.get(reason, 0) + 1
-            self.events.append(
-                move_event(msg.tick, robot, (sr, sc), (dr, dc), granted=False, reason=reason)
-            )
+            if log_moves:
+                self.events.append(
+                    move_event(msg.tick, robot, (sr, sc), (dr, dc), granted=False, reason=reason)
+                )
 
     def _hold_unknown(self, msg: Pose | GoalClaim | Status) -> None:
         """A robot the world has not told us of yet (it joined since we asked): its messages

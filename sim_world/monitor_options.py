@@ -76,6 +76,8 @@ class MonitorOptions:
         "recorded in result.json",
         metavar="NAME",
     )
+    # the world's moves as events (events.jsonl); an in-process run writes its own, from the log
+    log_moves: bool = True
     dead_grace_s: float = 5.0  # "no live robot" must hold this long (a router restart is not it)
     # every live robot done but the world's log shows cells left: "finished" after this long
     done_grace_s: float = 10.0

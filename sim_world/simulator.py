@@ -174,7 +174,9 @@ def simulate(
     world = WorldCore(
         grid_map, WorldOptions(expected_robots=len(ids), monitor_wait_s=0), inc=0, now=0.0
     )
-    monitor_core = MonitorCore(MonitorOptions(), 0.0, grid_of=lambda _info: grid_map)
+    monitor_core = MonitorCore(
+        MonitorOptions(log_moves=False), 0.0, grid_of=lambda _info: grid_map
+    )  # events.jsonl's moves come from the world's log (`_Run.logged`)
     monitor_core.handle(
         WorldInfo(
             seq=0,

@@ -34,19 +34,25 @@ class World:
     ) -> None:
         self.free = np.asarray(free, dtype=bool)
         self.shape = (int(self.free.shape[0]), int(self.free.shape[1]))
+        self._cols = self.shape[1]
+        self._floor = np.ascontiguousarray(self.free, dtype=np.uint8).tobytes()  # per-cell reads
         self.lockstep = lockstep
-        self.positions: dict[RobotId, Cell] = {}
+        self.positions: dict[RobotId, Cell] = {}  # change it by place and move only
+        self._at: dict[Cell, RobotId] = {}  # positions, the other way round
         self._tick_start: dict[RobotId, Cell] = {}
+        self._start_at: dict[Cell, RobotId] = {}
         self._entered: dict[Cell, RobotId] = {}
         self.refusals: Counter[str] = Counter()
         self.moves = 0
         for robot, cell in starts.items():
             self.place(robot, cell)
         self._tick_start = dict(self.positions)
+        self._start_at = dict(self._at)  # _tick_start, the other way round
 
     def is_free(self, cell: Cell) -> bool:
         r, c = cell
-        return 0 <= r < self.shape[0] and 0 <= c < self.shape[1] and bool(self.free[r, c])
+        cols = self._cols
+        return 0 <= r < self.shape[0] and 0 <= c < cols and self._floor[r * cols + c] == 1
 
     def place(self, robot: RobotId, cell: Cell) -> None:
         """Put a robot's body on the floor (start, restart); raises ValueError if impossible."""
@@ -55,20 +61,24 @@ class World:
         other = self.robot_at(cell)
         if other is not None and other != robot:
             raise ValueError(f"robot {robot}: start {cell} is occupied by robot {other}")
+        self._put(robot, cell)
+
+    def _put(self, robot: RobotId, cell: Cell) -> None:
+        old = self.positions.get(robot)
+        if old is not None and self._at.get(old) == robot:
+            del self._at[old]
         self.positions[robot] = cell
+        self._at[cell] = robot
 
     def robot_at(self, cell: Cell) -> RobotId | None:
-        for robot, pos in self.positions.items():
-            if pos == cell:
-                return robot
-        return None
+        return self._at.get(cell)
 
     def sense(self, robot: RobotId) -> tuple[Cell, tuple[Cell, ...], tuple[Cell, ...]]:
         """(cell, obstacle neighbours, neighbours with a robot body) of `robot`, s1..s8 order."""
         cell = self.positions[robot]
         r, c = cell
         around = [(r + dr, c + dc) for dr, dc in NEIGHBOUR_OFFSETS]
-        bodies = set(self.positions.values())
+        bodies = self._at
         obstacles = tuple(n for n in around if not self.is_free(n))
         occupied = tuple(n for n in around if n in bodies)
         return cell, obstacles, occupied
@@ -82,7 +92,7 @@ class World:
         if reason:
             self.refusals[reason] += 1
             return MoveOutcome(False, src, reason)
-        self.positions[robot] = dst
+        self._put(robot, dst)
         self._entered[dst] = robot
         self.moves += 1
         return MoveOutcome(True, dst)
@@ -93,7 +103,7 @@ class World:
             return "not_adjacent"
         if not (0 <= dst[0] < self.shape[0] and 0 <= dst[1] < self.shape[1]):
             return "out_of_bounds"
-        if not self.free[dst]:
+        if self._floor[dst[0] * self._cols + dst[1]] != 1:
             return "obstacle"
         if (
             dr
@@ -105,7 +115,8 @@ class World:
         if occupant_now is not None and occupant_now != robot:
             return "occupied"
         if self.lockstep:
-            holder = next((r for r, c in self._tick_start.items() if c == dst and r != robot), None)
+            holder = self._start_at.get(dst)  # one body per cell
+            holder = None if holder == robot else holder
             if holder is not None:
                 return (
                     "swap"
@@ -118,6 +129,7 @@ class World:
 
     def end_tick(self) -> None:
         self._tick_start = dict(self.positions)
+        self._start_at = dict(self._at)  # _tick_start, the other way round
         self._entered.clear()
 
     @property

@@ -38,8 +38,7 @@ def scan_frontier(grid: np.ndarray) -> list[int]:
                 continue
             around = ((r, c + 1), (r - 1, c), (r, c - 1), (r + 1, c))
             if any(
-                0 <= a < rows and 0 <= b < cols and grid[a, b] == UNCOVERED_STATE
-                for a, b in around
+                0 <= a < rows and 0 <= b < cols and grid[a, b] == UNCOVERED_STATE for a, b in around
             ):
                 out.append(r * cols + c)
     return out

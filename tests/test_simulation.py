@@ -57,22 +57,23 @@ class Probe:
 @contextmanager
 def probing() -> Iterator[Probe]:
     probe = Probe()
-    real_plan = backtrack_module.plan_to_nearest
+    real_plan = backtrack_module.plan_to_nearest_indices
 
     def make_robot(*args: object, **kwargs: object) -> RobotProtocol:
         robot = RobotProtocol(*args, **kwargs)
         probe.robots.append(robot)
         return robot
 
-    def record_plan(passable: np.ndarray, start: Cell, goals: object) -> object:
-        goals = tuple(tuple(int(x) for x in g) for g in goals)
+    def record_plan(passable: np.ndarray, start: Cell, goals: np.ndarray) -> object:
         plan = real_plan(passable, start, goals)
-        probe.plans.append(PlanCall(np.array(passable, dtype=bool), tuple(start), goals, plan))
+        cols = passable.shape[1]
+        cells = tuple(divmod(int(i), cols) for i in goals)  # the goals are flat indices
+        probe.plans.append(PlanCall(np.array(passable, dtype=bool), tuple(start), cells, plan))
         return plan
 
     with (
         mock.patch.object(scheduler_module, "RobotProtocol", make_robot),
-        mock.patch.object(backtrack_module, "plan_to_nearest", record_plan),
+        mock.patch.object(backtrack_module, "plan_to_nearest_indices", record_plan),
     ):
         yield probe
 

@@ -106,11 +106,20 @@ def exclude_indices(
     claimed: Iterable[Cell] = (),
     occupied: Collection[Cell] = (),
 ) -> np.ndarray:
-    """`exclude_candidates` on flat indices (r * cols + c, the grid's width `cols`), in order."""
+    """`exclude_candidates` on sorted flat indices (r * cols + c, the grid's width `cols`)."""
     removed: set[Cell] = set(claimed) | set(occupied)
     for cell in sweeping:
         removed |= sweeping_exclusion(cell)
     flat = [r * cols + c for r, c in removed if 0 <= c < cols]
     if not flat or not len(points):
         return points
-    return points[~np.isin(points, np.asarray(flat, dtype=np.int64))]
+    # points are sorted: find each removed index by bisection (np.isin costs far more here)
+    gone = np.asarray(flat, dtype=np.int64)
+    at = np.searchsorted(points, gone)
+    hit = at < len(points)
+    at = at[hit][points[at[hit]] == gone[hit]]
+    if not len(at):
+        return points
+    keep = np.ones(len(points), dtype=bool)
+    keep[at] = False
+    return points[keep]
