@@ -164,7 +164,9 @@ class Planner:
         """Lockstep: a peer's proposal of `tick`, once that tick is settled: what it sensed and
         covered joins M; it stands at `now_at` (where the tick's resolution sent it); its claim,
         mode and settledness are those it proposed with."""
-        peer = self.peer(robot, cell)
+        peer = self.peers.get(robot)
+        if peer is None:
+            peer = self.peers[robot] = PeerState(cell=cell)
         peer.ahead, peer.reserved = ahead, (cell, next_cell)
         self.learn_from(peer, tick, cell, trail, obstacles)
         peer.cell = now_at

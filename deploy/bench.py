@@ -28,7 +28,12 @@ from pathlib import Path
 from typing import Any
 
 from deploy.bench_bus import run_bus_bench
-from deploy.bench_sim import DEFAULT_WORKERS, run_sim_bench
+from deploy.bench_sim import (
+    DEFAULT_WORKERS,
+    format_scale_table,
+    run_scale_bench,
+    run_sim_bench,
+)
 
 SECTIONS = ("planner", "sim", "bus")
 
@@ -53,8 +58,12 @@ def run_bench(
     workers: int = DEFAULT_WORKERS,
     progress: bool | None = None,
     work_dir: Path | None = None,
+    scale: bool = False,
+    scale_cases: Sequence[str] = (),
+    cache: Path | None = None,
 ) -> dict[str, Any]:
-    """The sections of `what` ("planner", "sim", "bus" or "all") as one bench.json document."""
+    """The sections of `what` ("planner", "sim", "bus" or "all") as one bench.json document;
+    `scale`: the sim section is `run_scale_bench` (every case to completion)."""
     if what not in (*SECTIONS, "all"):
         raise ValueError(f"unknown bench {what!r}; expected one of {', '.join(SECTIONS)}, all")
     sections = SECTIONS if what == "all" else (what,)
@@ -81,7 +90,11 @@ def run_bench(
         else:
             doc["planner"] = run_planner_bench(seed=seed)
             doc["planner"]["skipped"] = []
-    if "sim" in sections:
+    if "sim" in sections and scale:
+        doc["sim_scale"] = run_scale_bench(
+            seed=seed, workers=workers, progress=progress, cache=cache, only=scale_cases
+        )
+    elif "sim" in sections:
         doc["sim"] = run_sim_bench(quick=quick, seed=seed, workers=workers, progress=progress)
     if "bus" in sections:
         doc["bus"] = run_bus_bench(
@@ -118,6 +131,8 @@ def format_bench_table(doc: dict[str, Any]) -> str:
             lines.append("skipped: " + "; ".join(doc["planner"]["skipped"]))
     if "sim" in doc:
         lines += ["", *_format_sim(doc["sim"])]
+    if "sim_scale" in doc:
+        lines += ["", *format_scale_table(doc["sim_scale"])]
     if "bus" in doc:
         lines += ["", *_format_bus(doc["bus"])]
     return "\n".join(lines)

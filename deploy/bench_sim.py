@@ -9,12 +9,14 @@ largest map runs with a tick cap (see `skipped`). `deploy.bench_bus` runs its ba
 
 from __future__ import annotations
 
+import json
 import multiprocessing
 import resource
 import time
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -144,13 +146,29 @@ def _fresh_process_context() -> multiprocessing.context.BaseContext:
 
 
 def run_sim_cases(
-    cases: Sequence[SimCase], *, workers: int, label: str, progress: bool | None
+    cases: Sequence[SimCase],
+    *,
+    workers: int,
+    label: str,
+    progress: bool | None,
+    cache: Path | None = None,
 ) -> list[dict[str, Any]]:
-    """Each case in a fresh process (so ru_maxrss is its own); results in case order."""
+    """Each case in a fresh process (so ru_maxrss is its own); results in case order.
+
+    With `cache` (a folder), each finished case is kept there as <case>.json and a case found
+    there is not run again: a table too long for one sitting is measured in pieces."""
     context = _fresh_process_context()
     results: list[dict[str, Any] | None] = [None] * len(cases)
+    todo = list(range(len(cases)))
+    if cache is not None:
+        cache.mkdir(parents=True, exist_ok=True)
+        for i, case in enumerate(cases):
+            kept = cache / f"{case_key(case)}.json"
+            if kept.is_file():
+                results[i] = json.loads(kept.read_text())
+        todo = [i for i in todo if results[i] is None]
     # Longest first (a rough cost model: cells x ticks), so two workers finish together.
-    order = sorted(range(len(cases)), key=lambda i: -_cost_guess(cases[i]))
+    order = sorted(todo, key=lambda i: -_cost_guess(cases[i]))
     with (
         Progress(len(cases), label=label, unit="runs", enabled=progress) as bar,
         ProcessPoolExecutor(
@@ -161,6 +179,8 @@ def run_sim_cases(
         for done, future in enumerate(as_completed(futures), start=1):
             i = futures[future]
             results[i] = future.result()
+            if cache is not None:
+                (cache / f"{case_key(cases[i])}.json").write_text(json.dumps(results[i]) + "\n")
             bar.update(done, case=_case_name(cases[i]))
     return [r for r in results if r is not None]
 
@@ -174,6 +194,13 @@ def _cost_guess(case: SimCase) -> float:
 def _case_name(case: SimCase) -> str:
     where = case.map or f"{case.size}x{case.size}"
     return f"{where}/{case.robots}"
+
+
+def case_key(case: SimCase) -> str:
+    """A case's name in a cache folder and in `--cases`: 1024x4, office1024x64 (+ cap, seed)."""
+    where = case.map or str(case.size)
+    cap = f"-cap{case.max_ticks}" if case.max_ticks else ""
+    return f"{where}x{case.robots}{cap}-seed{case.seed}"
 
 
 # --- the simulation-scale section ---------------------------------------------------------------
@@ -295,3 +322,112 @@ def run_sim_bench(
         "skipped": list(plan.skipped),
         "wall_time_s": round(time.perf_counter() - t0, 1),
     }
+
+
+# --- `--scale`: every size and team to completion ------------------------------------------------
+
+SCALE_SIZES = (128, 256, 512, 1024)
+SCALE_TEAMS = (4, 64)
+SCALE_MAPS = ("office1024", "cave1024")
+
+
+def scale_cases(seed: int) -> list[SimCase]:
+    """The pillar floors 128^2..1024^2 and the million-cell built-ins, each with 4 and 64 robots,
+    all to completion."""
+    cases = [
+        SimCase(robots=n, size=s, seed=seed, series="scale")
+        for n in SCALE_TEAMS
+        for s in SCALE_SIZES
+    ]
+    cases += [
+        SimCase(robots=n, map=m, seed=seed, series="map") for n in SCALE_TEAMS for m in SCALE_MAPS
+    ]
+    return cases
+
+
+def scale_case_names() -> list[str]:
+    """What `--cases` takes: 128x4 .. 1024x64, office1024x4 .."""
+    return [case_key(c).split("-seed")[0] for c in scale_cases(0)]
+
+
+def run_scale_bench(
+    *,
+    seed: int,
+    workers: int = 1,
+    progress: bool | None = None,
+    cache: Path | None = None,
+    only: Sequence[str] = (),
+) -> dict[str, Any]:
+    """`sweepteam bench sim --scale`: wall, CPU and peak memory of every scale case, and the
+    growth exponent in free cells per team size. `only` (case keys' leading part, e.g. "1024x4")
+    runs just those; with `cache`, cases measured before are read back, so the table can be
+    measured in pieces and printed whole."""
+    cases = scale_cases(seed)
+    wanted = [c for c in cases if not only or any(case_key(c).startswith(f"{o}-") for o in only)]
+    t0 = time.perf_counter()
+    measured = run_sim_cases(
+        wanted, workers=workers, label="bench sim --scale", progress=progress, cache=cache
+    )
+    rows = []
+    for case in cases:  # the whole table: what this run measured and what the cache holds
+        row = next((r for r in measured if _same(r, case)), None)
+        kept = None if cache is None else cache / f"{case_key(case)}.json"
+        if row is None and kept is not None and kept.is_file():
+            row = json.loads(kept.read_text())
+        if row is not None:
+            rows.append(row)
+    exponents = {}
+    for n in SCALE_TEAMS:
+        done = [r for r in rows if r["series"] == "scale" and r["robots"] == n and r["complete"]]
+        cells = [r["free_cells"] for r in done]
+        exponents[str(n)] = {
+            "points": len(done),
+            "sizes": [r["size"] for r in done],
+            "wall_vs_cells": fit_exponent(cells, [r["wall_s"] for r in done]),
+            "cpu_vs_cells": fit_exponent(cells, [r["cpu_s"] for r in done]),
+        }
+    missing = [case_key(c) for c in cases if not any(_same(r, c) for r in rows)]
+    return {
+        "floor": "open room with 2x2 pillars (make_pillar_floor(size, seed)); built-ins "
+        + ", ".join(SCALE_MAPS),
+        "placement": "corner_starts",
+        "cases": rows,
+        "growth_exponent": exponents,
+        "missing": missing,
+        "wall_time_s": round(time.perf_counter() - t0, 1),
+    }
+
+
+def _same(row: dict[str, Any], case: SimCase) -> bool:
+    return (row["size"], row["map"], row["robots"], row["seed"]) == (
+        case.size,
+        case.map,
+        case.robots,
+        case.seed,
+    )
+
+
+def format_scale_table(doc: dict[str, Any]) -> list[str]:
+    lines = [
+        "== simulation scale to completion (in-process lockstep, one fresh process per case) ==",
+        f"floors: {doc['floor']}; robots start at the corners",
+        f"{'map':>10} {'free':>8} {'n':>3} {'ticks':>7} {'cover':>7} {'wall s':>8} {'cpu s':>8} "
+        f"{'ms/tick':>8} {'peak MB':>8} {'overlap':>7}",
+    ]
+    for r in doc["cases"]:
+        name = r["map"] or f"{r['size']}x{r['size']}"
+        lines.append(
+            f"{name:>10} {r['free_cells']:>8} {r['robots']:>3} {r['ticks']:>7} "
+            f"{100 * r['coverage']:>6.2f}% {r['wall_s']:>8.1f} {r['cpu_s']:>8.1f} "
+            f"{r['ms_per_tick']:>8.3f} {r['peak_rss_mb']:>8.1f} {r['overlap']:>7.3f}"
+        )
+    for n, e in doc["growth_exponent"].items():
+        wall, cpu = e["wall_vs_cells"], e["cpu_vs_cells"]
+        lines.append(
+            f"growth exponent in free cells, {n} robots, sizes {e['sizes']}: wall "
+            f"{'-' if wall is None else f'{wall:.2f}'}, cpu {'-' if cpu is None else f'{cpu:.2f}'}"
+            " (1.0 = linear)"
+        )
+    if doc["missing"]:
+        lines.append("not measured yet: " + ", ".join(doc["missing"]))
+    return lines

@@ -226,9 +226,23 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         raise UsageError(
             f"sweepteam bench: error: --workers must be at least 1, got {args.workers}"
         )
+    if (args.cases or args.cache) and not args.scale:
+        raise UsageError("sweepteam bench: error: --cases and --cache go with --scale")
+    if args.scale and (args.what != "sim" or args.quick):
+        raise UsageError("sweepteam bench: error: --scale is for `bench sim`, without --quick")
     if args.what in ("bus", "all"):
         _lean_robots()
     work_dir = None if args.out is None or args.out.suffix == ".json" else args.out
+    only = tuple(c.strip() for c in args.cases.split(",") if c.strip())
+    if only:
+        from deploy.bench_sim import scale_case_names
+
+        unknown = [c for c in only if c not in scale_case_names()]
+        if unknown:
+            raise UsageError(
+                f"sweepteam bench: error: unknown case {unknown[0]!r} "
+                f"(one of {', '.join(scale_case_names())})"
+            )
     doc = run_bench(
         args.what,
         quick=args.quick,
@@ -236,6 +250,9 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         workers=args.workers,
         progress=False if args.quiet else None,
         work_dir=work_dir,
+        scale=args.scale,
+        scale_cases=only,
+        cache=args.cache,
     )
     print(format_bench_table(doc))
     if args.out is not None:

@@ -253,6 +253,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=2, help="simulation cases run at a time")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument(
+        "--scale",
+        action="store_true",
+        help="sim: 128^2..1024^2 and the 1024^2 built-ins, 4 and 64 robots, all to completion "
+        "(hours: measure it in pieces with --cases and --cache)",
+    )
+    p.add_argument(
+        "--cases",
+        default="",
+        metavar="LIST",
+        help="with --scale: only these cases, e.g. 1024x4,office1024x64",
+    )
+    p.add_argument(
+        "--cache",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="with --scale: keep each case's result in DIR and reuse those found there",
+    )
     _add_experiment_parser(sub)
 
     p = sub.add_parser("kernels", help="compile the planner's kernels ahead of time (lean robots)")

@@ -1,0 +1,47 @@
+"""`sweepteam bench sim --scale`: the table is measured in pieces and printed whole."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from deploy import bench_sim
+from deploy.bench import format_bench_table
+
+
+@pytest.fixture
+def small_scale(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(bench_sim, "SCALE_SIZES", (12, 16))
+    monkeypatch.setattr(bench_sim, "SCALE_TEAMS", (1, 2))
+    monkeypatch.setattr(bench_sim, "SCALE_MAPS", ("fig6",))
+
+
+def test_scale_cases_are_measured_in_pieces_and_reused(small_scale: None, tmp_path: Path) -> None:
+    cache = tmp_path / "cache"
+    first = bench_sim.run_scale_bench(seed=0, progress=False, cache=cache, only=("16x1",))
+    assert [(r["size"], r["robots"]) for r in first["cases"]] == [(16, 1)]
+    assert first["cases"][0]["complete"] and first["cases"][0]["coverage"] == 1.0
+    assert "12x1-seed0" in first["missing"] and "fig6x2-seed0" in first["missing"]
+    kept = json.loads((cache / "16x1-seed0.json").read_text())
+    whole = bench_sim.run_scale_bench(seed=0, progress=False, cache=cache)
+    assert whole["missing"] == []
+    names = [(r["map"] or r["size"], r["robots"]) for r in whole["cases"]]
+    assert names == [(12, 1), (16, 1), (12, 2), (16, 2), ("fig6", 1), ("fig6", 2)]
+    assert whole["cases"][1] == kept  # read back, not run again
+    assert all(r["coverage"] == 1.0 for r in whole["cases"])
+    for n in ("1", "2"):
+        exponent = whole["growth_exponent"][n]
+        assert exponent["points"] == 2 and isinstance(exponent["wall_vs_cells"], float)
+    table = format_bench_table(
+        {"seed": 0, "quick": False, "machine": {"cpus": 2, "load_avg_1m": 0}, "sim_scale": whole}
+    )
+    assert "simulation scale to completion" in table and "growth exponent" in table
+    assert "fig6" in table and "not measured yet" not in table
+
+
+def test_scale_case_names_are_what_cases_takes() -> None:
+    names = bench_sim.scale_case_names()
+    assert "1024x4" in names and "1024x64" in names and "office1024x64" in names
+    assert "cave1024x4" in names and "128x4" in names
