@@ -44,33 +44,41 @@ def scan_frontier(grid: np.ndarray) -> list[int]:
     return out
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=300, deadline=None)
 @given(
     updates=UPDATES,
     shape=st.tuples(st.integers(1, 9), st.integers(1, 9)),
     rule=st.sampled_from([RELAXED, STRICT]),
+    every=st.integers(1, 6),
 )
 def test_incremental_structures_equal_a_scan_after_random_updates(
-    updates: list, shape: tuple[int, int], rule: str
+    updates: list, shape: tuple[int, int], rule: str, every: int
 ) -> None:
     model = CoverageModel(shape)
-    rows, cols = shape
-    for op, r, c in updates:
+    for k, (op, r, c) in enumerate(updates):
         if op == "covered":
             model.mark_covered((r, c))
         else:
             model.mark_obstacle((r, c))
-        grid = model.grid.copy()
-        walled = np.pad(grid, 1, constant_values=OBSTACLE_STATE)
-        assert np.array_equal(model.padded, walled)
-        assert np.array_equal(model.covered, grid == COVERED_STATE)
-        assert model.covered_count() == int((grid == COVERED_STATE).sum())
-        frontier = scan_frontier(grid)
-        assert model.frontier_indices().tolist() == frontier
-        assert model.frontier() == [divmod(i, cols) for i in frontier]
-        threshold = 2 if rule == STRICT else 1
-        corners = [i for i in frontier if corner_score(model, divmod(i, cols)) >= threshold]
-        assert backtracking_indices(model, rule).tolist() == corners
+        if k % every:  # several updates between queries: cells join, leave and join again
+            continue
+        check(model, rule)
+    check(model, rule)
+
+
+def check(model: CoverageModel, rule: str) -> None:
+    cols = model.shape[1]
+    grid = model.grid.copy()
+    walled = np.pad(grid, 1, constant_values=OBSTACLE_STATE)
+    assert np.array_equal(model.padded, walled)
+    assert np.array_equal(model.covered, grid == COVERED_STATE)
+    assert model.covered_count() == int((grid == COVERED_STATE).sum())
+    frontier = scan_frontier(grid)
+    assert model.frontier_indices().tolist() == frontier
+    assert model.frontier() == [divmod(i, cols) for i in frontier]
+    threshold = 2 if rule == STRICT else 1
+    corners = [i for i in frontier if corner_score(model, divmod(i, cols)) >= threshold]
+    assert backtracking_indices(model, rule).tolist() == corners
 
 
 @settings(max_examples=100, deadline=None)

@@ -20,6 +20,8 @@ CORNER_RULES = (RELAXED, STRICT)
 # The eight (a, b) pairs of Eq. 2 as indices into s1..s8 (0-based): v(s1,s2), v(s1,s8), ...
 _EQ2_PAIRS = ((0, 1), (0, 7), (4, 3), (4, 5), (2, 1), (2, 3), (6, 5), (6, 7))
 _OFFSETS = ((0, 1), (-1, 1), (-1, 0), (-1, -1), (0, -1), (1, -1), (1, 0), (1, 1))
+_PAIR_A = np.array([a for a, _ in _EQ2_PAIRS])
+_PAIR_B = np.array([b for _, b in _EQ2_PAIRS])
 
 
 def corner_score(model: CoverageModel, s: Cell) -> int:
@@ -58,13 +60,11 @@ def backtracking_indices(model: CoverageModel, rule: str = RELAXED) -> np.ndarra
     # corner_score for every frontier cell at once (the same sum, vectorised), on the padded
     # state (its border is wall)
     cols, w = model.shape[1], model.padded_cols
-    padded = model.padded.reshape(-1)
     centre = frontier + 2 * (frontier // cols) + w + 1
-    around = [padded[centre + dr * w + dc] == UNCOVERED_STATE for dr, dc in _OFFSETS]
-    score = np.zeros(len(frontier), dtype=np.int8)
-    for a, b in _EQ2_PAIRS:
-        score += around[a] & ~around[b]
-    keep = score > 1 if rule == STRICT else score >= 1
+    offsets = np.array([dr * w + dc for dr, dc in _OFFSETS], dtype=np.int64)
+    around = model.padded.reshape(-1)[centre[:, None] + offsets] == UNCOVERED_STATE  # (F, 8)
+    pairs = around[:, _PAIR_A] & ~around[:, _PAIR_B]  # v(a, b) of Eq. 2, per pair
+    keep = pairs.sum(axis=1) > 1 if rule == STRICT else pairs.any(axis=1)
     return frontier[keep]
 
 

@@ -76,8 +76,13 @@ class CoverageModel:
         self._covered = bytearray(self._rows * self._cols)  # 1 where covered
         self._covered_view = np.frombuffer(self._covered, dtype=np.bool_).reshape(self.shape)
         self._count = 0
-        self._frontier: set[int] = set()  # flat indices r * cols + c
-        self._frontier_cache: tuple[int, np.ndarray] | None = None  # (version, sorted indices)
+        # The frontier: a membership byte per cell, and its sorted flat indices (r * cols + c) as
+        # of the last query plus the cells that joined since (some may have left again).
+        self._front = bytearray(self._rows * self._cols)
+        self._front_view = np.frombuffer(self._front, dtype=np.uint8)
+        self._front_sorted = np.empty(0, dtype=np.int64)
+        self._front_joined: list[int] = []
+        self._front_left = False  # some cell left since the last query
         self.version = 0  # bumped on every change, so callers can cache derived data
 
     # -- queries ---------------------------------------------------------------------------
@@ -123,13 +128,26 @@ class CoverageModel:
         return [divmod(i, cols) for i in self.frontier_indices().tolist()]
 
     def frontier_indices(self) -> np.ndarray:
-        """The frontier as sorted flat indices (r * cols + c); do not modify the array."""
-        cached = self._frontier_cache
-        if cached is not None and cached[0] == self.version:
-            return cached[1]
-        indices = np.fromiter(self._frontier, dtype=np.int64, count=len(self._frontier))
-        indices.sort()
-        self._frontier_cache = (self.version, indices)
+        """The frontier as sorted flat indices (r * cols + c); do not modify the array.
+
+        Brought up to date from the cells that joined or left since the last query: the cost
+        is the frontier's length in numpy, not a sort of it."""
+        joined, member = self._front_joined, self._front_view
+        if not joined and not self._front_left:
+            return self._front_sorted
+        indices = self._front_sorted
+        if self._front_left:
+            indices = indices[member[indices] == 1]
+        if joined:
+            new = np.unique(np.array(joined, dtype=np.int64))
+            new = new[member[new] == 1]
+            at = np.searchsorted(indices, new)
+            known = at < len(indices)
+            known[known] = indices[at[known]] == new[known]  # left and joined again
+            indices = np.insert(indices, at[~known], new[~known])
+        self._front_sorted = indices
+        self._front_joined = []
+        self._front_left = False
         return indices
 
     def covered_count(self) -> int:
@@ -156,9 +174,9 @@ class CoverageModel:
         pad, w = self._pad, self.padded_cols
         j = i + 2 * r + w + 1  # (r + 1) * w + (c + 1)
         pad[j] = COVERED_STATE
-        front = self._frontier
         if not (pad[j + 1] and pad[j - w] and pad[j - 1] and pad[j + w]):
-            front.add(i)
+            self._front[i] = 1
+            self._front_joined.append(i)
         # covered 4-neighbours may have lost their last uncovered neighbour (this cell)
         if pad[j + 1] == COVERED_STATE:
             self._refresh(i + 1, j + 1)
@@ -199,10 +217,14 @@ class CoverageModel:
     def _refresh(self, i: int, j: int) -> None:
         """Frontier membership of the covered cell at flat index `i` (padded index `j`)."""
         pad, w = self._pad, self.padded_cols
+        front = self._front
         if pad[j + 1] and pad[j - w] and pad[j - 1] and pad[j + w]:
-            self._frontier.discard(i)
-        else:
-            self._frontier.add(i)
+            if front[i]:
+                front[i] = 0
+                self._front_left = True
+        elif not front[i]:
+            front[i] = 1
+            self._front_joined.append(i)
 
     def covered_cells(self) -> Iterator[Cell]:
         for r, c in zip(*np.nonzero(self._covered_view), strict=True):

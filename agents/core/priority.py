@@ -19,12 +19,15 @@ def resolve_claims(
     """Each claimed goal goes to the lowest id that claims it (paper section 3.1), or, given
     `costs`, to the claimant with the shortest path to it, the lowest id breaking ties."""
     winners: dict[Cell, RobotId] = {}
+    claimants = [r for r, goal in claims.items() if goal is not None]  # most robots claim none
     order = (
-        sorted(claims, key=lambda r: (round(costs.get(r, 0.0), 6), r)) if costs else sorted(claims)
+        sorted(claimants, key=lambda r: (round(costs.get(r, 0.0), 6), r))
+        if costs
+        else sorted(claimants)
     )
     for robot in order:
         goal = claims[robot]
-        if goal is not None and goal not in winners:
+        if goal not in winners:
             winners[goal] = robot
     return winners
 
