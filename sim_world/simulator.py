@@ -12,6 +12,7 @@ world would answer a `world/move` query. result.json's `verdict` says which.
 
 from __future__ import annotations
 
+import gc
 import json
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -207,7 +208,14 @@ def simulate(
     for r in ids:
         scheduler.add(_SimRobot(robots[r], run, events))
     scheduler.add(WorldPeer(world, on_log=run.logged))
-    scheduler.run(until=lambda: run.over)
+    # Every message is a few short-lived objects; collecting the youngest generation every
+    # 700 allocations (Python's default) costs a run ~8% for nothing to free.
+    thresholds = gc.get_threshold()
+    gc.set_threshold(100_000, 50, 1000)
+    try:
+        scheduler.run(until=lambda: run.over)
+    finally:
+        gc.set_threshold(*thresholds)
     scheduler.deliver_pending(monitor_peer)  # the last tick's log: the moves events.jsonl has
     tick = run.tick
     for r in ids:  # final counters, as a robot process sends them when it stops

@@ -23,8 +23,8 @@ from agents.core.grid import COVERED_STATE, OBSTACLE_STATE, UNCOVERED_STATE, Cov
 from agents.core.theta_star import plan_to_nearest, plan_to_nearest_indices
 
 UPDATES = st.lists(
-    st.tuples(st.sampled_from(["covered", "obstacle"]), st.integers(-1, 9), st.integers(-1, 9)),
-    max_size=90,
+    st.tuples(st.sampled_from(["covered", "obstacle"]), st.integers(-1, 12), st.integers(-1, 12)),
+    max_size=120,
 )
 
 
@@ -47,12 +47,12 @@ def scan_frontier(grid: np.ndarray) -> list[int]:
 @settings(max_examples=300, deadline=None)
 @given(
     updates=UPDATES,
-    shape=st.tuples(st.integers(1, 9), st.integers(1, 9)),
-    rule=st.sampled_from([RELAXED, STRICT]),
+    shape=st.tuples(st.integers(1, 12), st.integers(1, 12)),
+    rules=st.lists(st.sampled_from([RELAXED, STRICT]), min_size=1, max_size=3),
     every=st.integers(1, 6),
 )
 def test_incremental_structures_equal_a_scan_after_random_updates(
-    updates: list, shape: tuple[int, int], rule: str, every: int
+    updates: list, shape: tuple[int, int], rules: list[str], every: int
 ) -> None:
     model = CoverageModel(shape)
     for k, (op, r, c) in enumerate(updates):
@@ -62,8 +62,8 @@ def test_incremental_structures_equal_a_scan_after_random_updates(
             model.mark_obstacle((r, c))
         if k % every:  # several updates between queries: cells join, leave and join again
             continue
-        check(model, rule)
-    check(model, rule)
+        check(model, rules[k % len(rules)])  # a change of rule starts the corners afresh
+    check(model, rules[0])
 
 
 def check(model: CoverageModel, rule: str) -> None:
@@ -114,3 +114,34 @@ def test_plan_to_flat_goals_is_the_plan_to_the_same_cells() -> None:
         passable, (5, 1), goals
     )
     assert plan_to_nearest_indices(passable, (5, 1), flat[:0]) is None
+
+
+@settings(max_examples=100, deadline=None)
+@given(updates=UPDATES, shape=st.tuples(st.integers(1, 6), st.integers(1, 6)))
+def test_cell_queries_read_the_state_with_outside_as_wall(updates: list, shape: tuple) -> None:
+    model = CoverageModel(shape)
+    for op, r, c in updates:
+        (model.mark_covered if op == "covered" else model.mark_obstacle)((r, c))
+    for r in range(-2, shape[0] + 2):
+        for c in range(-2, shape[1] + 2):
+            inside = 0 <= r < shape[0] and 0 <= c < shape[1]
+            state = int(model.grid[r, c]) if inside else OBSTACLE_STATE
+            assert model.is_covered((r, c)) == (state == COVERED_STATE)
+            assert model.is_obstacle((r, c)) == (state == OBSTACLE_STATE)
+            assert model.is_uncovered((r, c)) == (state == UNCOVERED_STATE)
+            assert model.is_blocked((r, c)) == (state != UNCOVERED_STATE)
+
+
+def test_corners_follow_a_long_sweep_on_a_large_model() -> None:
+    # past the change log's cap the corners are computed afresh, below it locally: both agree
+    rng = np.random.default_rng(3)
+    model = CoverageModel((60, 70))
+    for step in range(1500):
+        r, c = (int(x) for x in rng.integers(0, (60, 70)))
+        if rng.random() < 0.15:
+            model.mark_obstacle((r, c))
+        else:
+            model.mark_covered((r, c))
+        if step % int(rng.integers(1, 400)) == 0:
+            check(model, RELAXED)
+    check(model, RELAXED)

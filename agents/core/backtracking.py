@@ -11,7 +11,7 @@ from collections.abc import Collection, Iterable
 
 import numpy as np
 
-from agents.core.grid import UNCOVERED_STATE, Cell, CoverageModel
+from agents.core.grid import COVERED_STATE, UNCOVERED_STATE, Cell, CoverageModel
 
 RELAXED = "relaxed"  # mu(s) >= 1 (default)
 STRICT = "strict"  # mu(s) > 1, as printed in the paper
@@ -22,6 +22,9 @@ _EQ2_PAIRS = ((0, 1), (0, 7), (4, 3), (4, 5), (2, 1), (2, 3), (6, 5), (6, 7))
 _OFFSETS = ((0, 1), (-1, 1), (-1, 0), (-1, -1), (0, -1), (1, -1), (1, 0), (1, 1))
 _PAIR_A = np.array([a for a, _ in _EQ2_PAIRS])
 _PAIR_B = np.array([b for _, b in _EQ2_PAIRS])
+# a cell and its 8 neighbours: whose mu a change of the cell can change
+_NEAR_R = np.array([0, *(dr for dr, _ in _OFFSETS)], dtype=np.int64)
+_NEAR_C = np.array([0, *(dc for _, dc in _OFFSETS)], dtype=np.int64)
 
 
 def corner_score(model: CoverageModel, s: Cell) -> int:
@@ -51,21 +54,51 @@ def find_backtracking_points(model: CoverageModel, rule: str = RELAXED) -> list[
 
 
 def backtracking_indices(model: CoverageModel, rule: str = RELAXED) -> np.ndarray:
-    """`find_backtracking_points` as sorted flat indices (r * cols + c)."""
+    """`find_backtracking_points` as sorted flat indices (r * cols + c).
+
+    Kept in the model between calls (`corner_cache`) and brought up to date around the cells
+    changed since (a cell's mu depends on its 8-neighbourhood only), so a call costs what
+    changed, not the frontier's length."""
     if rule not in CORNER_RULES:
         raise ValueError(f"unknown corner rule {rule!r}; expected one of {CORNER_RULES}")
-    frontier = model.frontier_indices()
-    if not len(frontier):
-        return frontier
-    # corner_score for every frontier cell at once (the same sum, vectorised), on the padded
-    # state (its border is wall)
+    changed = model.take_changed()
+    cache = model.corner_cache
+    if cache is None or cache[0] != rule or changed is None:
+        corners = _corners_among(model, model.frontier_indices(), rule)
+    elif not changed:
+        corners = cache[1]
+    else:
+        cols, rows = model.shape[1], model.shape[0]
+        touched = np.unique(np.asarray(changed, dtype=np.int64))
+        r, c = np.divmod(touched, cols)
+        near_r = (r[:, None] + _NEAR_R).reshape(-1)
+        near_c = (c[:, None] + _NEAR_C).reshape(-1)
+        inside = (near_r >= 0) & (near_r < rows) & (near_c >= 0) & (near_c < cols)
+        near = np.unique(near_r[inside] * cols + near_c[inside])
+        old = cache[1]
+        at = np.searchsorted(old, near)
+        hit = at < len(old)
+        hit[hit] = old[at[hit]] == near[hit]
+        keep = np.ones(len(old), dtype=bool)
+        keep[at[hit]] = False  # re-judged below
+        corners = np.union1d(old[keep], _corners_among(model, near, rule))
+    model.corner_cache = (rule, corners)
+    return corners
+
+
+def _corners_among(model: CoverageModel, cells: np.ndarray, rule: str) -> np.ndarray:
+    """The cells of `cells` (sorted flat indices) that are covered with mu(s) >= 1 (> 1 strict):
+    corner_score for all at once, on the padded state (its border is wall)."""
+    if not len(cells):
+        return cells.astype(np.int64)
     cols, w = model.shape[1], model.padded_cols
-    centre = frontier + 2 * (frontier // cols) + w + 1
+    padded = model.padded.reshape(-1)
+    centre = cells + 2 * (cells // cols) + w + 1
     offsets = np.array([dr * w + dc for dr, dc in _OFFSETS], dtype=np.int64)
-    around = model.padded.reshape(-1)[centre[:, None] + offsets] == UNCOVERED_STATE  # (F, 8)
+    around = padded[centre[:, None] + offsets] == UNCOVERED_STATE  # (n, 8)
     pairs = around[:, _PAIR_A] & ~around[:, _PAIR_B]  # v(a, b) of Eq. 2, per pair
     keep = pairs.sum(axis=1) > 1 if rule == STRICT else pairs.any(axis=1)
-    return frontier[keep]
+    return cells[keep & (padded[centre] == COVERED_STATE)]
 
 
 def find_frontier_points(model: CoverageModel) -> list[Cell]:

@@ -84,6 +84,10 @@ class CoverageModel:
         self._front_joined: list[int] = []
         self._front_left = False  # some cell left since the last query
         self.version = 0  # bumped on every change, so callers can cache derived data
+        # Cells whose state changed since `take_changed` last drained them (None: too many to
+        # be worth it), so that derived sets (the corners) can be brought up to date locally.
+        self._changed: list[int] | None = []
+        self.corner_cache: tuple[str, np.ndarray] | None = None  # owned by backtracking.py
 
     # -- queries ---------------------------------------------------------------------------
 
@@ -97,20 +101,34 @@ class CoverageModel:
             return self._state[r * self._cols + c]
         return OBSTACLE_STATE
 
+    # The queries below inline `_get`: the brain calls them several times per step.
+
     def is_covered(self, cell: Cell) -> bool:
-        return self._get(cell) == COVERED_STATE
+        r, c = cell
+        if 0 <= r < self._rows and 0 <= c < self._cols:
+            return self._state[r * self._cols + c] == COVERED_STATE
+        return False
 
     def is_obstacle(self, cell: Cell) -> bool:
         """Known obstacle; outside the grid counts as wall."""
-        return self._get(cell) == OBSTACLE_STATE
+        r, c = cell
+        if 0 <= r < self._rows and 0 <= c < self._cols:
+            return self._state[r * self._cols + c] == OBSTACLE_STATE
+        return True
 
     def is_uncovered(self, cell: Cell) -> bool:
         """Neither covered nor a known obstacle (docs/design.md section 4)."""
-        return self._get(cell) == UNCOVERED_STATE
+        r, c = cell
+        if 0 <= r < self._rows and 0 <= c < self._cols:
+            return self._state[r * self._cols + c] == UNCOVERED_STATE
+        return False
 
     def is_blocked(self, cell: Cell) -> bool:
         """Known obstacle or covered (robots are added by the caller where they matter)."""
-        return self._get(cell) != UNCOVERED_STATE
+        r, c = cell
+        if 0 <= r < self._rows and 0 <= c < self._cols:
+            return self._state[r * self._cols + c] != UNCOVERED_STATE
+        return True
 
     @property
     def covered(self) -> np.ndarray:
@@ -171,6 +189,7 @@ class CoverageModel:
         self._covered[i] = 1
         self._count += 1
         self.version += 1
+        self._note_changed(i)
         pad, w = self._pad, self.padded_cols
         j = i + 2 * r + w + 1  # (r + 1) * w + (c + 1)
         pad[j] = COVERED_STATE
@@ -198,6 +217,7 @@ class CoverageModel:
             return False
         self._state[i] = OBSTACLE_STATE
         self.version += 1
+        self._note_changed(i)
         pad, w = self._pad, self.padded_cols
         j = i + 2 * r + w + 1
         pad[j] = OBSTACLE_STATE
@@ -210,6 +230,18 @@ class CoverageModel:
         if pad[j + w] == COVERED_STATE:
             self._refresh(i + cols, j + w)
         return True
+
+    def _note_changed(self, i: int) -> None:
+        changed = self._changed
+        if changed is not None:
+            changed.append(i)
+            if len(changed) > max(64, self._rows * self._cols // 16):  # a full scan is cheaper
+                self._changed = None
+
+    def take_changed(self) -> list[int] | None:
+        """The flat indices of the cells changed since the last call (None: too many)."""
+        changed, self._changed = self._changed, []
+        return changed
 
     def merge_obstacles(self, cells: Iterable[Cell]) -> int:
         return sum(self.mark_obstacle(c) for c in cells)
