@@ -25,6 +25,23 @@ class MoveOutcome:
     reason: str = ""
 
 
+def _wall_masks(free: np.ndarray) -> bytes:
+    """Per cell, bit k set when its neighbour s_(k+1) is not free floor (outside: wall)."""
+    rows, cols = free.shape
+    padded = np.pad(free, 1, constant_values=False)
+    mask = np.zeros((rows, cols), dtype=np.uint8)
+    for k, (dr, dc) in enumerate(NEIGHBOUR_OFFSETS):
+        blocked = ~padded[1 + dr : 1 + dr + rows, 1 + dc : 1 + dc + cols]
+        mask |= blocked.astype(np.uint8) << k
+    return mask.tobytes()
+
+
+# mask -> the offsets of its set bits, in s1..s8 order
+_BLOCKED: tuple[tuple[tuple[int, int], ...], ...] = tuple(
+    tuple(off for k, off in enumerate(NEIGHBOUR_OFFSETS) if m >> k & 1) for m in range(256)
+)
+
+
 class World:
     """Map + positions. In lockstep mode, moves of one tick are checked against the positions at
     the start of the tick (`end_tick` commits them); in free mode (`lockstep=False`) at once."""
@@ -36,6 +53,7 @@ class World:
         self.shape = (int(self.free.shape[0]), int(self.free.shape[1]))
         self._cols = self.shape[1]
         self._floor = np.ascontiguousarray(self.free, dtype=np.uint8).tobytes()  # per-cell reads
+        self._walls = _wall_masks(self.free)
         self.lockstep = lockstep
         self.positions: dict[RobotId, Cell] = {}  # change it by place and move only
         self._at: dict[Cell, RobotId] = {}  # positions, the other way round
@@ -77,10 +95,14 @@ class World:
         """(cell, obstacle neighbours, neighbours with a robot body) of `robot`, s1..s8 order."""
         cell = self.positions[robot]
         r, c = cell
-        around = [(r + dr, c + dc) for dr, dc in NEIGHBOUR_OFFSETS]
+        walls = _BLOCKED[self._walls[r * self._cols + c]]
+        obstacles = tuple([(r + dr, c + dc) for dr, dc in walls])
         bodies = self._at
-        obstacles = tuple(n for n in around if not self.is_free(n))
-        occupied = tuple(n for n in around if n in bodies)
+        if len(bodies) > 1:
+            around = [(r + dr, c + dc) for dr, dc in NEIGHBOUR_OFFSETS]
+            occupied = tuple([n for n in around if n in bodies])
+        else:
+            occupied = ()
         return cell, obstacles, occupied
 
     def move(self, robot: RobotId, dst: Cell | None) -> MoveOutcome:

@@ -63,8 +63,9 @@ def backtracking_indices(model: CoverageModel, rule: str = RELAXED) -> np.ndarra
         raise ValueError(f"unknown corner rule {rule!r}; expected one of {CORNER_RULES}")
     changed = model.take_changed()
     cache = model.corner_cache
-    if cache is None or cache[0] != rule or changed is None:
-        corners = _corners_among(model, model.frontier_indices(), rule)
+    frontier = model.frontier_indices()
+    if cache is None or cache[0] != rule or changed is None or 9 * len(changed) > len(frontier):
+        corners = _corners_among(model, frontier, rule)  # no cheaper than judging anew
     elif not changed:
         corners = cache[1]
     else:
@@ -81,7 +82,8 @@ def backtracking_indices(model: CoverageModel, rule: str = RELAXED) -> np.ndarra
         hit[hit] = old[at[hit]] == near[hit]
         keep = np.ones(len(old), dtype=bool)
         keep[at[hit]] = False  # re-judged below
-        corners = np.union1d(old[keep], _corners_among(model, near, rule))
+        kept, joined = old[keep], _corners_among(model, near, rule)
+        corners = np.insert(kept, np.searchsorted(kept, joined), joined)  # both sorted, disjoint
     model.corner_cache = (rule, corners)
     return corners
 
