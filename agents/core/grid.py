@@ -87,6 +87,7 @@ class CoverageModel:
         # Cells whose state changed since `take_changed` last drained them (None: too many to
         # be worth it), so that derived sets (the corners) can be brought up to date locally.
         self._changed: list[int] | None = []
+        self._changed_cap = max(64, self._rows * self._cols // 16)  # past it a full scan is cheaper
         self.corner_cache: tuple[str, np.ndarray] | None = None  # owned by backtracking.py
 
     # -- queries ---------------------------------------------------------------------------
@@ -183,28 +184,27 @@ class CoverageModel:
         if not (0 <= r < self._rows and 0 <= c < cols):
             return False
         i = r * cols + c
-        if self._state[i] == COVERED_STATE:
+        state = self._state
+        was = state[i]
+        if was == COVERED_STATE:
             return False
-        self._state[i] = COVERED_STATE
+        state[i] = COVERED_STATE
         self._covered[i] = 1
         self._count += 1
         self.version += 1
-        self._note_changed(i)
+        changed = self._changed
+        if changed is not None:
+            changed.append(i)
+            if len(changed) > self._changed_cap:
+                self._changed = None
         pad, w = self._pad, self.padded_cols
         j = i + 2 * r + w + 1  # (r + 1) * w + (c + 1)
         pad[j] = COVERED_STATE
         if not (pad[j + 1] and pad[j - w] and pad[j - 1] and pad[j + w]):
             self._front[i] = 1
             self._front_joined.append(i)
-        # covered 4-neighbours may have lost their last uncovered neighbour (this cell)
-        if pad[j + 1] == COVERED_STATE:
-            self._refresh(i + 1, j + 1)
-        if pad[j - w] == COVERED_STATE:
-            self._refresh(i - cols, j - w)
-        if pad[j - 1] == COVERED_STATE:
-            self._refresh(i - 1, j - 1)
-        if pad[j + w] == COVERED_STATE:
-            self._refresh(i + cols, j + w)
+        if was == UNCOVERED_STATE:  # covered 4-neighbours lost an uncovered one: this cell
+            self._lost_uncovered(i, j)
         return True
 
     def mark_obstacle(self, cell: Cell) -> bool:
@@ -218,24 +218,26 @@ class CoverageModel:
         self._state[i] = OBSTACLE_STATE
         self.version += 1
         self._note_changed(i)
-        pad, w = self._pad, self.padded_cols
-        j = i + 2 * r + w + 1
-        pad[j] = OBSTACLE_STATE
-        if pad[j + 1] == COVERED_STATE:
-            self._refresh(i + 1, j + 1)
-        if pad[j - w] == COVERED_STATE:
-            self._refresh(i - cols, j - w)
-        if pad[j - 1] == COVERED_STATE:
-            self._refresh(i - 1, j - 1)
-        if pad[j + w] == COVERED_STATE:
-            self._refresh(i + cols, j + w)
+        j = i + 2 * r + self.padded_cols + 1
+        self._pad[j] = OBSTACLE_STATE
+        self._lost_uncovered(i, j)
         return True
+
+    def _lost_uncovered(self, i: int, j: int) -> None:
+        """The cell at flat index `i` (padded `j`) is no longer uncovered: each covered
+        4-neighbour was on the frontier through it, and leaves it unless another of its own
+        4-neighbours is uncovered."""
+        pad, w, front, cols = self._pad, self.padded_cols, self._front, self._cols
+        for n, k in ((i + 1, j + 1), (i - cols, j - w), (i - 1, j - 1), (i + cols, j + w)):
+            if pad[k] == COVERED_STATE and pad[k + 1] and pad[k - w] and pad[k - 1] and pad[k + w]:
+                front[n] = 0
+                self._front_left = True
 
     def _note_changed(self, i: int) -> None:
         changed = self._changed
         if changed is not None:
             changed.append(i)
-            if len(changed) > max(64, self._rows * self._cols // 16):  # a full scan is cheaper
+            if len(changed) > self._changed_cap:
                 self._changed = None
 
     def take_changed(self) -> list[int] | None:
@@ -245,18 +247,6 @@ class CoverageModel:
 
     def merge_obstacles(self, cells: Iterable[Cell]) -> int:
         return sum(self.mark_obstacle(c) for c in cells)
-
-    def _refresh(self, i: int, j: int) -> None:
-        """Frontier membership of the covered cell at flat index `i` (padded index `j`)."""
-        pad, w = self._pad, self.padded_cols
-        front = self._front
-        if pad[j + 1] and pad[j - w] and pad[j - 1] and pad[j + w]:
-            if front[i]:
-                front[i] = 0
-                self._front_left = True
-        elif not front[i]:
-            front[i] = 1
-            self._front_joined.append(i)
 
     def covered_cells(self) -> Iterator[Cell]:
         for r, c in zip(*np.nonzero(self._covered_view), strict=True):
