@@ -167,10 +167,24 @@ class Planner:
         peer = self.peers.get(robot)
         if peer is None:
             peer = self.peers[robot] = PeerState(cell=cell)
-        peer.ahead, peer.reserved = ahead, (cell, next_cell)
-        self.learn_from(peer, tick, cell, trail, obstacles)
+        peer.ahead = ahead
+        peer.reserved = (cell, next_cell)
+        # learn_from, inlined: a robot takes in every peer's reservation every tick
+        model = self.model
+        if tick > peer.pose_tick:
+            if tick > peer.pose_tick + 1:
+                for c in trail:
+                    model.mark_covered(c)
+            peer.pose_tick = tick
+        model.mark_covered(cell)
+        if self.bodies:
+            self.bodies.discard(cell)
+        if obstacles:
+            model.merge_obstacles(obstacles)
         peer.cell = now_at
-        peer.mode, peer.goal, peer.settled = mode, goal, settled
+        peer.mode = mode
+        peer.goal = goal
+        peer.settled = settled
 
     def sensed(
         self, cell: Cell, obstacles: tuple[Cell, ...], occupied: tuple[Cell, ...] = ()

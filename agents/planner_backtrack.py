@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from agents.core.backtracking import exclude_indices
+from agents.core.backtracking import drop_indices, excluded_indices
 from agents.core.grid import Cell, RobotId
 from agents.core.theta_star import plan_to_nearest_indices
 from agents.states import Mode
@@ -47,9 +47,9 @@ def candidates(
     cols = model.shape[1]
     frontier = model.frontier_indices()
     corners = planner.strategy.corner_points(model, planner.corner_rule, frontier)
-    excluded = {"sweeping": sweeping, "claimed": claimed, "occupied": occupied}
-    points = exclude_indices(corners, cols, **excluded)
-    fallback = exclude_indices(frontier, cols, **excluded)
+    gone = excluded_indices(cols, sweeping, claimed, occupied)
+    points = drop_indices(corners, gone)
+    fallback = drop_indices(frontier, gone)
     idle_ticks = planner.tick - planner.idle_since if planner.mode == Mode.IDLE else 0
     points, fallback, planner.left_to_sweepers = planner.strategy.keep_candidates(
         model, planner.cell, others, points, fallback, idle_ticks

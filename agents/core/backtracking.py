@@ -142,14 +142,25 @@ def exclude_indices(
     occupied: Collection[Cell] = (),
 ) -> np.ndarray:
     """`exclude_candidates` on sorted flat indices (r * cols + c, the grid's width `cols`)."""
-    removed: set[Cell] = set(claimed) | set(occupied)
-    for cell in sweeping:
-        removed |= sweeping_exclusion(cell)
-    flat = [r * cols + c for r, c in removed if 0 <= c < cols]
-    if not flat or not len(points):
+    return drop_indices(points, excluded_indices(cols, sweeping, claimed, occupied))
+
+
+def excluded_indices(
+    cols: int, sweeping: Iterable[Cell], claimed: Iterable[Cell], occupied: Collection[Cell]
+) -> np.ndarray:
+    """The cells Eq. 4 removes (see `exclude_candidates`) as flat indices (unsorted, may
+    repeat; cells off the grid's columns are left out, as no point can be one)."""
+    cells = [*claimed, *occupied]
+    for r, c in sweeping:
+        cells += ((r, c), (r - 1, c + 1), (r - 1, c - 1), (r + 1, c - 1), (r + 1, c + 1))
+    return np.array([r * cols + c for r, c in cells if 0 <= c < cols], dtype=np.int64)
+
+
+def drop_indices(points: np.ndarray, gone: np.ndarray) -> np.ndarray:
+    """`points` (sorted flat indices) without those in `gone`, in order."""
+    if not len(gone) or not len(points):
         return points
     # points are sorted: find each removed index by bisection (np.isin costs far more here)
-    gone = np.asarray(flat, dtype=np.int64)
     at = np.searchsorted(points, gone)
     hit = at < len(points)
     at = at[hit][points[at[hit]] == gone[hit]]
