@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import os
 import tempfile
+import threading
 import time
 from collections import Counter
 from collections.abc import Sequence
@@ -98,8 +100,21 @@ def _percentile_ms(samples: Sequence[float], q: float) -> float | None:
     return round(float(np.percentile(samples, q)) * 1e3, 3) if samples else None
 
 
+def _raw_client(endpoint: str) -> Any:
+    """A plain Zenoh client session of the router at `endpoint`, multicast scouting off."""
+    import zenoh
+
+    config = zenoh.Config()
+    config.insert_json5("mode", '"client"')
+    config.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    return zenoh.open(config)
+
+
 async def _sense_latency(team: Any, queries: int) -> dict[str, Any]:
     """Our own client asks `world/sense` about robot 1 (already placed) `queries` times."""
+    import zenoh
+
     from bus.codec import DropCounter
     from bus.schemas import SenseRequest, Tick
     from bus.transport import query_messages
@@ -107,17 +122,27 @@ async def _sense_latency(team: Any, queries: int) -> dict[str, Any]:
 
     client = await open_zenoh(mode="client", connect=[team.listen], name="bench-sense")
     drops = DropCounter("bench")
+    watch_drops = DropCounter("bench-census")  # the raw session's thread decodes ticks
     samples: list[float] = []
     failed = 0
     census: Counter[str] = Counter()  # publications seen meanwhile, by the key's last chunk
     ticks: set[int] = set()
+    lock = threading.Lock()
+    tick_key = team.keys.world_tick()
 
-    def count(key: str, payload: bytes) -> None:
-        census[key.rsplit("/", 1)[-1]] += 1
-        if key == team.keys.world_tick() and isinstance(tick := drops.decode(payload), Tick):
-            ticks.add(tick.tick)
+    def count(sample: Any) -> None:  # a Zenoh thread of a raw session: nothing is shed here
+        key = str(sample.key_expr)
+        with lock:
+            census[key.rsplit("/", 1)[-1]] += 1
+            tick = watch_drops.decode(sample.payload.to_bytes()) if key == tick_key else None
+            if isinstance(tick, Tick):
+                ticks.add(tick.tick)
 
-    watching = client.subscribe(f"{team.keys.root}/**", count)
+    # a raw session counts: ours keeps only the latest unread pose of each robot (bus.shedding)
+    raw = await asyncio.to_thread(_raw_client, team.listen)
+    watching = raw.declare_subscriber(
+        f"{team.keys.root}/**", zenoh.handlers.Callback(count, indirect=False)
+    )
     try:
         for seq in range(1, queries + 1):
             t0 = time.perf_counter()
@@ -134,9 +159,12 @@ async def _sense_latency(team: Any, queries: int) -> dict[str, Any]:
             else:
                 failed += 1
     finally:
-        watching.close()
+        await asyncio.to_thread(watching.undeclare)
+        await asyncio.to_thread(raw.close)
         with contextlib.suppress(Exception):
             await asyncio.wait_for(client.close(), 5.0)
+    with lock:
+        census, ticks = Counter(census), set(ticks)
     return {
         "queries": queries,
         "answered": len(samples),

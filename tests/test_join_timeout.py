@@ -76,7 +76,7 @@ async def test_a_monitor_restarted_mid_run_still_reports_the_absent_robot(tmp_pa
         scenario=build_scenario("fig6", robots=ROBOTS),
         out_dir=tmp_path,
         mode="free",
-        step_period_s=0.1,
+        step_period_s=0.05,
         namespace=f"sweepteam-test-{uuid.uuid4().hex[:8]}",
         timeout_s=240,
         join_timeout_s=3.0,
