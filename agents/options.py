@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from agents.core.backtracking import CORNER_RULES, RELAXED
 from agents.strategies import STRATEGIES
 from bus.options import option
+from bus.zones import ALL, EXCHANGES, MIN_ZONE_CELLS, NEAR, ZONE_CELLS
 
 LOCKSTEP, FREE = "lockstep", "free"
 
@@ -48,6 +49,19 @@ class RobotOptions:
         'seeded chaos on what this robot publishes, e.g. "drop=0.1,families=pose,seed=3"',
         metavar="SPEC",
     )
+    exchange: str = option(
+        ALL,
+        "--exchange",
+        "lockstep: all = hear every peer's reservation; near = only those in reach (zones)",
+        choices=EXCHANGES,
+    )
+    zone_cells: int = option(
+        ZONE_CELLS,
+        "--zone-cells",
+        "near exchange: the side of a zone, in cells (as the world's)",
+        minimum=MIN_ZONE_CELLS,
+        metavar="N",
+    )
     # -- the planner
     patience_ticks: int = 3  # bounded wait before a blocked robot yields or re-plans
     ahead_cells: int = 24  # how much of its route a robot announces in Reserve.ahead
@@ -73,3 +87,8 @@ class RobotOptions:
     @property
     def lockstep(self) -> bool:
         return self.mode == LOCKSTEP
+
+    @property
+    def near(self) -> bool:
+        """Lockstep with the near exchange: reservations go to the robots in reach only."""
+        return self.lockstep and self.exchange == NEAR

@@ -33,6 +33,7 @@ from agents.options import RobotOptions
 from agents.planner import TRAIL, Planner
 from agents.protocol_free import FreeRules
 from agents.protocol_lockstep import LockstepRules
+from agents.protocol_near import NearView
 from agents.states import TRANSITIONS, Phase, ProtocolError
 from bus.plausibility import DEFAULT_BOUNDS, DUPLICATE, FRESH, OLD, RESYNC, Bounds, Freshness
 from bus.schemas import (
@@ -151,6 +152,11 @@ class RobotProtocol:
     def finished(self) -> bool:
         """The team is done as far as this robot knows (Alg. 3, step 3.2 ii)."""
         return self.planner.finished
+
+    @property
+    def near(self) -> NearView | None:
+        """Lockstep with the near exchange: who is in reach, which zones to listen to."""
+        return self.rules.near if isinstance(self.rules, LockstepRules) else None
 
     @property
     def world_inc(self) -> int:
@@ -301,10 +307,12 @@ class RobotProtocol:
         """The wall clock at `now`, in ms (None: unknown)."""
         return None if self.wall_offset_s is None else (now + self.wall_offset_s) * 1000.0
 
-    def is_fresh(self, msg: Message, now: float) -> bool:
+    def is_fresh(self, msg: Message, now: float, *, extra_slack: int = 0) -> bool:
         """Drop duplicates, stale and implausible messages idempotently (per sender,
         incarnation and tag; `bus.plausibility`); what is dropped, but copies, is counted."""
-        verdict = self.freshness.check(msg.robot, msg.inc, msg.seq, msg.TAG, now, self.wall_ms(now))
+        verdict = self.freshness.check(
+            msg.robot, msg.inc, msg.seq, msg.TAG, now, self.wall_ms(now), extra_slack=extra_slack
+        )
         if verdict == FRESH:
             return True
         if verdict not in (DUPLICATE, OLD):

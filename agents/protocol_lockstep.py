@@ -28,12 +28,16 @@ from typing import TYPE_CHECKING
 
 from agents.core.grid import Cell, RobotId
 from agents.core.priority import settle_tick
+from agents.protocol_near import NearView
 from agents.states import Mode, Phase
 from bus.plausibility import IMPLAUSIBLE, RESYNC, STALE, inc_plausible, jump_plausible
 from bus.schemas import WORLD_ID, Message, MoveReply, MoveRequest, Pose, Reserve, Tick
 
 if TYPE_CHECKING:
     from agents.protocol import RobotProtocol
+
+
+SEQ_PER_TICK = 16  # a robot sends a few messages a tick (pose, reserve, claims, status)
 
 
 class LockstepRules:
@@ -54,17 +58,27 @@ class LockstepRules:
         self._asked: MoveRequest | None = None  # the move the world is asked about
         self._tick_at = 0.0  # when we last took in a tick of the world we follow
         self._behind = 0  # ticks refused as stale since then (a forged world or tick ahead?)
+        o = protocol.options
+        self.near = NearView(protocol.robot, o.zone_cells) if o.near else None
 
     # -- what comes in ----------------------------------------------------------------------
 
     def handle(self, msg: Message, now: float) -> None:
         if isinstance(msg, Tick):
             self._on_tick(msg, now)
-        elif isinstance(msg, Reserve) and self.p.is_fresh(msg, now):
+        elif isinstance(msg, Reserve) and self.p.is_fresh(msg, now, extra_slack=self._quiet(msg)):
             self._on_reserve(msg, now)
         # poses and claims are for the monitor and other observers: the reservations say it all
         if self._held is not None and self.p.phase is not Phase.HOLDING_TICK:
             self._release_held(now)  # the reservations it waited for are in
+
+    def _quiet(self, res: Reserve) -> int:
+        """Near exchange: how far a peer's seq may have run while it was out of reach (at most
+        SEQ_PER_TICK for each tick since its last reservation we took, up to the next tick)."""
+        if self.near is None or res.tick > self.p.tick + 1:
+            return 0
+        last = self._proposals.get(res.robot)
+        return SEQ_PER_TICK * max(0, res.tick - (last.tick if last is not None else 0))
 
     def poll(self, now: float) -> None:
         p, o = self.p, self.p.options
@@ -105,8 +119,12 @@ class LockstepRules:
             if (old := self._proposals.get(r)) is None or res.tick > old.tick:
                 self._proposals[r] = res
         self._early.clear()
+        near = self.near
         p.waiting = {
-            r for r in p.expected if (res := self._proposals.get(r)) is None or res.tick != p.tick
+            r
+            for r in p.expected
+            if ((res := self._proposals.get(r)) is None or res.tick != p.tick)
+            and (near is None or near.in_reach(r))
         }
         self._try_commit(now)
 
@@ -133,6 +151,8 @@ class LockstepRules:
         p.last_tick_at = now
         if self._hold_early(tick, now):
             return
+        if self.near is not None and tick.inc >= self.world_inc and tick.tick > p.tick:
+            self.near.take_tick(tick, p.planner)  # where the peers are, before we sense
         if p.phase is Phase.MOVING and not self._settle_move(tick, now):
             return  # held until the world has told us what became of our move
         self._take_tick(tick, now)
@@ -254,12 +274,17 @@ class LockstepRules:
             if p.holds_token:  # fenced, we expect to be left out: that is no news
                 p.excluded_ticks += 1
             return
+        if self.near is not None:
+            self.near.take_tick(msg, p.planner)  # if _on_tick has not already
+            self.near.yield_claim(p.planner)
         p.begin_tick(msg.tick, {r for r in msg.robots if r != p.robot}, now)
 
     # -- reservations -----------------------------------------------------------------------
 
     def _on_reserve(self, msg: Reserve, now: float) -> None:
         p = self.p
+        if self.near is not None and msg.tick <= p.tick and not self.near.in_reach(msg.robot):
+            return  # heard on a zone we listen to, but not in reach: not ours to settle on
         settling = p.phase in (Phase.RESERVES, Phase.HOLDING_TICK)
         current = self._proposals.get(msg.robot)
         if settling and msg.tick > p.tick and current is not None and current.tick == p.tick:
@@ -269,7 +294,7 @@ class LockstepRules:
         if msg.tick == p.tick and settling:
             p.waiting.discard(msg.robot)
             self._try_commit(now)
-        elif msg.tick <= p.tick:
+        elif msg.tick == p.tick or (msg.tick < p.tick and self.near is None):
             # late: we settled that tick without it; what it says of the peer still holds
             self._take_reserve(msg, None)
 
@@ -295,26 +320,42 @@ class LockstepRules:
         p = self.p
         planner = p.planner
         assert p.my_reserve is not None
+        near = self.near
         reserves = {
             r: res
             for r in sorted(planner.team)
-            if (res := self._proposals.get(r)) is not None and res.tick == p.tick
+            if (res := self._proposals.get(r)) is not None
+            and res.tick == p.tick
+            and (near is None or near.in_reach(r))
         }
         reserves[p.robot] = p.my_reserve
         positions = {r: peer.cell for r, peer in planner.peers.items()}
         positions.update((r, res.cell) for r, res in reserves.items())
-        goal_winners, granted = settle_tick(positions, reserves)  # the world settles it alike
+        # the world settles it alike (sim_world.world_core, sim_world.world_near)
+        if near is not None:
+            lost, granted, winner = near.settle(positions, reserves)
+        else:
+            goal_winners, granted = settle_tick(positions, reserves)
+            lost = frozenset(
+                r
+                for r, res in reserves.items()
+                if r != p.robot and res.goal is not None and goal_winners.get(res.goal) != r
+            )
+            if planner.goal is not None and goal_winners.get(planner.goal) != p.robot:
+                lost |= {p.robot}
+            winner = goal_winners.get(planner.goal) if planner.goal is not None else None
         for r, res in reserves.items():
             if r != p.robot:
                 self._take_reserve(res, granted.get(r))
-                if res.goal is not None and goal_winners.get(res.goal) != r:
+                if r in lost:
                     peer = planner.peers[r]
                     peer.goal, peer.mode = None, Mode.IDLE  # it lost its claim: it re-plans
-        if planner.goal is not None and goal_winners.get(planner.goal) != p.robot:
-            planner.lose_claim(goal_winners.get(planner.goal))
+        if planner.goal is not None and p.robot in lost:
+            planner.lose_claim(winner)
         dst = granted.get(p.robot)
         intent = planner.intent
-        if intent is not None and dst is None and intent.cell != planner.cell:
+        held = near is not None and near.holding and p.robot not in lost  # a new claim: we wait
+        if intent is not None and dst is None and intent.cell != planner.cell and not held:
             planner.drop_step()
         self.committed_move = p.make_move(dst)
         self._committed_world = self.world_inc

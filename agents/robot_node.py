@@ -14,9 +14,11 @@ group: a handler's exception ends the process (`bus.process.run_node`: one line,
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import sys
 import time
+from collections import Counter
 
 from agents.core.grid import Cell
 from agents.core.theta_star import warm_up_planner
@@ -50,7 +52,14 @@ from bus.schemas import (
 )
 from bus.shedding import refused
 from bus.snapshot import fetch_model, serve_model
-from bus.transport import Transport, publish_message, query_messages, subscribe_messages
+from bus.transport import (
+    Closeable,
+    Transport,
+    publish_message,
+    query_messages,
+    subscribe_messages,
+)
+from bus.zones import zone_of
 
 log = logging.getLogger("sweepteam.robot")
 
@@ -89,6 +98,7 @@ class RobotNode:
         self.start = start
         self.options = options or RobotOptions()
         self.drops = DropCounter(f"robot {robot}")
+        self.received: Counter[str] = Counter()  # messages taken in, per tag (its last log line)
         self.protocol: RobotProtocol | None = None
         self.incarnation = time.time_ns() // 1_000_000  # a restarted robot gets a larger one
         self.token = None
@@ -99,6 +109,8 @@ class RobotNode:
         self._result: RunResult | None = None  # a result that came before we joined
         # the run's result is believed once the monitor that sent it is gone (not a forgery)
         self._result_gate: ResultGate[RunResult] = ResultGate()
+        # the near exchange: one subscription per zone we listen to (key -> subscription)
+        self._zone_subs: dict[str, Closeable] = {}
 
     def now(self) -> float:
         return self._loop.time()
@@ -177,6 +189,7 @@ class RobotNode:
     # -- running ----------------------------------------------------------------------------
 
     def _on_message(self, _key: str, msg: Message) -> None:
+        self.received[msg.TAG] += 1
         if isinstance(msg, RunResult):
             self._take_result(self._result_gate.on_result(msg, self.now()))
             return
@@ -214,12 +227,36 @@ class RobotNode:
         elif not protocol.holds_token and self.token is not None:
             self.token.close()
             self.token = None
+        if protocol.near is not None:
+            self._listen(protocol.near.listen)
+
+    def _listen(self, zones: frozenset[tuple[int, int]] | None) -> None:
+        """Near exchange: subscribe to the reservations of `zones` (None: of every zone), the
+        new zones before the old ones go, so that no reservation of a zone we keep is missed."""
+        keys = self.keys
+        wanted = {keys.all_near()} if zones is None else {keys.near_zone(z) for z in zones}
+        if wanted == self._zone_subs.keys():
+            return
+        for key in wanted - self._zone_subs.keys():
+            self._zone_subs[key] = subscribe_messages(
+                self.transport,
+                key,
+                self._on_message,
+                drops=self.drops,
+                keys=keys,
+                remote_only=True,
+            )
+        for key in self._zone_subs.keys() - wanted:
+            self._zone_subs.pop(key).close()
 
     def _key_for(self, msg: Message) -> str | None:
         r = self.robot
         if isinstance(msg, Pose):
             return self.keys.pose(r)
         if isinstance(msg, Reserve):
+            near = self.protocol.near if self.protocol is not None else None
+            if near is not None:  # on the key of the zone it stands in (bus.zones)
+                return self.keys.near_reserve(r, zone_of(msg.cell, near.zone_cells))
             return self.keys.reserve(r)
         if isinstance(msg, GoalClaim):
             return self.keys.claim(r)
@@ -303,6 +340,9 @@ class RobotNode:
         await self.check_unique_id()
         self.token = self.transport.declare_token(keys.alive(self.robot, self.transport.zid))
         kinds = ("reserve",) if self.options.lockstep else ("pose", "claim", "reserve")
+        if self.options.near:  # reservations by zone (`_listen`): every zone until the first tick
+            kinds = ()
+            self._listen(None)
         regs = [
             *(  # what the protocol uses (lockstep: reservations only); Status is for the monitor
                 subscribe_messages(
@@ -359,7 +399,7 @@ class RobotNode:
                     task.cancel()
             return 0
         finally:
-            for reg in regs:
+            for reg in [*regs, *self._zone_subs.values()]:
                 reg.close()
             shed = self.transport.shed_counts()
             if self.protocol is not None:
@@ -371,6 +411,12 @@ class RobotNode:
                     counts[reason] = counts.get(reason, 0) + n
                 counts = dict(sorted(counts.items()))
                 log.info("robot %d: not believed: %s", self.robot, counts or "nothing")
+                log.info(  # what it cost to listen: `deploy.bench_bus` reads this line
+                    "robot %d: received %s in %d ticks",
+                    self.robot,
+                    json.dumps(dict(sorted(self.received.items()))),
+                    self.protocol.tick,
+                )
             log.info("robot %d: load shed: %s", self.robot, shed)
             if self.token is not None:
                 self.token.close()

@@ -4,6 +4,7 @@ All keys live under a namespace (``--namespace``, default ``sweepteam``) so seve
 share one router::
 
     {ns}/v1/robot/{id}/{pose|claim|reserve|status}
+    {ns}/v1/near/{zone_row}/{zone_col}/{id}   (reserve, with --exchange near: bus.zones)
     {ns}/v1/world/{sense|move}/{id}   (queries, one key per robot: the router's ACL can
                                        let robot k ask only for itself)
     {ns}/v1/world/{tick|info|log}
@@ -50,6 +51,13 @@ def _robot_id(robot: int) -> int:
     if isinstance(robot, bool) or not isinstance(robot, int) or robot < 0:
         raise ValueError(f"robot id must be a non-negative int, not {robot!r}")
     return robot
+
+
+def _zone(zone: tuple[int, int]) -> str:
+    zr, zc = zone
+    if any(isinstance(z, bool) or not isinstance(z, int) or z < 0 for z in zone):
+        raise ValueError(f"a zone is two non-negative ints, not {zone!r}")
+    return f"{zr}/{zc}"
 
 
 def _parse_id(chunk: str) -> int | None:
@@ -101,8 +109,31 @@ class KeySpace:
     def all_robot_messages(self) -> str:
         return f"{self.root}/robot/*/*"
 
+    # --- the near exchange: a robot's reservation on the key of the zone it stands in ---
+    def near_reserve(self, robot: int, zone: tuple[int, int]) -> str:
+        return f"{self.root}/near/{_zone(zone)}/{_robot_id(robot)}"
+
+    def near_zone(self, zone: tuple[int, int]) -> str:
+        """Every reservation made in `zone`."""
+        return f"{self.root}/near/{_zone(zone)}/*"
+
+    def near_of(self, robot: int) -> str:
+        """Every reservation of robot `robot` by zone (what its ACL lets it put)."""
+        return f"{self.root}/near/*/*/{_robot_id(robot)}"
+
+    def all_near(self) -> str:
+        return f"{self.root}/near/*/*/*"
+
     def parse_robot_key(self, key: str) -> tuple[int, str] | None:
-        """(robot id, kind) of a concrete robot key of this namespace, else None."""
+        """(robot id, kind) of a concrete robot key of this namespace (a near key's kind is
+        `reserve`), else None."""
+        near = f"{self.root}/near/"
+        if key.startswith(near):
+            parts = key[len(near) :].split("/")
+            if len(parts) != 3 or any(_parse_id(p) is None for p in parts):
+                return None
+            robot = _parse_id(parts[2])
+            return None if robot is None else (robot, RESERVE)
         prefix = f"{self.root}/robot/"
         if not key.startswith(prefix):
             return None

@@ -91,9 +91,20 @@ class Freshness:
         return None if s is None else s.inc
 
     def check(
-        self, sender: int, inc: int, seq: int, tag: str, now: float, wall_ms: float | None
+        self,
+        sender: int,
+        inc: int,
+        seq: int,
+        tag: str,
+        now: float,
+        wall_ms: float | None,
+        *,
+        extra_slack: int = 0,
     ) -> str:
-        """FRESH or RESYNC (take the message), or DUPLICATE, OLD, STALE, IMPLAUSIBLE (drop it)."""
+        """FRESH or RESYNC (take the message), or DUPLICATE, OLD, STALE, IMPLAUSIBLE (drop it).
+
+        `extra_slack`: how much further `seq` may have run for a reason the caller knows (a
+        peer out of earshot for a number of lockstep ticks)."""
         b = self.bounds
         s = self._senders.get(sender)
         if s is None or inc > s.inc:
@@ -108,7 +119,8 @@ class Freshness:
         mark = s.marks.get(tag)
         if inc == s.inc and (mark is None or seq > mark.seq):
             if mark is not None and mark.seq >= 0:
-                if not jump_plausible(seq - mark.seq, now - mark.at, b.seq_slack, b.seq_rate):
+                slack = b.seq_slack + extra_slack
+                if not jump_plausible(seq - mark.seq, now - mark.at, slack, b.seq_rate):
                     return IMPLAUSIBLE
             s.marks[tag] = _Mark(seq, now)
             return FRESH

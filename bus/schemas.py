@@ -122,6 +122,12 @@ class Status(MessageBase, tag="status", kw_only=True):
     finished: bool = False
 
 
+# What the world tells of one robot in a near-exchange tick: [robot, row, col, mode, goal_row,
+# goal_col, settled], its cell now, the mode (an index into MODES), claim (-1, -1: none) and
+# settledness of its reservation of the last tick, as the world settled it.
+TeamEntry = tuple[int, int, int, int, int, int, int]
+
+
 class Tick(MessageBase, tag="tick", kw_only=True):
     """The world's clock in lockstep mode: tick `tick` starts; `robots` take part in it.
 
@@ -134,6 +140,10 @@ class Tick(MessageBase, tag="tick", kw_only=True):
     tick: int
     robots: tuple[int, ...]
     moved: tuple[MoveReply, ...] = ()
+    # The near exchange (`zone` > 0: zones of that many cells; 0: every robot hears everyone).
+    # `team`: one TeamEntry per robot of `robots`, for the robots out of each other's reach.
+    team: tuple[TeamEntry, ...] = ()
+    zone: int = 0
 
 
 class SenseRequest(MessageBase, tag="sense", kw_only=True):

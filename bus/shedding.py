@@ -117,9 +117,11 @@ def classify(key: str) -> tuple[str, str]:
     """(sender, tag) of a key, from its last chunks (docs/wire.md's key space):
     ``.../robot/3/pose`` -> ("robot 3", "pose"), ``.../world/tick`` -> ("world", "tick"),
     ``.../world/move/3`` -> ("world", "move"), ``.../monitor/result`` -> ("monitor", "result"),
-    ``.../alive/3/ZID`` -> ("alive 3", ZID);
+    ``.../alive/3/ZID`` -> ("alive 3", ZID), ``.../near/2/5/3`` -> ("robot 3", "reserve");
     anything else ("other", its last chunk)."""
     parts = key.rsplit("/", 3)
+    if len(parts) == 4 and parts[0].endswith("/near"):  # the near exchange's reservations
+        return f"robot {parts[3]}", "reserve"
     if len(parts) == 4:
         if parts[1] == "robot":
             return f"robot {parts[2]}", parts[3]

@@ -281,9 +281,9 @@ def router_access_control(roster: Iterable[int], keys: KeySpace) -> dict[str, An
     """The router's `access_control` for a team of robots `roster` under `keys`: default deny,
     subjects by certificate common name, and for each role the messages it needs (pure).
 
-    - robot k: puts robot/k/{pose,claim,reserve,status}; holds alive/k/*; answers robot/k/model;
-      queries world/sense/k, world/move/k, monitor/model, its peers' robot/*/model; receives the
-      peers' robot messages, world/tick and monitor/result.
+    - robot k: puts robot/k/{pose,claim,reserve,status} and near/*/*/k; holds alive/k/*;
+      answers robot/k/model; queries world/sense/k, world/move/k, monitor/model, its peers'
+      robot/*/model; receives the peers' robot messages, world/tick and monitor/result.
     - world: puts world/tick, world/log; answers world/{sense,move}/*, world/{info,log};
       receives the reservations, monitor/result and every liveliness token.
     - monitor: puts monitor/result; holds alive/0/*; answers monitor/model; queries world/info,
@@ -336,6 +336,7 @@ def router_access_control(roster: Iterable[int], keys: KeySpace) -> dict[str, An
     for k in robots:
         name = common_name("robot", k)
         own = [keys.robot(k, kind) for kind in ("pose", "claim", "reserve", "status")]
+        own.append(keys.near_of(k))  # its reservations by zone (the near exchange)
         grant(
             name,
             [
@@ -349,7 +350,7 @@ def router_access_control(roster: Iterable[int], keys: KeySpace) -> dict[str, An
                     f"{name}-subscribe",
                     IN,
                     [SUB],
-                    [robot_msgs, keys.world_tick(), keys.monitor_result()],
+                    [robot_msgs, keys.all_near(), keys.world_tick(), keys.monitor_result()],
                 ),
                 rule(
                     f"{name}-query",
@@ -372,7 +373,9 @@ def router_access_control(roster: Iterable[int], keys: KeySpace) -> dict[str, An
             answered,
             rule("world-put", IN, [PUT], [keys.world_tick(), keys.world_log()]),
             rule("world-serve", IN, [QUERYABLE, REPLY], world_queries),
-            rule("world-subscribe", IN, [SUB], [robot_msgs, keys.monitor_result()]),
+            rule(
+                "world-subscribe", IN, [SUB], [robot_msgs, keys.all_near(), keys.monitor_result()]
+            ),
         ],
     )
     grant(

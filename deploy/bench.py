@@ -6,9 +6,11 @@ Every figure is a ratio measured in the same run, or a rate with its baseline be
   Theta* vs m single-goal searches; each case has `speedup_vs_naive`, `speedup_vs_single_goal`).
 - sim: `deploy.bench_sim.run_sim_bench`, the in-process simulator from 64x64 to 1024x1024 and
   teams of 1 to 64 (time, memory, speedup of a team, growth exponent in cells).
-- bus: `deploy.bench_bus.run_bus_bench`, lockstep ticks per second over Zenoh with 4, 16 and 32
-  robot processes beside the same scenario in the simulator, messages, `world/sense` latency,
-  memory and CPU of the team.
+- bus: `deploy.bench_bus.run_bus_bench`, lockstep ticks per second over Zenoh with 4 to 64
+  robot processes, all-to-all and near exchange, beside the same scenario in the simulator,
+  messages, receptions per robot, `world/sense` latency, memory and CPU of the team.
+- exchange: `deploy.bench_exchange.run_exchange_bench`, the overlap of the near exchange
+  against the all-to-all one on office, warehouse and cave with 4, 16 and 32 robots.
 
 This module runs the sections into one bench.json document and prints it as tables. Timings
 depend on the machine and on what else runs on it: the load average before and after is
@@ -35,7 +37,7 @@ from deploy.bench_sim import (
     run_sim_bench,
 )
 
-SECTIONS = ("planner", "sim", "bus")
+SECTIONS = ("planner", "sim", "bus", "exchange")
 
 
 # --- everything ---------------------------------------------------------------------------------
@@ -61,9 +63,12 @@ def run_bench(
     scale: bool = False,
     scale_cases: Sequence[str] = (),
     cache: Path | None = None,
+    teams: Sequence[int] | None = None,
+    exchanges: Sequence[str] | None = None,
 ) -> dict[str, Any]:
-    """The sections of `what` ("planner", "sim", "bus" or "all") as one bench.json document;
-    `scale`: the sim section is `run_scale_bench` (every case to completion)."""
+    """The sections of `what` ("planner", "sim", "bus", "exchange" or "all") as one bench.json
+    document; `scale`: the sim section is `run_scale_bench` (every case to completion);
+    `teams` and `exchanges` pick among the bus cases."""
     if what not in (*SECTIONS, "all"):
         raise ValueError(f"unknown bench {what!r}; expected one of {', '.join(SECTIONS)}, all")
     sections = SECTIONS if what == "all" else (what,)
@@ -102,7 +107,13 @@ def run_bench(
             seed=seed,
             progress=progress,
             out_dir=None if work_dir is None else work_dir / "bus-runs",
+            teams=teams,
+            exchanges=exchanges,
         )
+    if "exchange" in sections:
+        from deploy.bench_exchange import run_exchange_bench
+
+        doc["exchange"] = run_exchange_bench(quick=quick, seed=seed, workers=workers)
     doc["machine"]["load_avg_1m_after"] = round(os.getloadavg()[0], 2)
     doc["wall_time_s"] = round(time.perf_counter() - t0, 1)
     return doc
@@ -134,8 +145,39 @@ def format_bench_table(doc: dict[str, Any]) -> str:
     if "sim_scale" in doc:
         lines += ["", *format_scale_table(doc["sim_scale"])]
     if "bus" in doc:
-        lines += ["", *_format_bus(doc["bus"])]
+        lines += ["", *_format_bus(doc["bus"]), "", *_format_curve(doc["bus"])]
+    if "exchange" in doc:
+        from deploy.bench_exchange import format_exchange_table
+
+        lines += ["", "== exchange ==", *format_exchange_table(doc["exchange"])]
     return "\n".join(lines)
+
+
+def _format_curve(bus: dict[str, Any]) -> list[str]:
+    """Per robot, by team size and exchange: what a tick costs and what a robot hears."""
+    lines = [
+        "== bus per robot: all-to-all vs near exchange ==",
+        f"{'map':>8} {'n':>3} {'exchange':>8} {'t/s':>7} {'cover':>6} {'coll':>4} "
+        f"{'robot cpu ms/t/r':>16} {'team cpu ms/t':>13} {'recv/t/r':>8} {'reserve/t/r':>11} "
+        f"{'robot MB':>8}",
+    ]
+    for r in bus["cases"]:
+        cpu, rec = r.get("cpu") or {}, r.get("received") or {}
+        lines.append(
+            f"{r['map']:>8} {r['robots']:>3} {r.get('exchange', 'all'):>8} "
+            f"{_fmt(r['ticks_per_s'], '.1f'):>7} {100 * (r['coverage'] or 0):>5.1f}% "
+            f"{_fmt(r['collisions'], 'd'):>4} "
+            f"{_fmt(cpu.get('robot_ms_per_tick_per_robot'), '.3f'):>16} "
+            f"{_fmt(cpu.get('ms_per_tick'), '.2f'):>13} {_fmt(rec.get('per_tick'), '.2f'):>8} "
+            f"{_fmt((rec.get('by_tag') or {}).get('reserve'), '.2f'):>11} "
+            f"{_fmt(r['robot_rss_mb'], '.0f'):>8}"
+            + ("" if r["verdict"] == "finished" else f"  ({r['verdict']} after {r['cap_s']:.0f} s)")
+        )
+    lines.append(
+        "robot cpu ms/t/r: the robots' CPU per tick over the middle of the run, per robot; "
+        "recv/t/r: messages a robot took in per tick (its own count: ticks, reservations, ...)"
+    )
+    return lines
 
 
 def _format_sim(sim: dict[str, Any]) -> list[str]:

@@ -1,9 +1,12 @@
 """`sweepteam bench bus`: lockstep ticks per second over Zenoh, beside the simulator.
 
-Teams of 4, 16 and 32 robot processes (`launch_team`) beside the same scenario in the in-process
-simulator for the same number of ticks; messages per second and per tick per robot; p50/p99
-latency of a `world/sense` query sent by our own client while the team runs; VmRSS of one robot
-process mid-run; the team's CPU per tick by role.
+Teams of 4, 16, 32 and 64 robot processes on the cave (`launch_team`), each with the all-to-all
+exchange and with the near one (`--exchange near`) in the same run, beside the same scenario in
+the in-process simulator for the same number of ticks; messages per second and per tick per
+robot; what a robot receives per tick (from the robots' own counts); p50/p99 latency of a
+`world/sense` query sent by our own client while the team runs; VmRSS of one robot process
+mid-run; the team's CPU per tick by role and per robot. Then a 64-robot team on open256 with
+the near exchange to full coverage.
 """
 
 from __future__ import annotations
@@ -12,6 +15,7 @@ import asyncio
 import contextlib
 import json
 import os
+import re
 import tempfile
 import threading
 import time
@@ -37,10 +41,51 @@ class BusCase:
     map: str
     robots: int
     cap_s: float  # the monitor's timeout: the team's ticking time is at most this
+    exchange: str = "all"
+    sim: bool = True  # the same scenario in process too (the baseline of bus/sim)
 
 
-FULL_BUS = (BusCase("fig6", 4, 60.0), BusCase("cave", 16, 60.0), BusCase("cave", 32, 60.0))
+TEAMS = (4, 16, 32, 64)
+FULL_BUS = (
+    # the in-process baseline for the all-to-all teams the bench had before (up to 32)
+    *(
+        BusCase("cave", n, 30.0, ex, ex == "all" and n <= 32)
+        for n in TEAMS
+        for ex in ("all", "near")
+    ),
+    BusCase("open256", 64, 400.0, "near", sim=False),  # to full coverage
+)
 QUICK_BUS = (BusCase("fig6", 2, 20.0),)
+
+
+def bus_cases(
+    quick: bool, teams: Sequence[int] | None = None, exchanges: Sequence[str] | None = None
+) -> tuple[BusCase, ...]:
+    """The cases of the bench, those of `teams` robots and `exchanges` only when given."""
+    cases = QUICK_BUS if quick else FULL_BUS
+    return tuple(
+        c
+        for c in cases
+        if (teams is None or c.robots in teams) and (exchanges is None or c.exchange in exchanges)
+    )
+
+
+_RECEIVED = re.compile(r"robot \d+: received (\{.*\}) in (\d+) ticks")
+
+
+def _receptions(logs: Path) -> dict[str, Any] | None:
+    """What the robots say they took in (their last log line), per robot and tick, by tag."""
+    per_tick: list[dict[str, float]] = []
+    for path in sorted(logs.glob("robot*.log")):
+        found = _RECEIVED.findall(path.read_text(errors="replace"))
+        if found and int(found[-1][1]) > 0:
+            counts, ticks = json.loads(found[-1][0]), int(found[-1][1])
+            per_tick.append({tag: n / ticks for tag, n in counts.items()})
+    if not per_tick:
+        return None
+    tags = sorted({t for row in per_tick for t in row})
+    by_tag = {t: round(sum(r.get(t, 0.0) for r in per_tick) / len(per_tick), 3) for t in tags}
+    return {"robots": len(per_tick), "per_tick": round(sum(by_tag.values()), 3), "by_tag": by_tag}
 
 
 def _vm_rss_mb(pid: int | None) -> float | None:
@@ -196,7 +241,7 @@ def _wire_census(census: Counter[str], ticks: int, robots: int) -> dict[str, Any
 
 
 async def _run_bus_case(case: BusCase, out_dir: Path, *, queries: int) -> dict[str, Any]:
-    from deploy.launcher import launch_team
+    from deploy.launcher import LaunchError, launch_team
 
     t0 = time.perf_counter()
     async with launch_team(
@@ -206,12 +251,19 @@ async def _run_bus_case(case: BusCase, out_dir: Path, *, queries: int) -> dict[s
         mode="lockstep",
         out=out_dir,
         timeout_s=case.cap_s,
+        exchange=case.exchange,
     ) as team:
         free_cells = team.config.scenario.grid_map.free_cells
-        # A few moves in: the clock runs and every robot is placed.
-        await team.wait_until(
-            coverage=min(0.5, (case.robots * 3 + 5) / free_cells), timeout_s=120.0
-        )
+        # A few moves in: the clock runs and every robot is placed. A team that never gets
+        # there (all-to-all at 64 robots misses its deadlines from the first tick) is measured
+        # as it is when its monitor gives up.
+        try:
+            await team.wait_until(
+                coverage=min(0.5, (case.robots * 3 + 5) / free_cells),
+                timeout_s=60.0 + 2.0 * case.robots,
+            )
+        except (TimeoutError, LaunchError):
+            pass
         started_s = time.perf_counter() - t0
         cpu_samples: list[tuple[float, dict[str, float]]] = []
         sampler = asyncio.create_task(_sample_cpu(team, cpu_samples))
@@ -232,8 +284,13 @@ async def _run_bus_case(case: BusCase, out_dir: Path, *, queries: int) -> dict[s
     tps = r.get("ticks_per_s") or (ticks / elapsed if elapsed else None)
     messages = dict(r.get("messages", {}))
     total = sum(messages.values())
+    cpu = _cpu_per_tick(cpu_samples, tps)
+    if cpu is not None:
+        robots_ms = cpu["ms_per_tick_by_role"].get("robots", 0.0)
+        cpu["robot_ms_per_tick_per_robot"] = round(robots_ms / case.robots, 3)
     return {
         **asdict(case),
+        "received": _receptions(out_dir / "logs"),
         "verdict": r.get("verdict"),
         "robots_joined": len(r.get("robots", [])),
         "robots_alive_at_end": sum(1 for rec in r.get("robots", []) if rec.get("alive")),
@@ -247,7 +304,7 @@ async def _run_bus_case(case: BusCase, out_dir: Path, *, queries: int) -> dict[s
         "messages_per_s": round(total / elapsed, 1) if elapsed else None,
         "messages_per_tick_per_robot": round(total / ticks / case.robots, 3) if ticks else None,
         "sense": latency,
-        "cpu": _cpu_per_tick(cpu_samples, tps),
+        "cpu": cpu,
         "robot_rss_mb": robot_rss,
         "team_rss_mb": round(sum(x for x in team_rss if x is not None), 1),
         "team_processes": len(team_rss),
@@ -262,8 +319,10 @@ def run_bus_bench(
     out_dir: Path | None = None,
     progress: bool | None = None,
     queries: int = SENSE_QUERIES,
+    teams: Sequence[int] | None = None,
+    exchanges: Sequence[str] | None = None,
 ) -> dict[str, Any]:
-    cases = QUICK_BUS if quick else FULL_BUS
+    cases = bus_cases(quick, teams, exchanges)
     t0 = time.perf_counter()
     rows = []
     with contextlib.ExitStack() as stack:
@@ -273,18 +332,22 @@ def run_bus_bench(
             else Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="sweepteam-bench-")))
         )
         # The sense probe loads the team it measures: in the full bench it gets a run of its
-        # own (the first case again), so that the tick rates are those of undisturbed runs.
-        probe_apart = not quick
+        # own (the first case again, when that is a small team), so that the tick rates are
+        # those of undisturbed runs.
+        probe_apart = not quick and bool(cases) and cases[0].robots <= 16
         with Progress(len(cases) * 2 + probe_apart, label="bench bus", enabled=progress) as bar:
             for i, case in enumerate(cases):
                 bus = asyncio.run(
                     _run_bus_case(
                         case,
-                        base / f"bus-{case.map}-{case.robots}",
-                        queries=0 if probe_apart else queries,
+                        base / f"bus-{case.map}-{case.robots}-{case.exchange}",
+                        queries=queries if quick else 0,
                     )
                 )
                 bar.update(2 * i + 1, case=f"{case.map}/{case.robots}")
+                if not case.sim:
+                    rows.append(_bus_row(bus, None))
+                    continue
                 # The same scenario in-process for the same number of ticks: the baseline.
                 (sim,) = run_sim_cases(
                     [
@@ -323,7 +386,16 @@ def run_bus_bench(
     }
 
 
-def _bus_row(bus: dict[str, Any], sim: dict[str, Any]) -> dict[str, Any]:
+def _bus_row(bus: dict[str, Any], sim: dict[str, Any] | None) -> dict[str, Any]:
+    if sim is None:
+        none = ("ticks", "wall_s", "ticks_per_s", "peak_rss_mb", "coverage")
+        return {
+            **bus,
+            **{f"sim_{k}": None for k in none},
+            "bus_vs_sim_ticks_per_s": None,
+            "sim_messages_per_tick_per_robot": None,
+            "sim_messages_per_s": None,
+        }
     tags = sorted(bus["messages"])
     sim_total = sum(sim["messages"].get(t, 0) for t in tags)
     n = bus["robots"]

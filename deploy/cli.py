@@ -160,6 +160,8 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         strategy=args.strategy,
         max_ticks=args.max_ticks,
         placement=scenario.placement,
+        exchange=args.exchange,
+        zone_cells=_zone_cells(args),
     )
     reachable = reachable_mask(scenario.grid_map.free, list(scenario.starts))
     label = f"{scenario.grid_map.name} x{scenario.robots}"
@@ -219,6 +221,26 @@ def _scenario(args: argparse.Namespace):
     )
 
 
+def _int_list(text: str | None, flag: str) -> list[int] | None:
+    if text is None:
+        return None
+    try:
+        return [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise UsageError(f"sweepteam bench: error: {flag}: not a list of ints: {text!r}") from None
+
+
+def _exchanges(text: str | None) -> list[str] | None:
+    from bus.zones import EXCHANGES
+
+    if text is None:
+        return None
+    names = [x.strip() for x in text.split(",") if x.strip()]
+    if not names or any(n not in EXCHANGES for n in names):
+        raise UsageError(f"sweepteam bench: error: --exchange: {text!r} (all, near)")
+    return names
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     from deploy.bench import format_bench_table, run_bench, write_bench_json
 
@@ -253,6 +275,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         scale=args.scale,
         scale_cases=only,
         cache=args.cache,
+        teams=_int_list(args.teams, "--teams"),
+        exchanges=_exchanges(args.exchange),
     )
     print(format_bench_table(doc))
     if args.out is not None:
@@ -321,6 +345,15 @@ def _lean_robots() -> None:
     ensure_built(say=lambda line: print(line, file=sys.stderr))
 
 
+def _zone_cells(args: argparse.Namespace) -> int:
+    from bus.zones import check_zone_cells
+
+    try:
+        return check_zone_cells(args.zone_cells)
+    except ValueError as err:
+        raise UsageError(f"sweepteam {args.command}: error: --zone-cells: {err}") from None
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     import asyncio
 
@@ -349,6 +382,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         restart=RestartPolicy(args.restart),
         join_timeout_s=args.join_timeout,
         figure_format=args.format,
+        exchange=args.exchange,
+        zone_cells=_zone_cells(args),
     )
     if args.namespace:
         config.namespace = args.namespace

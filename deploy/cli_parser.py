@@ -14,6 +14,7 @@ from agents.core.backtracking import CORNER_RULES
 from agents.options import FREE, LOCKSTEP, RobotOptions
 from agents.strategies import STRATEGIES
 from bus.options import default_of
+from bus.zones import EXCHANGES, MIN_ZONE_CELLS
 from deploy import export_mcap
 from deploy.scenario import PLACEMENTS
 from deploy.supervisor import RESTART_POLICIES
@@ -75,6 +76,25 @@ def _add_scenario_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, default=None, help="output directory (default out/<map>)")
     p.add_argument("--max-ticks", type=int, default=None, help="give up after this many steps")
     export_mcap.add_record_flag(p)
+
+
+def _add_exchange_flags(p: argparse.ArgumentParser) -> None:
+    """sim and run (lockstep): who hears whose reservations (docs/wire.md, the near exchange)."""
+    p.add_argument(
+        "--exchange",
+        choices=EXCHANGES,
+        default=default_of(RobotOptions, "exchange"),
+        help="all (default): every robot hears every reservation; near: only the robots in "
+        "reach (zones), the rest once per tick from the world",
+    )
+    p.add_argument(
+        "--zone-cells",
+        type=int,
+        default=default_of(RobotOptions, "zone_cells"),
+        metavar="N",
+        help=f"--exchange near: the side of a zone in cells (>= {MIN_ZONE_CELLS}, "
+        "default %(default)s)",
+    )
 
 
 def _add_output_flags(p: argparse.ArgumentParser) -> None:
@@ -139,6 +159,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("sim", help="run a whole team in one process (deterministic, no bus)")
     _add_scenario_flags(p)
+    _add_exchange_flags(p)
     p.add_argument(
         "--timeout",
         type=float,
@@ -150,6 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("run", help="a whole team as separate processes over Zenoh on this machine")
     _add_scenario_flags(p)
+    _add_exchange_flags(p)
     p.add_argument("--mode", choices=MODES, default=default_of(RobotOptions, "mode"))
     p.add_argument(
         "--step-period",
@@ -239,7 +261,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "what",
         nargs="?",
-        choices=("planner", "sim", "bus", "all"),
+        choices=("planner", "sim", "bus", "exchange", "all"),
         default="all",
         help="which section (default all)",
     )
@@ -252,6 +274,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=2, help="simulation cases run at a time")
+    p.add_argument(
+        "--teams",
+        default=None,
+        metavar="N,N",
+        help="bus: only the teams of these sizes (of 4,16,32,64)",
+    )
+    p.add_argument(
+        "--exchange",
+        default=None,
+        metavar="all,near",
+        help="bus: only the cases of these exchanges (default both)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.add_argument(
         "--scale",

@@ -145,6 +145,9 @@ class TeamConfig:
     # also starts a lockstep clock without it by then)
     join_timeout_s: float = default_of(MonitorOptions, "join_timeout_s")
     figure_format: str = "png"  # the monitor's coverage.<format>
+    # lockstep: all-to-all reservations, or near (zones; world and robots alike, bus.zones)
+    exchange: str = default_of(RobotOptions, "exchange")
+    zone_cells: int = default_of(RobotOptions, "zone_cells")
 
     def __post_init__(self) -> None:
         if self.security not in ("none", "mtls"):
@@ -231,6 +234,8 @@ class Team:
             step_period_s=c.step_period_s,
             corner_rule=c.corner_rule,
             strategy=c.strategy,
+            exchange=c.exchange,
+            zone_cells=c.zone_cells,
             **phase_timeout,
         )
         argv = [
@@ -269,6 +274,8 @@ class Team:
             tick_timeout_s=c.tick_timeout_s,
             roster=c.roster,
             join_timeout_s=c.join_timeout_s,
+            exchange=c.exchange,
+            zone_cells=c.zone_cells,
         )
         world = [
             c.python,

@@ -63,6 +63,11 @@ class Peer:
     name: str = "peer"
     subscribes: frozenset[type] = frozenset()
     serves: frozenset[type] = frozenset()
+    filters: frozenset[type] = frozenset()  # kinds it hears only when `hears` says so
+
+    def hears(self, msg: Message) -> bool:
+        """Whether a publication of a kind in `filters` reaches it (a subscription by key)."""
+        return True
 
     def deliver(self, msg: Message, now: float) -> Message | None:
         raise NotImplementedError
@@ -158,9 +163,16 @@ class RobotPeer(Peer):
         self.robot = core.robot
         self.name = f"robot {core.robot}"
         self.subscribes = LOCKSTEP_ROBOT_TOPICS if lockstep else FREE_ROBOT_TOPICS
+        # the near exchange: a robot hears the reservations of the zones it listens to
+        self._near = getattr(core, "near", None)
+        if self._near is not None:
+            self.filters = frozenset({Reserve})
         self.period_s = period_s
         self._next_poll = first_poll_s
         self.events = events
+
+    def hears(self, msg: Message) -> bool:
+        return self._near is None or not isinstance(msg, Reserve) or self._near.hears(msg)
 
     def deliver(self, msg: Message, now: float) -> None:
         self.core.handle(msg, now)
@@ -407,6 +419,7 @@ class Scheduler:
         self._subscribers: dict[type, tuple[Peer, ...]] = {}
         self._recipients: dict[tuple[type, int], tuple[Peer, ...]] = {}  # but the sender
         self._servers: dict[type, Peer] = {}
+        self._filtered: set[type] = set()  # kinds some subscriber hears by key (`Peer.hears`)
         self._gone: set[int] = set()  # id() of the peers that were removed
 
     def add(self, peer: Peer) -> Peer:
@@ -415,6 +428,7 @@ class Scheduler:
             self._subscribers[kind] = (*self._subscribers.get(kind, ()), peer)
         for kind in peer.serves:
             self._servers[kind] = peer
+        self._filtered.update(peer.filters)
         self._recipients.clear()
         return peer
 
@@ -447,6 +461,8 @@ class Scheduler:
             if subs is None:
                 subs = tuple(p for p in self._subscribers.get(kind, ()) if p is not peer)
                 self._recipients[kind, id(peer)] = subs
+            if subs and kind in self._filtered:
+                subs = tuple(p for p in subs if p.hears(msg))
             if subs:
                 self.policy.send(self.now, peer, msg, subs, None)
 

@@ -24,6 +24,7 @@ from agents.core.grid import Cell, RobotId
 from agents.options import RobotOptions
 from agents.protocol import RobotProtocol
 from bus.schemas import WORLD_ID, Message, Tick, WorldInfo, WorldLog
+from bus.zones import ZONE_CELLS
 from sim_world.maps import GridMap, add_metres
 from sim_world.monitor import GlobalModel, move_event
 from sim_world.monitor_core import MonitorCore, MonitorOptions
@@ -41,6 +42,8 @@ class SimOptions:
     corner_rule: str = "relaxed"
     strategy: str = "paper"
     max_ticks: int | None = None  # default: generous in the map size
+    exchange: str = "all"  # lockstep's exchange: all-to-all, or near (bus.zones)
+    zone_cells: int = ZONE_CELLS
     placement: str = "explicit"
 
 
@@ -173,7 +176,15 @@ def simulate(
     ids = list(range(1, len(starts) + 1))
     start_of = dict(zip(ids, starts, strict=True))
     world = WorldCore(
-        grid_map, WorldOptions(expected_robots=len(ids), monitor_wait_s=0), inc=0, now=0.0
+        grid_map,
+        WorldOptions(
+            expected_robots=len(ids),
+            monitor_wait_s=0,
+            exchange=options.exchange,
+            zone_cells=options.zone_cells,
+        ),
+        inc=0,
+        now=0.0,
     )
     monitor_core = MonitorCore(
         MonitorOptions(log_moves=False), 0.0, grid_of=lambda _info: grid_map
@@ -196,7 +207,12 @@ def simulate(
     events: list[dict] = [
         {"tick": 0, "robot": r, "event": "start", "cell": list(start_of[r])} for r in ids
     ]
-    robot_options = RobotOptions(corner_rule=options.corner_rule, strategy=options.strategy)
+    robot_options = RobotOptions(
+        corner_rule=options.corner_rule,
+        strategy=options.strategy,
+        exchange=options.exchange,
+        zone_cells=options.zone_cells,
+    )
     robots = {r: join(world, r, start_of[r], robot_options) for r in ids}
     max_ticks = options.max_ticks or default_max_ticks(int(grid_map.free.sum()), len(ids))
     run = _Run(

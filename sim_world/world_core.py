@@ -51,6 +51,7 @@ from bus.schemas import (
 )
 from sim_world.maps import GridMap
 from sim_world.world import World
+from sim_world.world_near import NearExchange
 from sim_world.world_options import (
     FREE,
     LOCKSTEP,
@@ -110,6 +111,8 @@ class WorldCore:
         self.options = options
         self.lockstep = options.mode == LOCKSTEP
         self.world = World(grid_map.free, {}, lockstep=self.lockstep)
+        near = self.lockstep and options.exchange == "near"  # the near exchange's hook
+        self.near = NearExchange(options.zone_cells) if near else None
         self.roster = roster_of(options)  # None: any id may join
         self.dropped: Counter[str] = Counter()  # requests refused and messages not believed
         self.inc = inc  # a restarted world's ticks are told apart by it
@@ -310,6 +313,11 @@ class WorldCore:
             return
         self._enter(WorldPhase.TICKING)
         self._waiting = set(robots)
+        if self.near is not None:  # what the robots just placed sense: for everyone
+            placed = self.near.placed(
+                robots, self._moved, self.world, self.tick - 1, self._next_seq
+            )
+            self._moved.update(placed)
         self._tick_msg = Tick(
             robot=WORLD_ID,
             seq=self._next_seq(),
@@ -317,6 +325,11 @@ class WorldCore:
             tick=self.tick,
             robots=robots,
             moved=tuple(reply for _, reply in sorted(self._moved.items())),
+            **(
+                {"team": self.near.team(robots, self.world.positions), "zone": self.near.zone_cells}
+                if self.near is not None
+                else {}
+            ),
         )
         self._moved = {}
         self._outbox.append(self._tick_msg)
@@ -528,7 +541,10 @@ class WorldCore:
         self._proposals = {}
         positions = {r: res.cell for r, res in proposals.items()}
         positions.update(self.world.positions)  # where they are, not where they say
-        _, granted = settle_tick(positions, proposals)
+        if self.near is not None:
+            granted = self.near.settle(positions, proposals)
+        else:
+            _, granted = settle_tick(positions, proposals)
         moves = [
             MoveRequest(
                 robot=robot,

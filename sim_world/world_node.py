@@ -142,7 +142,7 @@ class WorldNode:
             regs.append(
                 subscribe_messages(
                     t,
-                    keys.all_of_kind("reserve"),
+                    keys.all_near() if core.near is not None else keys.all_of_kind("reserve"),
                     self._handler(Reserve),
                     drops=drops,
                     keys=keys,

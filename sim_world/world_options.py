@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from bus.options import OptionError, option
+from bus.zones import ALL, EXCHANGES, MIN_ZONE_CELLS, ZONE_CELLS
 
 LOCKSTEP, FREE = "lockstep", "free"
 MAX_ROBOT_ID = 2**31 - 1  # ids on a roster, as the key space takes them
@@ -89,6 +90,20 @@ class WorldOptions:
         "place robots once a monitor watches; wait at most this (s)",
         minimum=0,
         metavar="S",
+    )
+
+    exchange: str = option(
+        ALL,
+        "--exchange",
+        "lockstep: all = every robot hears every reservation; near = only those in reach",
+        choices=EXCHANGES,
+    )
+    zone_cells: int = option(
+        ZONE_CELLS,
+        "--zone-cells",
+        "near exchange: the side of a zone, in cells (robots in touching zones are in reach)",
+        minimum=MIN_ZONE_CELLS,
+        metavar="N",
     )
 
     def __post_init__(self) -> None:

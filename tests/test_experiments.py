@@ -230,11 +230,17 @@ def test_bench_quick_writes_every_section(
 ) -> None:
     assert main(["bench", "--quick", "--out", str(tmp_path), "--quiet"]) == 0
     table = capsys.readouterr().out
-    for heading in ("== planner ==", "== simulation scale", "== bus"):
+    for heading in ("== planner ==", "== simulation scale", "== bus", "== exchange =="):
         assert heading in table
 
     doc = json.loads((tmp_path / "bench.json").read_text())
-    assert doc["quick"] is True and doc["sections"] == ["planner", "sim", "bus"]
+    assert doc["quick"] is True and doc["sections"] == ["planner", "sim", "bus", "exchange"]
+    (row,) = doc["exchange"]["rows"]  # fig6 x4, all-to-all and near
+    for exchange in ("all", "near"):
+        assert row[exchange]["coverage"] == 1.0 and row[exchange]["collisions"] == 0
+    assert row["overlap_ratio"] == pytest.approx(
+        row["near"]["overlap"] / row["all"]["overlap"], 1e-3
+    )
 
     entries = doc["planner"]["entries"]
     assert entries and all("speedup_vs_single_goal" in e for e in entries)

@@ -1,6 +1,7 @@
 """The bytes on the wire are those of the v1 contract: payloads written by the hand-written codec
 (tests/golden/wire_v1.json, see tests/golden/wire_v1.py) decode to the same messages, and those
-messages encode to the same bytes and the same maps."""
+messages encode to the same bytes and the same maps, but for the fields a schema grew since
+(docs/wire.md, Versioning: they come last, at their defaults)."""
 
 from __future__ import annotations
 
@@ -15,6 +16,12 @@ from tests.golden.wire_v1 import FIXTURE, messages
 
 GOLDEN = {name: bytes.fromhex(text) for name, text in json.loads(FIXTURE.read_text()).items()}
 MESSAGES = messages()
+# Fields added to a schema after the golden payloads were written, with their defaults.
+GROWN = {Tick: {"team": [], "zone": 0}}  # the near exchange
+
+
+def _grown(name: str) -> dict:
+    return GROWN.get(type(MESSAGES[name]), {})
 
 
 def test_the_fixture_has_every_case_and_every_tag() -> None:
@@ -28,9 +35,16 @@ def test_golden_payload_decodes_and_encodes_to_the_same_bytes(name: str) -> None
     raw = GOLDEN[name]
     msg = decode(raw)
     assert msg == MESSAGES[name] and type(msg) is type(MESSAGES[name])
-    assert encode(msg) == raw
-    assert encode(MESSAGES[name]) == raw
-    assert msgpack.unpackb(encode(msg), raw=False) == msgpack.unpackb(raw, raw=False)
+    grown = _grown(name)
+    old = msgpack.unpackb(raw, raw=False)
+    assert msgpack.unpackb(encode(msg), raw=False) == {**old, **grown}
+    if not grown:
+        assert encode(msg) == raw
+        assert encode(MESSAGES[name]) == raw
+    else:  # the old entries byte for byte, then the new fields (a fixmap header counts them)
+        new = encode(msg)
+        assert new[0] == raw[0] + len(grown) and new[1 : len(raw)] == raw[1:]
+        assert list(msgpack.unpackb(new, raw=False)) == [*old, *grown]
 
 
 def test_golden_tick_holds_four_move_replies_as_their_own_maps() -> None:
@@ -47,4 +61,5 @@ def test_golden_map_keys_come_in_the_contract_order(name: str) -> None:
     """`t`, `v`, then the fields as the schema lists them (what other clients may rely on)."""
     body = msgpack.unpackb(GOLDEN[name], raw=False)
     cls = type(MESSAGES[name])
-    assert list(body) == ["t", *cls.__struct_fields__]
+    grown = _grown(name)
+    assert list(body) == ["t", *(f for f in cls.__struct_fields__ if f not in grown)]

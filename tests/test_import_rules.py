@@ -21,7 +21,8 @@ ROOT = Path(__file__).resolve().parents[1]
 FORBIDDEN = frozenset({"zenoh", "asyncio", "msgpack", "time", "random", "socket", "tqdm"})
 PROJECT_PACKAGES = frozenset({"agents", "bus", "sim_world", "deploy"})
 # What the pure modules may reach inside the project (docs/design.md section 2).
-PURE_PROJECT_IMPORTS = ("agents", "bus.schemas", "bus.options", "bus.plausibility")
+# bus.zones: the near exchange's zones and reach, pure geometry (stdlib only)
+PURE_PROJECT_IMPORTS = ("agents", "bus.schemas", "bus.options", "bus.plausibility", "bus.zones")
 
 
 def _module_file(root: Path, module: str) -> Path | None:

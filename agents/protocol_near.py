@@ -1,0 +1,113 @@
+"""A lockstep robot's side of the near exchange (`--exchange near`, docs/wire.md).
+
+The tick names every robot's cell (`Tick.team`), so every robot computes the same reach
+(`bus.zones`): it waits for, and settles on, the reservations of the robots in its reach only
+(`agents.settle_near`), and ignores any other reservation it hears (it listens to a few more
+zones than its reach, so that no reservation of the next tick comes before its subscription).
+What the robots out of reach did comes once per tick from the world: their cell, mode, claim
+and settledness in `Tick.team`, what they sensed in `Tick.moved`.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from agents.core.grid import Cell, RobotId
+from agents.planner import PeerState
+from agents.settle_near import is_fresh_claim, settle_near
+from bus.schemas import MODES, SWEEPING, Reserve, Tick
+from bus.zones import Zone, listen_zones, reach_of
+
+if TYPE_CHECKING:
+    from agents.planner import Planner
+
+
+_NO = PeerState(cell=(-1, -1))
+
+
+class NearView:
+    """Who is in reach this tick and which zones to listen to, from the world's last tick."""
+
+    def __init__(self, robot: RobotId, zone_cells: int) -> None:
+        self.robot = robot
+        self.zone_cells = zone_cells
+        self.reach: frozenset[RobotId] | None = None  # None: no near tick yet (hear everyone)
+        self.listen: frozenset[Zone] | None = None  # None: every zone
+        self.took: frozenset[RobotId] = frozenset()  # peers whose Reserve the last commit used
+        # per peer, its cell at the start of the last tick and what it sensed there: M learns
+        # them a tick later, as from the Reserve it would have sent (the same M as all-to-all)
+        self._pending: dict[RobotId, tuple[Cell, tuple[Cell, ...]]] = {}
+        self._taken = (-1, -1)  # (world inc, tick) of the last team taken in
+        self._team: frozenset[RobotId] = frozenset()
+        self._held_goal: Cell | None = None  # our claim as the world settled it last tick
+        self.holding = False  # this tick's settle keeps us in place: our claim is new
+
+    def hears(self, res: Reserve) -> bool:
+        """Whether a robot listening as we do now receives `res` (on its zone's key)."""
+        z = (res.cell[0] // self.zone_cells, res.cell[1] // self.zone_cells)
+        return self.listen is None or z in self.listen
+
+    def in_reach(self, robot: RobotId) -> bool:
+        return self.reach is None or robot in self.reach
+
+    def take_tick(self, tick: Tick, planner: Planner) -> None:
+        """Tick t's team, before our outcome of t-1 is taken in (so that what we sense there is
+        explained by where the peers are now): the far peers' state joins M, then this tick's
+        reach and zones. Once per tick (a tick held for the world's answer comes again)."""
+        if (tick.inc, tick.tick) == self._taken:
+            return
+        self._taken = (tick.inc, tick.tick)
+        if not tick.team:  # the world settles by the all-to-all rule: everyone is in reach
+            self.reach = self.listen = None
+            return
+        size = self.zone_cells = tick.zone if tick.zone >= 2 else self.zone_cells
+        sensed = {m.robot: m.obstacles for m in tick.moved}
+        positions: dict[RobotId, Cell] = {}
+        pending, self._pending = self._pending, {}
+        for r, row, col, mode, goal_row, goal_col, settled in tick.team:
+            cell = positions[r] = (row, col)
+            if r == self.robot:
+                continue
+            peer = planner.peer(r, cell)
+            if r not in self.took:  # its last Reserve did not reach us: the team's tells M
+                peer.ahead, peer.reserved = (), None
+                if (last := pending.get(r)) is not None:
+                    planner.learn_from(peer, tick.tick - 1, last[0], (), last[1])
+            # where it stood at the start of the tick before, as its Reserve would have said
+            self._pending[r] = (cell, sensed.get(r, ()))
+            peer.cell = cell
+            peer.mode = MODES[mode] if 0 <= mode < len(MODES) else SWEEPING
+            peer.goal = (goal_row, goal_col) if goal_row >= 0 and goal_col >= 0 else None
+            peer.settled = bool(settled)
+        here = positions.get(self.robot, planner.cell)
+        self.reach = reach_of(self.robot, here, positions, size)
+        mine = next((e for e in tick.team if e[0] == self.robot), None)
+        self._held_goal = (mine[4], mine[5]) if mine is not None and min(mine[4:6]) >= 0 else None
+        self.listen = listen_zones(here, size)
+        self._team = frozenset(positions) - {self.robot}
+
+    def yield_claim(self, planner: Planner) -> None:
+        """A lower id out of reach that claimed our goal in the same tick as we did: the goal
+        is its (once our outcome of the last tick is in, before we decide)."""
+        goal = planner.goal
+        if goal is not None and self.reach is not None:
+            claims = (q for q in self._team if planner.peers.get(q, _NO).goal == goal)
+            rival = min(claims, default=0)
+            if 0 < rival < self.robot:
+                planner.lose_claim(rival)
+
+    def settle(
+        self, positions: dict[RobotId, Cell], reserves: dict[RobotId, Reserve]
+    ) -> tuple[frozenset[RobotId], dict[RobotId, Cell | None], RobotId | None]:
+        """(who lost a goal, who moves where, who won ours if we lost it) by the near rule: only
+        our own move is sure (the others' come with the next tick)."""
+        self.took = frozenset(reserves) - {self.robot}
+        mine = reserves[self.robot]
+        self.holding = is_fresh_claim(mine.goal, self._held_goal)
+        fresh = frozenset({self.robot} if self.holding else ())
+        lost, granted = settle_near(positions, reserves, self.zone_cells, fresh=fresh)
+        winner = None
+        if self.robot in lost and mine.goal is not None:
+            claimants = [r for r, res in reserves.items() if res.goal == mine.goal]
+            winner = min(claimants, key=lambda r: (round(reserves[r].goal_cost, 6), r))
+        return lost, granted, winner
