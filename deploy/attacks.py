@@ -24,7 +24,7 @@ from typing import Any
 import msgpack
 import zenoh
 
-__all__ = ["HUGE", "RawAttacker", "Sightings", "message", "wall_ms"]
+__all__ = ["HUGE", "RawAttacker", "Sightings", "message", "raw_session", "wall_ms"]
 
 HUGE = 2**62  # an incarnation, seq or tick no honest process ever reaches
 WIRE_VERSION = 1
@@ -125,6 +125,18 @@ class Sightings:
             return sorted({robot for robot, _ in self._latest})
 
 
+def raw_session(endpoint: str, settings: Mapping[str, Any] | None = None) -> zenoh.Session:
+    """A plain Zenoh client of the router at `endpoint`: no scouting, nothing of ours. `settings`:
+    extra Zenoh config (key -> value), e.g. a team's TLS settings (an insider)."""
+    config = zenoh.Config()
+    config.insert_json5("mode", '"client"')
+    config.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    for key, value in (settings or {}).items():
+        config.insert_json5(key, json.dumps(value))
+    return zenoh.open(config)
+
+
 class RawAttacker:
     """One raw Zenoh client session of the attacker on `endpoint`, for the team under `root`
     (`{ns}/v1`): `put`, `ask`, and what it saw in `seen`. `sent` counts by key (relative to
@@ -144,13 +156,7 @@ class RawAttacker:
         self.answers: Counter[str] = Counter()
         self.seen = Sightings(root, on_tick=on_tick)
         self._sent_lock = threading.Lock()  # `put` may be called from a Zenoh thread (on_tick)
-        config = zenoh.Config()
-        config.insert_json5("mode", '"client"')
-        config.insert_json5("connect/endpoints", json.dumps([endpoint]))
-        config.insert_json5("scouting/multicast/enabled", "false")
-        for key, value in (tls or {}).items():
-            config.insert_json5(key, json.dumps(value))
-        self.session = zenoh.open(config)
+        self.session = raw_session(endpoint, tls)
         self.zid = str(self.session.zid())
         self._decls: list[Any] = []
         if watch:

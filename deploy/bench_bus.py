@@ -145,17 +145,6 @@ def _percentile_ms(samples: Sequence[float], q: float) -> float | None:
     return round(float(np.percentile(samples, q)) * 1e3, 3) if samples else None
 
 
-def _raw_client(endpoint: str) -> Any:
-    """A plain Zenoh client session of the router at `endpoint`, multicast scouting off."""
-    import zenoh
-
-    config = zenoh.Config()
-    config.insert_json5("mode", '"client"')
-    config.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    config.insert_json5("scouting/multicast/enabled", "false")
-    return zenoh.open(config)
-
-
 async def _sense_latency(team: Any, queries: int) -> dict[str, Any]:
     """Our own client asks `world/sense` about robot 1 (already placed) `queries` times."""
     import zenoh
@@ -164,6 +153,7 @@ async def _sense_latency(team: Any, queries: int) -> dict[str, Any]:
     from bus.schemas import SenseRequest, Tick
     from bus.transport import query_messages
     from bus.zenoh_transport import open_zenoh
+    from deploy.attacks import raw_session
 
     client = await open_zenoh(mode="client", connect=[team.listen], name="bench-sense")
     drops = DropCounter("bench")
@@ -184,7 +174,7 @@ async def _sense_latency(team: Any, queries: int) -> dict[str, Any]:
                 ticks.add(tick.tick)
 
     # a raw session counts: ours keeps only the latest unread pose of each robot (bus.shedding)
-    raw = await asyncio.to_thread(_raw_client, team.listen)
+    raw = await asyncio.to_thread(raw_session, team.listen)
     watching = raw.declare_subscriber(
         f"{team.keys.root}/**", zenoh.handlers.Callback(count, indirect=False)
     )

@@ -25,53 +25,24 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import re
-import statistics
 import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from deploy.bench_bus import _vm_rss_mb
+from deploy.faults.adversary_judges import not_believed
 from deploy.faults.flood import FloodSpec, read_flood_report, start_flood_process
-from deploy.faults.tick_watch import TickWatcher, longest_gap, rate, recovery_s, tick_at
-from deploy.launcher import Team, launch_team
-
-
-def _not_believed(log: Path) -> dict[str, int]:
-    if not log.exists():
-        return {}
-    found = re.findall(r"not believed: (\{[^}]*\})", log.read_text(errors="replace"))
-    return {k: int(v) for k, v in re.findall(r"'(\w+)': (\d+)", found[-1])} if found else {}
-
-
-async def _sample_rss(team: Team, samples: list[tuple[float, dict[str, float]]]) -> None:
-    while True:
-        row = {}
-        for p in team.processes:
-            name = f"robot{p.robot}" if p.role == "robot" else p.role
-            rss = _vm_rss_mb(p.pid) if p.returncode() is None else None
-            if rss is not None:
-                row[name] = rss
-        samples.append((time.time(), row))
-        await asyncio.sleep(0.2)
-
-
-def rss_figures(
-    samples: list[tuple[float, dict[str, float]]], t0: float, t_flood: float, t_end: float
-) -> dict[str, dict[str, float]]:
-    """Per process: baseline (median over [t0, t_flood)), peak over [t_flood, t_end], growth."""
-    out: dict[str, dict[str, float]] = {}
-    names = sorted({n for _, row in samples for n in row})
-    for name in names:
-        before = [row[name] for at, row in samples if t0 <= at < t_flood and name in row]
-        during = [row[name] for at, row in samples if t_flood <= at <= t_end and name in row]
-        if not before or not during:
-            continue
-        base = statistics.median(before)
-        out[name] = {"baseline_mb": base, "peak_mb": max(during), "growth_mb": max(during) - base}
-    return out
+from deploy.faults.tick_watch import (
+    TickWatcher,
+    longest_gap,
+    rate,
+    recovery_s,
+    rss_figures,
+    sample_rss,
+    tick_at,
+)
+from deploy.launcher import launch_team
 
 
 async def run_flood_bench(
@@ -102,7 +73,7 @@ async def run_flood_bench(
         robot_args=pace,
     ) as team:
         watcher = await asyncio.to_thread(TickWatcher, team.listen, team.keys.root)
-        sampler = asyncio.ensure_future(_sample_rss(team, samples))
+        sampler = asyncio.ensure_future(sample_rss(team, samples))
         try:
             while not watcher.snapshot():  # the team ticks
                 if team.over:
@@ -148,7 +119,7 @@ async def run_flood_bench(
         },
         "dropped_monitor": outcome.result.get("dropped", {}),
         "not_believed": {
-            p.name.removesuffix(".log"): _not_believed(p)
+            p.name.removesuffix(".log"): not_believed(p)
             for p in sorted(logs.glob("*.log"))
             if p.stem in ("world",) or p.stem.startswith("robot")
         },

@@ -119,23 +119,12 @@ def _door(rng: np.random.Generator, lo: int, hi: int) -> tuple[int, int]:
     return first, min(first + width, hi - 1)
 
 
-def make_office() -> np.ndarray:
-    """80x120 office: rooms off two corridors joined by a cross corridor, doors 2-3 cells, desks."""
-    rng = np.random.default_rng(SEEDS["office"])
-    rows, cols = 80, 120
-    free = np.zeros((rows, cols), dtype=bool)
-    corridors = [(25, 28), (52, 55)]  # rows r0..r1-1, full width
-    cross = (58, 61)  # cross corridor columns, between the two corridors
-    for r0, r1 in corridors:
-        free[r0:r1, 1 : cols - 1] = True
-    free[28:52, cross[0] : cross[1]] = True
-    # Bands of rooms: (top row, bottom row exclusive, column spans, corridor side).
-    bands = [
-        (1, 24, [(1, cols - 1)], "south"),
-        (29, 39, [(1, cross[0] - 1), (cross[1] + 1, cols - 1)], "north"),
-        (40, 51, [(1, cross[0] - 1), (cross[1] + 1, cols - 1)], "south"),
-        (56, 79, [(1, cols - 1)], "north"),
-    ]
+Band = tuple[int, int, list[tuple[int, int]], str]  # top, bottom exclusive, column spans, side
+
+
+def carve_room_bands(free: np.ndarray, rng: np.random.Generator, bands: list[Band]) -> list[Rect]:
+    """Rooms 10-20 wide along each band's column spans, each with a door of 2-3 cells onto the
+    corridor on the band's `side` (south: below it; north: above it); returns the rooms."""
     rooms: list[Rect] = []
     for top, bottom, spans, side in bands:
         for c_start, c_stop in spans:
@@ -153,6 +142,11 @@ def make_office() -> np.ndarray:
                 if rng.random() < 0.35:
                     d0, d1 = _door(rng, top - 1, bottom + 1)
                     free[d0:d1, wall] = True
+    return rooms
+
+
+def place_desks(free: np.ndarray, rng: np.random.Generator, rooms: list[Rect]) -> None:
+    """One to four desks (2 x 3-4, either way round) per room, each kept off walls and desks."""
     for r0, r1, c0, c1 in rooms:
         for _ in range(int(rng.integers(1, 5))):
             h, w = (
@@ -167,6 +161,44 @@ def make_office() -> np.ndarray:
                 h,
                 w,
             )
+
+
+def cave_rock(rng: np.random.Generator, size: int) -> np.ndarray:
+    """A size x size cellular-automaton cave's rock: 45% at random, then 5 rounds of 5-of-9
+    (outside counts as rock), the border rock too."""
+    rock = rng.random((size, size)) < 0.45
+    for _ in range(5):
+        rock[0, :] = rock[-1, :] = rock[:, 0] = rock[:, -1] = True
+        padded = np.pad(rock, 1, constant_values=True)  # outside counts as rock
+        count = sum(
+            padded[1 + dr : 1 + dr + size, 1 + dc : 1 + dc + size].astype(np.int8)
+            for dr in (-1, 0, 1)
+            for dc in (-1, 0, 1)
+        )
+        rock = count >= 5
+    rock[0, :] = rock[-1, :] = rock[:, 0] = rock[:, -1] = True
+    return rock
+
+
+def make_office() -> np.ndarray:
+    """80x120 office: rooms off two corridors joined by a cross corridor, doors 2-3 cells, desks."""
+    rng = np.random.default_rng(SEEDS["office"])
+    rows, cols = 80, 120
+    free = np.zeros((rows, cols), dtype=bool)
+    corridors = [(25, 28), (52, 55)]  # rows r0..r1-1, full width
+    cross = (58, 61)  # cross corridor columns, between the two corridors
+    for r0, r1 in corridors:
+        free[r0:r1, 1 : cols - 1] = True
+    free[28:52, cross[0] : cross[1]] = True
+    # Bands of rooms: (top row, bottom row exclusive, column spans, corridor side).
+    bands = [
+        (1, 24, [(1, cols - 1)], "south"),
+        (29, 39, [(1, cross[0] - 1), (cross[1] + 1, cols - 1)], "north"),
+        (40, 51, [(1, cross[0] - 1), (cross[1] + 1, cols - 1)], "south"),
+        (56, 79, [(1, cols - 1)], "north"),
+    ]
+    rooms = carve_room_bands(free, rng, bands)
+    place_desks(free, rng, rooms)
     return free
 
 
@@ -198,20 +230,7 @@ def make_warehouse() -> np.ndarray:
 
 def make_cave() -> np.ndarray:
     """128x128 cellular-automaton cave (45% rock, 5 rounds of 5-of-9), only its largest part."""
-    rng = np.random.default_rng(SEEDS["cave"])
-    size = 128
-    rock = rng.random((size, size)) < 0.45
-    for _ in range(5):
-        rock[0, :] = rock[-1, :] = rock[:, 0] = rock[:, -1] = True
-        padded = np.pad(rock, 1, constant_values=True)  # outside counts as rock
-        count = sum(
-            padded[1 + dr : 1 + dr + size, 1 + dc : 1 + dc + size].astype(np.int8)
-            for dr in (-1, 0, 1)
-            for dc in (-1, 0, 1)
-        )
-        rock = count >= 5
-    rock[0, :] = rock[-1, :] = rock[:, 0] = rock[:, -1] = True
-    return largest_component_mask(~rock)
+    return largest_component_mask(~cave_rock(np.random.default_rng(SEEDS["cave"]), 128))
 
 
 def make_maze() -> np.ndarray:

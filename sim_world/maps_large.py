@@ -12,7 +12,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from sim_world.map_gen import _door, _place_if_isolated, _split_widths
+from sim_world.map_gen import carve_room_bands, cave_rock, place_desks
 from sim_world.maps import is_connected, largest_component_mask
 
 SEEDS = {"office1024": 20261217, "cave1024": 20261218}
@@ -53,35 +53,8 @@ def make_office_floor(size: int, seed: int) -> np.ndarray:
     last_row = max(b for _, b, _ in bands)
     for c0 in cross_starts:
         free[1:last_row, c0 : c0 + CORRIDOR] = True
-    rooms: list[tuple[int, int, int, int]] = []
-    for top, bottom, side in bands:
-        for c_start, c_stop in spans:
-            walls = _split_widths(rng, c_start, c_stop, 10, 20)
-            edges = [c_start - 1, *walls, c_stop]
-            for left_wall, right_wall in zip(edges[:-1], edges[1:], strict=True):
-                r0, r1, c0, c1 = top, bottom, left_wall + 1, right_wall
-                free[r0:r1, c0:c1] = True
-                rooms.append((r0, r1, c0, c1))
-                d0, d1 = _door(rng, c0 - 1, c1 + 1)
-                free[r1 if side == "south" else r0 - 1, d0:d1] = True
-            for wall in walls:
-                if rng.random() < 0.35:
-                    d0, d1 = _door(rng, top - 1, bottom + 1)
-                    free[d0:d1, wall] = True
-    for r0, r1, c0, c1 in rooms:
-        for _ in range(int(rng.integers(1, 5))):
-            h, w = (
-                (2, int(rng.integers(3, 5))) if rng.random() < 0.6 else (int(rng.integers(3, 5)), 2)
-            )
-            if r1 - r0 - 4 < h or c1 - c0 - 4 < w:
-                continue
-            _place_if_isolated(
-                free,
-                int(rng.integers(r0 + 2, r1 - 1 - h)),
-                int(rng.integers(c0 + 2, c1 - 1 - w)),
-                h,
-                w,
-            )
+    rooms = carve_room_bands(free, rng, [(top, bottom, spans, side) for top, bottom, side in bands])
+    place_desks(free, rng, rooms)
     free[0, :] = free[-1, :] = free[:, 0] = free[:, -1] = False
     return largest_component_mask(free)
 
@@ -89,19 +62,7 @@ def make_office_floor(size: int, seed: int) -> np.ndarray:
 def make_cave_floor(size: int, seed: int) -> np.ndarray:
     """A size x size cellular-automaton cave (45% rock, 5 rounds of 5-of-9, as the built-in
     `cave`), only its largest 4-connected part."""
-    rng = np.random.default_rng(seed)
-    rock = rng.random((size, size)) < 0.45
-    for _ in range(5):
-        rock[0, :] = rock[-1, :] = rock[:, 0] = rock[:, -1] = True
-        padded = np.pad(rock, 1, constant_values=True)
-        count = sum(
-            padded[1 + dr : 1 + dr + size, 1 + dc : 1 + dc + size].astype(np.int8)
-            for dr in (-1, 0, 1)
-            for dc in (-1, 0, 1)
-        )
-        rock = count >= 5
-    rock[0, :] = rock[-1, :] = rock[:, 0] = rock[:, -1] = True
-    return largest_component_mask(~rock)
+    return largest_component_mask(~cave_rock(np.random.default_rng(seed), size))
 
 
 GENERATED: dict[str, Callable[[], np.ndarray]] = {

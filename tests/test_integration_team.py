@@ -492,10 +492,43 @@ def _read_processes(out: Path) -> dict | None:
 POSITION_LINE = re.compile(r"^tick (\d+) robot (\d+) cell \[(\d+), (\d+)\] (\w+)$")
 
 
+async def watch_positions(team, robots: int, *, min_lines: int = 0) -> tuple[list[str], bytes]:
+    """Run docs/wire.md's observer (watch_positions.py) on `team` until it has printed a
+    position of every robot and `min_lines` lines (45 s at most): its lines and stderr."""
+    watcher = await asyncio.create_subprocess_exec(
+        sys.executable,
+        str(WATCH_POSITIONS),
+        team.listen,
+        team.config.namespace,
+        stdin=asyncio.subprocess.DEVNULL,
+        stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.PIPE,
+    )
+    lines: list[str] = []
+    try:
+        assert watcher.stdout is not None
+        seen: set[int] = set()
+        deadline = time.monotonic() + 45
+        while time.monotonic() < deadline and (len(seen) < robots or len(lines) < min_lines):
+            try:
+                raw = await asyncio.wait_for(watcher.stdout.readline(), 1.0)
+            except TimeoutError:
+                continue
+            if not raw:
+                break  # the script ended
+            lines.append(raw.decode().rstrip("\n"))
+            if match := POSITION_LINE.match(lines[-1]):
+                seen.add(int(match.group(2)))
+    finally:
+        if watcher.returncode is None:
+            watcher.terminate()  # our own child, by pid
+        _, err = await watcher.communicate()
+    return lines, err
+
+
 @pytest.mark.timeout(90)
 async def test_watch_positions_example_prints_a_running_teams_positions(tmp_path: Path) -> None:
     grid = build_scenario("fig6", robots=FIG6_ROBOTS).grid_map.free
-    lines: list[str] = []
     async with launch_team(
         map="fig6",
         robots=FIG6_ROBOTS,
@@ -503,37 +536,11 @@ async def test_watch_positions_example_prints_a_running_teams_positions(tmp_path
         namespace=unique_namespace(),
         timeout_s=75,
     ) as team:
-        watcher = await asyncio.create_subprocess_exec(
-            sys.executable,
-            str(WATCH_POSITIONS),
-            team.listen,
-            team.config.namespace,
-            stdin=asyncio.subprocess.DEVNULL,
-            stdout=asyncio.subprocess.PIPE,
-            stderr=asyncio.subprocess.PIPE,
-        )
-        try:
-            assert watcher.stdout is not None
-            seen: set[int] = set()
-            deadline = time.monotonic() + 45
-            while time.monotonic() < deadline and (len(seen) < FIG6_ROBOTS or len(lines) < 40):
-                try:
-                    raw = await asyncio.wait_for(watcher.stdout.readline(), 1.0)
-                except TimeoutError:
-                    continue
-                if not raw:
-                    break  # the script ended
-                lines.append(raw.decode().rstrip("\n"))
-                match = POSITION_LINE.match(lines[-1])
-                if match:
-                    seen.add(int(match.group(2)))
-        finally:
-            if watcher.returncode is None:
-                watcher.terminate()  # our own child, by pid
-            _, err = await watcher.communicate()
+        lines, err = await watch_positions(team, FIG6_ROBOTS, min_lines=40)
         outcome = await team.wait_done(timeout_s=80)
     assert b"Traceback" not in err, err.decode()
     assert lines, "watch_positions.py printed nothing"
+    seen = {int(m.group(2)) for line in lines if (m := POSITION_LINE.match(line))}
     assert seen == set(range(1, FIG6_ROBOTS + 1)), lines[:20]
     for line in lines:
         match = POSITION_LINE.match(line)

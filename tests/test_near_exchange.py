@@ -5,10 +5,7 @@ sees every robot's pose. Small maps, so that the suite stays short."""
 
 from __future__ import annotations
 
-import asyncio
 import re
-import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -17,48 +14,16 @@ from deploy.launcher import launch_team
 from deploy.scenario import build_scenario
 from sim_world.simulator import SimOptions, simulate, write_outputs
 from tests.test_integration_team import (
-    WATCH_POSITIONS,
+    POSITION_LINE,
     deadline_misses,
     granted_moves,
     unique_namespace,
+    watch_positions,
 )
 
 pytestmark = pytest.mark.integration
 
 HEARD = re.compile(r'received \{.*"reserve": (\d+).*\} in (\d+) ticks')
-POSITION_LINE = re.compile(r"^tick (\d+) robot (\d+) cell \[(\d+), (\d+)\] (\w+)$")
-
-
-async def _watch(team, lines: list[str], robots: int, stop: asyncio.Event) -> bytes:
-    """Run the docs/wire.md observer until it has seen every robot or `stop` is set."""
-    watcher = await asyncio.create_subprocess_exec(
-        sys.executable,
-        str(WATCH_POSITIONS),
-        team.listen,
-        team.config.namespace,
-        stdin=asyncio.subprocess.DEVNULL,
-        stdout=asyncio.subprocess.PIPE,
-        stderr=asyncio.subprocess.PIPE,
-    )
-    try:
-        assert watcher.stdout is not None
-        seen: set[int] = set()
-        deadline = time.monotonic() + 45
-        while time.monotonic() < deadline and len(seen) < robots and not stop.is_set():
-            try:
-                raw = await asyncio.wait_for(watcher.stdout.readline(), 1.0)
-            except TimeoutError:
-                continue
-            if not raw:
-                break
-            lines.append(raw.decode().rstrip("\n"))
-            if match := POSITION_LINE.match(lines[-1]):
-                seen.add(int(match.group(2)))
-    finally:
-        if watcher.returncode is None:
-            watcher.terminate()  # our own child, by pid
-        _, err = await watcher.communicate()
-    return err
 
 
 @pytest.mark.timeout(150)
@@ -79,7 +44,6 @@ async def test_a_near_team_over_zenoh_covers_with_the_simulation_paths(
     sim = simulate(scenario.grid_map, list(scenario.starts), options)
     write_outputs(sim, tmp_path / "sim", free=scenario.grid_map.free, title="near (sim)")
     assert sim.result["coverage"] == 1.0 and sim.result["collisions"] == 0
-    lines: list[str] = []
     async with launch_team(
         map=map_name,
         robots=robots,
@@ -94,8 +58,7 @@ async def test_a_near_team_over_zenoh_covers_with_the_simulation_paths(
         exchange="near",
         zone_cells=zone_cells,
     ) as team:
-        stop = asyncio.Event()
-        err = await _watch(team, lines, robots, stop)
+        lines, err = await watch_positions(team, robots)
         outcome = await team.wait_done(timeout_s=110)
     result = outcome.result
     assert outcome.coverage == 1.0, result.get("verdict")

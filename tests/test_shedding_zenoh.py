@@ -5,7 +5,6 @@ superseded or beyond its sender's queue never reaches a handler, and is counted.
 from __future__ import annotations
 
 import asyncio
-import json
 import time
 
 import pytest
@@ -14,16 +13,9 @@ import zenoh
 from bus.keys import KeySpace
 from bus.shedding import DEFAULT_LIMITS, OVERSIZE, QUEUE_FULL, SUPERSEDED
 from bus.zenoh_transport import ZenohTransport, open_zenoh
+from deploy.attacks import raw_session
 
 pytestmark = pytest.mark.timeout(30)
-
-
-def raw_session(endpoint: str) -> zenoh.Session:
-    config = zenoh.Config()
-    config.insert_json5("mode", '"client"')
-    config.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    config.insert_json5("scouting/multicast/enabled", "false")
-    return zenoh.open(config)
 
 
 async def until(condition, what: str, poke=None, timeout_s: float = 5.0) -> None:

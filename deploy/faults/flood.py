@@ -38,13 +38,13 @@ import msgpack
 import zenoh
 
 from bus.process import OneLineParser
+from deploy.attacks import raw_session
 
 __all__ = [
     "MAX_CELLS",
     "FloodReport",
     "FloodSpec",
     "flood_payloads",
-    "raw_session",
     "read_flood_report",
     "run_flood",
     "start_flood_process",
@@ -146,17 +146,6 @@ def flood_payloads(spec: FloodSpec, root: str, *, seed: int = 13) -> dict[str, l
     junk = [(key, rng.randbytes(spec.junk_bytes)) for key in junk_keys for _ in range(2)]
     reserves = [(f"{root}/robot/{r}/reserve", _big_reserve(r, 10**6 + r)) for r in spec.robots]
     return {"pose": poses, "junk": junk, "reserve": reserves}
-
-
-def raw_session(endpoint: str, settings: Mapping[str, Any] | None = None) -> Any:
-    """A plain Zenoh client of the router at `endpoint`: no scouting, nothing of ours."""
-    config = zenoh.Config()
-    config.insert_json5("mode", '"client"')
-    config.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    config.insert_json5("scouting/multicast/enabled", "false")
-    for key, value in (settings or {}).items():  # e.g. a team's TLS settings (an insider)
-        config.insert_json5(key, json.dumps(value))
-    return zenoh.open(config)
 
 
 def run_flood(

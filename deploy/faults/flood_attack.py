@@ -17,16 +17,21 @@ import asyncio
 import contextlib
 import os
 import signal
-import statistics
 import time
 from typing import Any
 
 from bus.shedding import SHED_REASONS
-from deploy.bench_bus import _vm_rss_mb
 from deploy.faults.flood import FloodSpec, read_flood_report, start_flood_process
 from deploy.faults.judges import team_completes
 from deploy.faults.model import Checks, Fault, FaultRun, Row
-from deploy.faults.tick_watch import TickWatcher, longest_gap, rate, recovery_s
+from deploy.faults.tick_watch import (
+    TickWatcher,
+    longest_gap,
+    rate,
+    recovery_s,
+    rss_figures,
+    sample_rss,
+)
 
 __all__ = ["FLOOD_S", "MAX_TICK_GAP_S", "RSS_BOUND_MB", "attack_flood", "judge_flood"]
 
@@ -35,37 +40,6 @@ RSS_BOUND_MB = 50.0  # issue 13: every process within 50 MB of its baseline
 MAX_TICK_GAP_S = 2.0  # the world's tick timeout: a longer gap is a frozen team
 RECOVERY_S = 5.0  # issue 13: the tick rate back within 5 s of the flood's end
 PACE = "delay=0.06-0.06,families=reserve"  # each reservation 60 ms late: a run outlasts it
-RSS_PERIOD_S = 0.2
-
-
-def _process_name(p: Any) -> str:
-    return f"robot{p.robot}" if p.role == "robot" else str(p.role)
-
-
-async def _sample_rss(run: FaultRun, samples: list[tuple[float, dict[str, float]]]) -> None:
-    while True:
-        row = {}
-        for p in run.team.processes:
-            rss = _vm_rss_mb(p.pid) if p.returncode() is None else None
-            if rss is not None:
-                row[_process_name(p)] = rss
-        samples.append((time.time(), row))
-        await asyncio.sleep(RSS_PERIOD_S)
-
-
-def _rss_growth(
-    samples: list[tuple[float, dict[str, float]]], ticking: float, start: float, end: float
-) -> dict[str, dict[str, float]]:
-    """Per process: the median from `ticking` (the first tick) to `start`, the peak in [start,
-    end], the growth (wall-clock times)."""
-    out: dict[str, dict[str, float]] = {}
-    for name in sorted({n for _, row in samples for n in row}):
-        before = [row[name] for t, row in samples if ticking <= t < start and name in row]
-        during = [row[name] for t, row in samples if start <= t <= end and name in row]
-        if before and during:
-            base = statistics.median(before)
-            out[name] = {"base_mb": base, "peak_mb": max(during), "growth_mb": max(during) - base}
-    return out
 
 
 async def attack_flood(run: FaultRun) -> None:
@@ -73,7 +47,7 @@ async def attack_flood(run: FaultRun) -> None:
     the flood's fan-out to our observer does not delay what is measured) from the start; at the
     fault time start the flood process; stop it at the verdict; record in `run.facts["flood"]`."""
     samples: list[tuple[float, dict[str, float]]] = []
-    sampler = asyncio.create_task(_sample_rss(run, samples))
+    sampler = asyncio.create_task(sample_rss(run.team, samples))
     record: dict[str, Any] = {}
     run.facts["flood"] = record
     observer_cert = run.team.client_settings("observer") if run.security == "mtls" else None
@@ -123,7 +97,7 @@ async def attack_flood(run: FaultRun) -> None:
             start_s=round(at, 3),
             exit=proc.returncode,
             report=report,
-            rss=_rss_growth(samples, ticking, start, end + 1.0),
+            rss=rss_figures(samples, ticking, start, end + 1.0),
             ticks=_tick_figures(ticks, start, end, over=run.stop.is_set()),
         )
     finally:

@@ -190,18 +190,22 @@ def judge_duplicate(row: Row, run: FaultRun) -> tuple[Checks, Checks]:
     ]
 
 
+def _back_after_restart(row: Row, role: str) -> Checks:
+    """A restarted monitor's token is back and robots kept moving meanwhile; robots move again
+    after any other role's restart."""
+    if role != "monitor":
+        return [(f"robots moved again after the {role} restart", row.recover_s is not None)]
+    moving = row.detail.get("moves_while_monitor_down")
+    work_left = row.detail.get("work_left_at_restart", True)
+    return [
+        ("the new monitor came up (its token is back)", row.recover_s is not None),
+        ("robots kept moving while the monitor was down", bool(moving) or not work_left),
+    ]
+
+
 def judge_restart_role(row: Row, run: FaultRun) -> tuple[Checks, Checks]:
     role = next((f.target for f in _faults(run, "restart")), "")
-    checks = team_completes(row, run)
-    if role == "monitor":
-        checks.append(("the new monitor came up (its token is back)", row.recover_s is not None))
-        moving = row.detail.get("moves_while_monitor_down")
-        work_left = row.detail.get("work_left_at_restart", True)
-        checks.append(
-            ("robots kept moving while the monitor was down", bool(moving) or not work_left)
-        )
-    else:
-        checks.append((f"robots moved again after the {role} restart", row.recover_s is not None))
+    checks = [*team_completes(row, run), *_back_after_restart(row, role)]
     return _injected(run, "restart", "started"), checks
 
 
@@ -298,16 +302,8 @@ def judge_crash_role(row: Row, run: FaultRun) -> tuple[Checks, Checks]:
     checks = [
         *team_completes(row, run),
         (f"the supervisor restarted the {role}, once", _restarts(run) == [role]),
+        *_back_after_restart(row, role),
     ]
-    if role == "monitor":
-        checks.append(("the new monitor came up (its token is back)", row.recover_s is not None))
-        moving = row.detail.get("moves_while_monitor_down")
-        work_left = row.detail.get("work_left_at_restart", True)
-        checks.append(
-            ("robots kept moving while the monitor was down", bool(moving) or not work_left)
-        )
-    else:
-        checks.append((f"robots moved again after the {role} restart", row.recover_s is not None))
     return _injected(run, "kill", "started"), checks
 
 

@@ -1,4 +1,5 @@
-"""The world's ticks as a raw subscriber sees them, and the rates a flood is judged by.
+"""The world's ticks as a raw subscriber sees them, each process's memory, and the rates and
+growth a flood is judged by (`deploy.bench_flood`, the `flood` scenario).
 
 `TickWatcher` is a plain Zenoh session subscribed to `world/tick` alone (nothing of ours on its
 path), so that what a flood does to every other key does not delay what is measured.
@@ -6,13 +7,24 @@ path), so that what a flood does to every other key does not delay what is measu
 
 from __future__ import annotations
 
+import asyncio
+import statistics
 import threading
 import time
 from typing import Any
 
-from deploy.faults.flood import raw_session
+from deploy.attacks import raw_session
+from deploy.bench_bus import _vm_rss_mb
 
-__all__ = ["TickWatcher", "longest_gap", "rate", "recovery_s", "tick_at"]
+__all__ = [
+    "TickWatcher",
+    "longest_gap",
+    "rate",
+    "recovery_s",
+    "rss_figures",
+    "sample_rss",
+    "tick_at",
+]
 
 RECOVERED = 0.9  # back to baseline: a 1 s window at 90% of the baseline rate or more
 WINDOW_S = 1.0
@@ -97,3 +109,32 @@ def recovery_s(ticks: list[tuple[float, int]], end: float, baseline: float, unti
             return round(t - end, 2)
         t += 0.1
     return float("inf")
+
+
+async def sample_rss(team: Any, samples: list[tuple[float, dict[str, float]]]) -> None:
+    """Every 0.2 s, each live process of `team`: (wall time, {name: VmRSS MB})."""
+    while True:
+        row = {}
+        for p in team.processes:
+            name = f"robot{p.robot}" if p.role == "robot" else p.role
+            rss = _vm_rss_mb(p.pid) if p.returncode() is None else None
+            if rss is not None:
+                row[name] = rss
+        samples.append((time.time(), row))
+        await asyncio.sleep(0.2)
+
+
+def rss_figures(
+    samples: list[tuple[float, dict[str, float]]], t0: float, t_flood: float, t_end: float
+) -> dict[str, dict[str, float]]:
+    """Per process: baseline (median over [t0, t_flood)), peak over [t_flood, t_end], growth."""
+    out: dict[str, dict[str, float]] = {}
+    names = sorted({n for _, row in samples for n in row})
+    for name in names:
+        before = [row[name] for at, row in samples if t0 <= at < t_flood and name in row]
+        during = [row[name] for at, row in samples if t_flood <= at <= t_end and name in row]
+        if not before or not during:
+            continue
+        base = statistics.median(before)
+        out[name] = {"baseline_mb": base, "peak_mb": max(during), "growth_mb": max(during) - base}
+    return out
