@@ -146,6 +146,13 @@ class Planner:
         if obstacles:
             model.merge_obstacles(obstacles)
 
+    def learn_cells(self, cells: list[Cell], obstacles: list[Cell]) -> None:
+        """`learn_from` of many peers at once, without trails (their ticks are the caller's):
+        their cells are covered, the obstacles they sensed join M."""
+        self.model.mark_many(cells, obstacles)
+        if self.bodies:
+            self.bodies.difference_update(cells)
+
     def peer_reserved(
         self,
         robot: RobotId,

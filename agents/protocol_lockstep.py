@@ -120,12 +120,9 @@ class LockstepRules:
                 self._proposals[r] = res
         self._early.clear()
         near = self.near
-        p.waiting = {
-            r
-            for r in p.expected
-            if ((res := self._proposals.get(r)) is None or res.tick != p.tick)
-            and (near is None or near.in_reach(r))
-        }
+        pool = p.expected if near is None or near.reach is None else p.expected & near.reach
+        proposals = self._proposals
+        p.waiting = {r for r in pool if (res := proposals.get(r)) is None or res.tick != p.tick}
         self._try_commit(now)
 
     def reserving(self, nxt: Cell | None) -> None:
@@ -321,12 +318,12 @@ class LockstepRules:
         planner = p.planner
         assert p.my_reserve is not None
         near = self.near
+        pool = planner.team if near is None or near.reach is None else planner.team & near.reach
+        proposals = self._proposals
         reserves = {
             r: res
-            for r in sorted(planner.team)
-            if (res := self._proposals.get(r)) is not None
-            and res.tick == p.tick
-            and (near is None or near.in_reach(r))
+            for r in sorted(pool)
+            if (res := proposals.get(r)) is not None and res.tick == p.tick
         }
         reserves[p.robot] = p.my_reserve
         positions = {r: peer.cell for r, peer in planner.peers.items()}

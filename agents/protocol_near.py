@@ -64,27 +64,38 @@ class NearView:
         sensed = {m.robot: m.obstacles for m in tick.moved}
         positions: dict[RobotId, Cell] = {}
         pending, self._pending = self._pending, {}
-        for r, row, col, mode, goal_row, goal_col, settled in tick.team:
+        now_pending, peers, took, me = self._pending, planner.peers, self.took, self.robot
+        learn_tick = tick.tick - 1
+        cells: list[Cell] = []  # far peers' cells of the tick before, as their Reserve said
+        obstacles: list[Cell] = []
+        mine = None
+        for entry in tick.team:
+            r, row, col, mode, goal_row, goal_col, settled = entry
             cell = positions[r] = (row, col)
-            if r == self.robot:
+            if r == me:
+                mine = mine or entry
                 continue
-            peer = planner.peer(r, cell)
-            if r not in self.took:  # its last Reserve did not reach us: the team's tells M
+            peer = peers.get(r) or planner.peer(r, cell)
+            if r not in took:  # its last Reserve did not reach us: the team's tells M
                 peer.ahead, peer.reserved = (), None
                 if (last := pending.get(r)) is not None:
-                    planner.learn_from(peer, tick.tick - 1, last[0], (), last[1])
+                    if learn_tick > peer.pose_tick:
+                        peer.pose_tick = learn_tick
+                    cells.append(last[0])
+                    obstacles.extend(last[1])
             # where it stood at the start of the tick before, as its Reserve would have said
-            self._pending[r] = (cell, sensed.get(r, ()))
+            now_pending[r] = (cell, sensed.get(r, ()))
             peer.cell = cell
             peer.mode = MODES[mode] if 0 <= mode < len(MODES) else SWEEPING
             peer.goal = (goal_row, goal_col) if goal_row >= 0 and goal_col >= 0 else None
             peer.settled = bool(settled)
-        here = positions.get(self.robot, planner.cell)
-        self.reach = reach_of(self.robot, here, positions, size)
-        mine = next((e for e in tick.team if e[0] == self.robot), None)
+        if cells:
+            planner.learn_cells(cells, obstacles)
+        here = positions.get(me, planner.cell)
+        self.reach = reach_of(me, here, positions, size)
         self._held_goal = (mine[4], mine[5]) if mine is not None and min(mine[4:6]) >= 0 else None
         self.listen = listen_zones(here, size)
-        self._team = frozenset(positions) - {self.robot}
+        self._team = frozenset(positions) - {me}
 
     def yield_claim(self, planner: Planner) -> None:
         """A lower id out of reach that claimed our goal in the same tick as we did: the goal

@@ -70,9 +70,11 @@ def reach(positions: Mapping[int, Cell], size: int) -> dict[int, frozenset[int]]
 
 def reach_of(robot: int, cell: Cell, positions: Mapping[int, Cell], size: int) -> frozenset[int]:
     """The robots of `positions` in reach of `robot` at `cell` (`robot` itself left out)."""
-    z = zone_of(cell, size)
+    zr, zc = cell[0] // size, cell[1] // size
     return frozenset(
-        q for q, c in positions.items() if q != robot and zones_touch(z, zone_of(c, size))
+        q
+        for q, (r, c) in positions.items()
+        if -1 <= r // size - zr <= 1 and -1 <= c // size - zc <= 1 and q != robot
     )
 
 

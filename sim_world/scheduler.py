@@ -172,7 +172,11 @@ class RobotPeer(Peer):
         self.events = events
 
     def hears(self, msg: Message) -> bool:
-        return self._near is None or not isinstance(msg, Reserve) or self._near.hears(msg)
+        near = self._near  # NearView.hears, inlined: every robot is asked of every Reserve
+        if near is None or type(msg) is not Reserve or near.listen is None:
+            return True
+        size = near.zone_cells
+        return (msg.cell[0] // size, msg.cell[1] // size) in near.listen
 
     def deliver(self, msg: Message, now: float) -> None:
         self.core.handle(msg, now)

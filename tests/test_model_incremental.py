@@ -66,6 +66,33 @@ def test_incremental_structures_equal_a_scan_after_random_updates(
     check(model, rules[0])
 
 
+CELLS = st.lists(st.tuples(st.integers(-1, 12), st.integers(-1, 12)), max_size=6)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    ticks=st.lists(st.lists(st.tuples(CELLS, CELLS), max_size=8), max_size=6),
+    shape=st.tuples(st.integers(1, 12), st.integers(1, 12)),
+    rule=st.sampled_from([RELAXED, STRICT]),
+)
+def test_mark_many_is_the_model_of_one_peer_at_a_time(
+    ticks: list, shape: tuple[int, int], rule: str
+) -> None:
+    """A tick's peers (each: the cells it covered, the obstacles it sensed) taken in at once,
+    covered cells first, give the model of taking them in peer by peer."""
+    bulk, one = CoverageModel(shape), CoverageModel(shape)
+    for peers in ticks:
+        bulk.mark_many(
+            [c for cells, _ in peers for c in cells], [o for _, obs in peers for o in obs]
+        )
+        for cells, obstacles in peers:
+            for cell in cells:
+                one.mark_covered(cell)
+            one.merge_obstacles(obstacles)
+        assert np.array_equal(bulk.grid, one.grid)
+        check(bulk, rule)  # its frontier, mask, count and corners are a scan's
+
+
 def check(model: CoverageModel, rule: str) -> None:
     cols = model.shape[1]
     grid = model.grid.copy()

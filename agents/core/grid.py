@@ -207,6 +207,16 @@ class CoverageModel:
             self._lost_uncovered(i, j)
         return True
 
+    def mark_many(self, covered: list[Cell], obstacles: list[Cell]) -> None:
+        """`mark_covered` of every cell of `covered`, then `mark_obstacle` of every cell of
+        `obstacles`: the same model as any interleaving (a covered cell stays covered)."""
+        mark = self.mark_covered
+        for cell in covered:
+            mark(cell)
+        mark = self.mark_obstacle
+        for cell in obstacles:
+            mark(cell)
+
     def mark_obstacle(self, cell: Cell) -> bool:
         r, c = cell
         cols = self._cols
