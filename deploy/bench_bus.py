@@ -53,7 +53,7 @@ FULL_BUS = (
         for n in TEAMS
         for ex in ("all", "near")
     ),
-    BusCase("open256", 64, 400.0, "near", sim=False),  # to full coverage
+    BusCase("open256", 64, 900.0, "near", sim=False),  # to full coverage
 )
 QUICK_BUS = (BusCase("fig6", 2, 20.0),)
 
