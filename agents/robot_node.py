@@ -111,6 +111,7 @@ class RobotNode:
         self._result_gate: ResultGate[RunResult] = ResultGate()
         # the near exchange: one subscription per zone we listen to (key -> subscription)
         self._zone_subs: dict[str, Closeable] = {}
+        self._listening: frozenset[tuple[int, int]] | None = None  # the zones `_zone_subs` are of
 
     def now(self) -> float:
         return self._loop.time()
@@ -233,6 +234,9 @@ class RobotNode:
     def _listen(self, zones: frozenset[tuple[int, int]] | None) -> None:
         """Near exchange: subscribe to the reservations of `zones` (None: of every zone), the
         new zones before the old ones go, so that no reservation of a zone we keep is missed."""
+        if zones == self._listening and self._zone_subs:  # the usual: the same as last message
+            return
+        self._listening = zones
         keys = self.keys
         wanted = {keys.all_near()} if zones is None else {keys.near_zone(z) for z in zones}
         if wanted == self._zone_subs.keys():

@@ -374,6 +374,10 @@ class LoopBridge:
 # --- typed helpers: messages instead of bytes; garbage is counted, never raised ---------------
 
 
+_UNPARSED: Any = object()
+_SENDER_KEYS = 4096  # keys a subscription remembers the sender of (then forgets them all)
+
+
 async def publish_message(transport: Transport, key: str, msg: Message) -> None:
     await transport.publish(key, encode(msg))
 
@@ -390,9 +394,17 @@ def subscribe_messages(
     """Subscribe and decode. With `keys`, a payload on a robot's key must come from that robot;
     with `remote_only`, what this transport publishes itself is not delivered back to it."""
 
+    senders: dict[str, int | None] = {}  # key -> the robot it names, parsed once (bounded)
+
     def on_sample(key: str, payload: bytes) -> None:
-        parsed = keys.parse_robot_key(key) if keys is not None else None
-        msg = drops.decode(payload, expect_robot=None if parsed is None else parsed[0])
+        expect = senders.get(key, _UNPARSED) if keys is not None else None
+        if expect is _UNPARSED:
+            parsed = keys.parse_robot_key(key)  # type: ignore[union-attr]
+            expect = None if parsed is None else parsed[0]
+            if len(senders) >= _SENDER_KEYS:
+                senders.clear()
+            senders[key] = expect
+        msg = drops.decode(payload, expect_robot=expect)
         if msg is not None:
             handler(key, msg)
 

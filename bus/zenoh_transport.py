@@ -36,12 +36,14 @@ otherwise; clients need no listener, the router relays for them.
 from __future__ import annotations
 
 import asyncio
+import ctypes
 import inspect
 import itertools
 import json
 import logging
 from collections.abc import Awaitable, Mapping, Sequence
 from pathlib import Path
+from threading import get_ident
 from typing import Any, Literal, NoReturn
 
 import zenoh
@@ -491,9 +493,31 @@ def _direct(callback: Any, drop: Any = None) -> zenoh.handlers.Callback:
     zenoh-python's default (``indirect=True``) runs each callback handler in a Python thread of
     its own, fed through a channel: one more thread hop (and GIL hand-over) per message, and a
     new thread for every ``get``. Our callbacks only copy bytes and hand them to the loop, so
-    they are safe to run where the data arrives.
+    they are safe to run where the data arrives. The thread keeps its Python thread state
+    between calls (`_keep_thread_state`).
     """
-    return zenoh.handlers.Callback(callback, drop, indirect=False)
+
+    def run(arg: Any) -> None:
+        if get_ident() not in _kept_threads:
+            _keep_thread_state()
+        callback(arg)
+
+    return zenoh.handlers.Callback(run, drop, indirect=False)
+
+
+# Zenoh's threads are not Python's: each callback makes and frees a Python thread state (and
+# its frame stack, an mmap) unless the thread holds one. We make each one hold its own, once.
+_kept_threads: set[int] = set()
+_MAX_KEPT_THREADS = 64  # past this (threads that come and go), states are made per call again
+
+
+def _keep_thread_state() -> None:
+    """Called with the GIL held on a Zenoh thread: one more PyGILState_Ensure that is never
+    released, so the thread state outlives each callback (pyo3's own Ensure/Release pair then
+    only takes and drops the GIL)."""
+    if len(_kept_threads) < _MAX_KEPT_THREADS:
+        _kept_threads.add(get_ident())
+        ctypes.pythonapi.PyGILState_Ensure()
 
 
 def _attached(attachment: zenoh.ZBytes | None) -> str:

@@ -515,6 +515,32 @@ async def test_bad_arguments_are_loud(transports: TransportFactory, keys: KeySpa
         await a.alive_tokens(keys.all_alive(), timeout_s=-1)
 
 
+async def test_zenoh_threads_keep_one_thread_state(zenoh_router: str, keys: KeySpace) -> None:
+    """The Zenoh threads that run our callbacks each hold a Python thread state from their
+    first callback on (not one made and freed per sample), and no more threads than that."""
+    from bus import zenoh_transport
+
+    a = await open_zenoh(mode="client", connect=[zenoh_router])
+    b = await open_zenoh(mode="client", connect=[zenoh_router])
+    try:
+        got: list[bytes] = []
+        b.subscribe(keys.pose(1), lambda key, payload: got.append(payload))
+
+        async def burst() -> None:
+            for i in range(50):
+                await a.publish(keys.pose(1), str(i).encode())
+
+        await eventually(lambda: len(got) >= 50, poke=burst, what="a burst")
+        kept = set(zenoh_transport._kept_threads)
+        assert kept and threading.get_ident() not in kept
+        await burst()
+        await eventually(lambda: len(got) >= 100, poke=burst, what="another burst")
+        assert len(zenoh_transport._kept_threads) <= zenoh_transport._MAX_KEPT_THREADS
+    finally:
+        await a.close()
+        await b.close()
+
+
 # --- the router ------------------------------------------------------------------------------
 
 
