@@ -24,15 +24,42 @@ pytestmark = pytest.mark.integration
 
 ROBOTS = 3
 KILLED = 2
+# A room of 294 free cells: the two robots left cover it in ~10 s of free mode (fig6: ~22 s);
+# what is checked is the roster, not the floor.
+ROOM = """\
+########################
+#......................#
+#......................#
+#......................#
+#.......####...........#
+#.......####...........#
+#......................#
+#......................#
+#...............###....#
+#...............###....#
+#......................#
+#......................#
+#......................#
+#......................#
+#......................#
+########################
+"""
+
+
+@pytest.fixture
+def room(tmp_path: Path) -> str:
+    path = tmp_path / "room.txt"
+    path.write_text(ROOM)
+    return str(path)
 
 
 @pytest.mark.timeout(300)
 @pytest.mark.parametrize("mode", ["free", "lockstep"])
 async def test_a_robot_killed_before_it_joins_is_absent_and_the_team_finishes(
-    tmp_path: Path, mode: str
+    tmp_path: Path, room: str, mode: str
 ) -> None:
     config = TeamConfig(
-        scenario=build_scenario("fig6", robots=ROBOTS),
+        scenario=build_scenario(room, robots=ROBOTS),
         out_dir=tmp_path,
         mode=mode,
         step_period_s=0.05,
@@ -69,11 +96,13 @@ async def test_a_robot_killed_before_it_joins_is_absent_and_the_team_finishes(
 
 
 @pytest.mark.timeout(300)
-async def test_a_monitor_restarted_mid_run_still_reports_the_absent_robot(tmp_path: Path) -> None:
+async def test_a_monitor_restarted_mid_run_still_reports_the_absent_robot(
+    tmp_path: Path, room: str
+) -> None:
     """kill -9 of the monitor under --restart on-failure: the new one learns who joined from the
     world and counts the join timeout from the world's clock, so robot 2 is absent at once."""
     config = TeamConfig(
-        scenario=build_scenario("fig6", robots=ROBOTS),
+        scenario=build_scenario(room, robots=ROBOTS),
         out_dir=tmp_path,
         mode="free",
         step_period_s=0.05,
