@@ -28,7 +28,7 @@ ROBOTS = 4
 
 
 def sweepteam_run(out: Path, *flags: str) -> list[str]:
-    # free mode at 10 steps/s: half a minute of moving, so a kill after the joins lands mid-run
+    # free mode at 20 steps/s: ~10 s of moving, so a kill right after the joins lands mid-run
     return [
         sys.executable,
         "-m",
@@ -41,7 +41,7 @@ def sweepteam_run(out: Path, *flags: str) -> list[str]:
         "--mode",
         "free",
         "--step-period",
-        "0.1",
+        "0.05",
         "--out",
         str(out),
         "--quiet",
