@@ -26,7 +26,7 @@ from agents.protocol import RobotProtocol
 from deploy.scenario import build_scenario
 from sim_world import scheduler as scheduler_module
 from sim_world.map_files import parse_ascii_map
-from sim_world.maps import GridMap, largest_component_mask, reachable_mask
+from sim_world.maps import GridMap, largest_component_mask, random_starts, reachable_mask
 from sim_world.simulator import SimOptions, SimOutcome, simulate
 
 Cell = tuple[int, int]
@@ -597,9 +597,26 @@ def test_a_dead_robots_stale_cell_does_not_block_the_survivor_standing_on_it() -
     assert int(monitor.reachable().sum()) == 5
 
 
+MAZE_CORNER = "maze corner"
+
+
+def _maze_corner(side: int = 129) -> GridMap:
+    """The top-left `side` x `side` cells of the maze, their largest connected part: its 3-cell
+    corridors and dead ends at a tenth of its floor (the whole maze takes ~25 s to simulate)."""
+    from sim_world.maps import load_map
+
+    free = largest_component_mask(load_map("maze").free[:side, :side])
+    return GridMap(name=f"maze{side}", free=free, source="test")
+
+
 @pytest.mark.parametrize(
     ("map_name", "robots", "strategy"),
-    [("fig6", 4, "paper"), ("office", 6, "paper"), ("cave", 8, "improved"), ("maze", 3, "greedy")],
+    [
+        ("fig6", 4, "paper"),
+        ("office", 6, "paper"),
+        ("cave", 8, "improved"),
+        (MAZE_CORNER, 3, "greedy"),
+    ],
 )
 def test_every_robot_settles_each_tick_as_the_world_does(
     map_name: str, robots: int, strategy: str
@@ -620,11 +637,14 @@ def test_every_robot_settles_each_tick_as_the_world_does(
         calls.setdefault(next(iter(proposals.values())).tick, []).append(key)
         return out
 
-    scenario = build_scenario(map_name, robots=robots, placement="random", seed=3)
+    if map_name == MAZE_CORNER:
+        grid_map = _maze_corner()
+        starts = random_starts(grid_map.free, robots, np.random.default_rng(3))
+    else:
+        scenario = build_scenario(map_name, robots=robots, placement="random", seed=3)
+        grid_map, starts = scenario.grid_map, list(scenario.starts)
     with mock.patch.object(lockstep_module, "settle_tick", recording):
-        outcome = simulate(
-            scenario.grid_map, list(scenario.starts), SimOptions(seed=3, strategy=strategy)
-        )
+        outcome = simulate(grid_map, starts, SimOptions(seed=3, strategy=strategy))
     assert outcome.complete and outcome.result["collisions"] == 0
     assert len(calls) == outcome.result["ticks"]
     for tick, settled in calls.items():
