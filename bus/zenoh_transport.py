@@ -41,6 +41,7 @@ import inspect
 import itertools
 import json
 import logging
+import threading
 from collections.abc import Awaitable, Mapping, Sequence
 from pathlib import Path
 from threading import get_ident
@@ -498,7 +499,7 @@ def _direct(callback: Any, drop: Any = None) -> zenoh.handlers.Callback:
     """
 
     def run(arg: Any) -> None:
-        if get_ident() not in _kept_threads:
+        if get_ident() not in _seen_threads and len(_seen_threads) < _MAX_SEEN_THREADS:
             _keep_thread_state()
         callback(arg)
 
@@ -507,17 +508,25 @@ def _direct(callback: Any, drop: Any = None) -> zenoh.handlers.Callback:
 
 # Zenoh's threads are not Python's: each callback makes and frees a Python thread state (and
 # its frame stack, an mmap) unless the thread holds one. We make each one hold its own, once.
+# A callback may also run on a thread of ours (a session delivering to itself): not those.
+_seen_threads: set[int] = set()
 _kept_threads: set[int] = set()
-_MAX_KEPT_THREADS = 64  # past this (threads that come and go), states are made per call again
+_MAX_SEEN_THREADS = 256  # past this (threads that come and go), nothing more is kept
+_MAX_KEPT_THREADS = 64
 
 
 def _keep_thread_state() -> None:
-    """Called with the GIL held on a Zenoh thread: one more PyGILState_Ensure that is never
-    released, so the thread state outlives each callback (pyo3's own Ensure/Release pair then
-    only takes and drops the GIL)."""
-    if len(_kept_threads) < _MAX_KEPT_THREADS:
-        _kept_threads.add(get_ident())
-        ctypes.pythonapi.PyGILState_Ensure()
+    """Called with the GIL held, on the first callback a thread runs: if it is one of Zenoh's
+    threads, one more PyGILState_Ensure that is never released, so that its thread state
+    outlives each callback (pyo3's own Ensure/Release pair then only takes and drops the GIL)."""
+    ident = get_ident()
+    _seen_threads.add(ident)
+    if len(_kept_threads) >= _MAX_KEPT_THREADS:
+        return
+    if any(t.ident == ident for t in threading.enumerate()):
+        return  # a Python thread (the loop's, a worker's): Python manages its state
+    _kept_threads.add(ident)
+    ctypes.pythonapi.PyGILState_Ensure()
 
 
 def _attached(attachment: zenoh.ZBytes | None) -> str:

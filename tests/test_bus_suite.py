@@ -525,6 +525,12 @@ async def test_zenoh_threads_keep_one_thread_state(zenoh_router: str, keys: KeyS
     try:
         got: list[bytes] = []
         b.subscribe(keys.pose(1), lambda key, payload: got.append(payload))
+        # a session delivering to itself may run the callback on a thread of ours
+        mine: list[bytes] = []
+        a.subscribe(keys.pose(2), lambda key, payload: mine.append(payload))
+        await eventually(
+            lambda: bool(mine), poke=lambda: a.publish(keys.pose(2), b"me"), what="to itself"
+        )
 
         async def burst() -> None:
             for i in range(50):
@@ -532,7 +538,7 @@ async def test_zenoh_threads_keep_one_thread_state(zenoh_router: str, keys: KeyS
 
         await eventually(lambda: len(got) >= 50, poke=burst, what="a burst")
         kept = set(zenoh_transport._kept_threads)
-        assert kept and threading.get_ident() not in kept
+        assert kept and not kept & {t.ident for t in threading.enumerate()}
         await burst()
         await eventually(lambda: len(got) >= 100, poke=burst, what="another burst")
         assert len(zenoh_transport._kept_threads) <= zenoh_transport._MAX_KEPT_THREADS
