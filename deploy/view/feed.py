@@ -187,12 +187,15 @@ class LiveFeed:
         ]
 
     async def _poll_model(self, stop: asyncio.Event) -> None:
-        """The monitor's model a few times a second while a page is open (cells covered before
-        we came, sensed obstacles); the world's log keeps the rest up to date meanwhile."""
+        """The monitor's model once on start and then a few times a second while a page is open
+        (cells covered before we came, sensed obstacles); the world's log keeps the rest up to
+        date meanwhile."""
         assert self.core is not None
+        caught_up = False  # once on start, page or not: the cells covered before we came
         while not stop.is_set():
-            if not self._final.is_set():
+            if caught_up and not self._final.is_set():
                 await _first(self._watched, self._final)
+            caught_up = True
             model = await fetch_model(
                 self.transport, self.keys.monitor_model(), VIEWER_ID, timeout_s=1.0,
                 drops=self.drops,
