@@ -305,7 +305,9 @@ async def _supervise(transport: Transport, body: Awaitable[int], stop: asyncio.E
         if errors in done:
             errors.result()  # raises the handler's exception
         if work not in done:  # a signal: give the body a moment to finish cleanly
-            done, _ = await asyncio.wait({work, errors}, timeout=CLOSE_TIMEOUT_S)
+            done, _ = await asyncio.wait(
+                {work, errors}, timeout=CLOSE_TIMEOUT_S, return_when=asyncio.FIRST_COMPLETED
+            )
             if errors in done:
                 errors.result()
             if work not in done:

@@ -96,6 +96,21 @@ async def test_a_body_that_stops_on_the_signal_exits_with_its_code() -> None:
     assert await _supervised(body) == 3
 
 
+async def test_a_body_that_finishes_after_the_signal_ends_the_wait_at_once(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # The grace after a signal is an upper bound: the process stops when its body is done,
+    # not when the grace runs out (every process of a team used to linger for the whole grace).
+    monkeypatch.setattr("bus.process.CLOSE_TIMEOUT_S", 600.0)
+
+    async def body(_transport, stop: asyncio.Event) -> int:
+        stop.set()
+        await asyncio.sleep(0.01)  # the goodbye, after the signal
+        return 4
+
+    assert await asyncio.wait_for(_supervised(body), 30) == 4
+
+
 def test_an_internal_error_is_one_line_with_where_it_happened() -> None:
     from bus.process import describe_bug
 
