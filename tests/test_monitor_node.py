@@ -52,10 +52,13 @@ def _done() -> Status:
     )
 
 
-async def _started(tmp_path: Path) -> tuple[InProcBus, KeySpace, MonitorNode, asyncio.Task[int]]:
+async def _started(
+    tmp_path: Path, **options: object
+) -> tuple[InProcBus, KeySpace, MonitorNode, asyncio.Task[int]]:
     bus, keys = InProcBus(), KeySpace("t")
     serve_messages(bus.join(), keys.world_info(), lambda _k, _m: _info(), drops=DropCounter("w"))
-    node = MonitorNode(bus.join(), keys, MonitorOptions(out_dir=tmp_path, quiet=True))
+    opts = MonitorOptions(out_dir=tmp_path, quiet=True, **options)  # type: ignore[arg-type]
+    node = MonitorNode(bus.join(), keys, opts)
     run = asyncio.create_task(node.run(asyncio.Event()))
     for _ in range(500):  # the machine may be busy
         if node.core.phase is Phase.WATCHING:
@@ -66,7 +69,9 @@ async def _started(tmp_path: Path) -> tuple[InProcBus, KeySpace, MonitorNode, as
 
 
 async def test_a_verdict_writes_the_files_then_publishes_the_run_result(tmp_path: Path) -> None:
-    bus, keys, node, run = await _started(tmp_path)
+    # one robot done on a floor it cannot have covered: "finished" once its word has held
+    # done_grace_s (10 s by default; the grace itself is test_monitor_core's)
+    bus, keys, node, run = await _started(tmp_path, done_grace_s=0.5)
     robot = bus.join()
     heard: list[RunResult] = []
 
