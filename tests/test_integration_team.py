@@ -26,7 +26,7 @@ import pytest
 from bus.codec import MAX_PAYLOAD_BYTES, encode
 from bus.keys import KeySpace
 from bus.schemas import Pose, Status
-from deploy.launcher import RunOutcome, Team, launch_team
+from deploy.launcher import RunOutcome, Team, TeamConfig, launch_team
 from deploy.scenario import build_scenario
 from sim_world.simulator import SimOptions, simulate, write_outputs
 
@@ -212,18 +212,30 @@ async def test_lockstep_over_zenoh_gives_the_simulation_paths(tmp_path: Path, ch
 
 @pytest.mark.timeout(120)
 async def test_scrambled_start_order_still_covers(tmp_path: Path) -> None:
-    """Robots first, router last, each role 3 s after the previous one: every client waits for
-    the router (bounded, and said in its log), robots wait for the world, the world for the
-    monitor; the team still finishes."""
-    async with launch_team(
-        map="fig6",
-        robots=FIG6_ROBOTS,
-        out=tmp_path,
+    """Robots first, then the monitor, then the world, a second apart, and the router last, once
+    a client has said that it waits for it: every client waits for the router (bounded, and
+    said in its log), robots wait for the world, the world for the monitor; the team still
+    finishes."""
+    config = TeamConfig(
+        scenario=build_scenario("fig6", robots=FIG6_ROBOTS, placement="corners", seed=0),
+        out_dir=tmp_path,
         namespace=unique_namespace(),
         timeout_s=100,
-        order=["robot", "monitor", "world", "router"],
-        start_gap_s=3.0,
-    ) as team:
+    )
+    team = Team(config)
+    try:
+        plan = team.planned()
+        for i, role in enumerate(("robot", "monitor", "world")):
+            if i:
+                await asyncio.sleep(1.0)
+            for info in (p for p in plan if p.role == role):
+                team.spawn(info)
+        # the router only once a client has tried to reach it and said so (60 s at most)
+        for _ in range(1200):
+            if any("waiting for the router" in p.log_path.read_text() for p in team.processes):
+                break
+            await asyncio.sleep(0.05)
+        await team.start(order=["router"])
         assert [p.role for p in team.processes] == [
             "robot",
             "robot",
@@ -234,11 +246,12 @@ async def test_scrambled_start_order_still_covers(tmp_path: Path) -> None:
             "router",
         ]
         outcome = await team.wait_done(timeout_s=100)
+    finally:
+        await team.close()
     assert_team_done(outcome)
     logs = {p.log_path.name: p.log_path.read_text() for p in team.processes}
-    # the robots started 9 s before the router listened (the monitor 6 s): under load a
-    # process may spend that long importing, but not all of them, and those that tried first
-    # must have said they were waiting, with the bound of the wait
+    # the router started only after a client had said it was waiting; those that tried before
+    # it listened must have said so, with the bound of the wait
     waited = [name for name, text in logs.items() if "waiting for the router" in text]
     assert waited, logs
     assert all("giving up after" in logs[name] for name in waited)
