@@ -6,7 +6,9 @@ for the module, issued once); every scenario must leave the team as if nothing h
 each of the attacker's messages denied at the router or counted as not believed. Without
 security, the two scenarios whose forgeries claim success (a forged verdict, a faked coverage)
 must not get it: result.json is what the world's moves bear out and `sweepteam check` fails
-the claim. fig5 with two robots, one short run per scenario, no baseline run (a fixed window).
+the claim. fig5 with two robots, one short run per scenario, no baseline run (a fixed window);
+the one free-mode scenario on a smaller room (free mode moves at the step period, not as fast
+as the team can tick).
 """
 
 from __future__ import annotations
@@ -24,6 +26,27 @@ ROBOTS = 2
 ADVERSARIES = [n for n, s in SCENARIOS.items() if s.attacker is not None and s.router_trace]
 # what a fig5 x2 lockstep baseline measures: its first tick to its last move, in seconds
 BASELINE = {"active_s": 1.5, "makespan": 600}
+# A 16x24 room of 294 free cells for the free-mode scenario: two robots cover it in ~8 s at
+# 20 steps/s (fig5: ~18 s), well past the attack's 3 s from its fault time; what is checked
+# is what the world and the robots make of the attacker's moves, not the floor.
+ROOM = """\
+########################
+#......................#
+#......................#
+#......................#
+#.......####...........#
+#.......####...........#
+#......................#
+#......................#
+#...............###....#
+#...............###....#
+#......................#
+#......................#
+#......................#
+#......................#
+#......................#
+########################
+"""
 
 
 @pytest.fixture(scope="module")
@@ -33,9 +56,9 @@ def pki(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
-def _settings(out: Path, pki: Path | None) -> Settings:
+def _settings(out: Path, pki: Path | None, map_name: str = "fig5") -> Settings:
     return Settings(
-        map_name="fig5",
+        map_name=map_name,
         robots=ROBOTS,
         placement="corners",
         seeds=1,
@@ -47,7 +70,12 @@ def _settings(out: Path, pki: Path | None) -> Settings:
 
 
 async def _run(name: str, security: str, tmp_path: Path, pki: Path) -> Row:
-    settings = _settings(tmp_path, pki if security == "mtls" else None)
+    map_name = "fig5"
+    if SCENARIOS[name].team_mode == "free":
+        room = tmp_path / "room.txt"
+        room.write_text(ROOM)
+        map_name = str(room)
+    settings = _settings(tmp_path, pki if security == "mtls" else None, map_name)
     row, _ = await run_one(SCENARIOS[name], 0, settings, BASELINE, security=security)
     return row
 
