@@ -18,7 +18,10 @@ import subprocess
 import sys
 import time
 import uuid
+from collections.abc import Coroutine
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, TypeVar
 
 import msgpack  # the garbage below is crafted by hand, past the codec
 import pytest
@@ -38,6 +41,16 @@ WIRE = ROOT / "docs" / "wire.md"
 WATCH_POSITIONS = ROOT / "deploy" / "examples" / "watch_positions.py"
 FIG6_ROBOTS = 4
 Move = tuple[int, tuple[int, ...], tuple[int, ...]]  # (tick, src, dst)
+T = TypeVar("T")
+
+
+@dataclass(frozen=True)
+class WatchedRun:
+    """A team's outcome, and what watch_positions.py printed (stdout lines, stderr) meanwhile."""
+
+    outcome: RunOutcome
+    lines: list[str]
+    err: bytes
 
 
 def unique_namespace() -> str:
@@ -88,23 +101,50 @@ def is_alive(pid: int) -> bool:
 # --- whole missions ---------------------------------------------------------------------------
 
 
-@pytest.mark.timeout(90)
-@pytest.mark.parametrize(
-    ("mode", "step_period_s"), [("lockstep", 0.05), ("free", 0.05)], ids=["lockstep", "free"]
-)
-async def test_four_robots_cover_fig6(tmp_path: Path, mode: str, step_period_s: float) -> None:
+async def cover_fig6(out: Path, mode: str, step_period_s: float, *, watch: bool) -> WatchedRun:
+    """Four robots on fig6 at the default deadlines over TCP; with `watch`, docs/wire.md's
+    observer (watch_positions.py) follows them until it has seen every robot and 40 lines."""
     async with launch_team(
         map="fig6",
         robots=FIG6_ROBOTS,
         mode=mode,
         step_period_s=step_period_s,
-        out=tmp_path,
+        out=out,
         namespace=unique_namespace(),
         timeout_s=75,
     ) as team:
+        lines, err = await watch_positions(team, FIG6_ROBOTS, min_lines=40) if watch else ([], b"")
         outcome = await team.wait_done(timeout_s=80)
-    assert_team_done(outcome)
-    assert outcome.result["mode"] == mode
+    return WatchedRun(outcome, lines, err)
+
+
+def run_on_a_loop_of_its_own(coro: Coroutine[Any, Any, T]) -> T:
+    """`coro` on a new event loop (not set as the thread's: pytest-asyncio keeps its own)."""
+    with asyncio.Runner(loop_factory=asyncio.new_event_loop) as runner:
+        return runner.run(coro)
+
+
+@pytest.fixture(scope="module")
+def lockstep_fig6(tmp_path_factory: pytest.TempPathFactory) -> WatchedRun:
+    """One lockstep team on fig6, watched while it runs: the tests that only read what it did
+    share it (a team over Zenoh takes seconds to start)."""
+    out = tmp_path_factory.mktemp("lockstep-fig6")
+    return run_on_a_loop_of_its_own(cover_fig6(out, "lockstep", 0.05, watch=True))
+
+
+@pytest.mark.timeout(90)
+@pytest.mark.parametrize(
+    ("mode", "step_period_s"), [("lockstep", 0.05), ("free", 0.05)], ids=["lockstep", "free"]
+)
+def test_four_robots_cover_fig6(
+    request: pytest.FixtureRequest, tmp_path: Path, mode: str, step_period_s: float
+) -> None:
+    if mode == "lockstep":  # the watched team (module fixture) ran with these very settings
+        run: WatchedRun = request.getfixturevalue("lockstep_fig6")
+    else:
+        run = run_on_a_loop_of_its_own(cover_fig6(tmp_path, mode, step_period_s, watch=False))
+    assert_team_done(run.outcome)
+    assert run.outcome.result["mode"] == mode
 
 
 @pytest.mark.timeout(90)
@@ -540,17 +580,11 @@ async def watch_positions(team, robots: int, *, min_lines: int = 0) -> tuple[lis
 
 
 @pytest.mark.timeout(90)
-async def test_watch_positions_example_prints_a_running_teams_positions(tmp_path: Path) -> None:
+def test_watch_positions_example_prints_a_running_teams_positions(
+    lockstep_fig6: WatchedRun,
+) -> None:
     grid = build_scenario("fig6", robots=FIG6_ROBOTS).grid_map.free
-    async with launch_team(
-        map="fig6",
-        robots=FIG6_ROBOTS,
-        out=tmp_path,
-        namespace=unique_namespace(),
-        timeout_s=75,
-    ) as team:
-        lines, err = await watch_positions(team, FIG6_ROBOTS, min_lines=40)
-        outcome = await team.wait_done(timeout_s=80)
+    lines, err, outcome = lockstep_fig6.lines, lockstep_fig6.err, lockstep_fig6.outcome
     assert b"Traceback" not in err, err.decode()
     assert lines, "watch_positions.py printed nothing"
     seen = {int(m.group(2)) for line in lines if (m := POSITION_LINE.match(line))}
