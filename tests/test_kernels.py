@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from agents.core import _grid_kernels, _theta_kernels, kernels
+from agents.core.grid import CoverageModel
 from deploy.kernels_build import build
 
 
@@ -83,6 +84,19 @@ def test_grid_kernels_give_the_same_answers(compiled) -> None:
         ]
         assert counts[0] == counts[1]
         assert labels[0].tolist() == labels[1].tolist()
+        cells = rng.integers(-1, max(rows, cols) + 1, 2 * int(rng.integers(0, 40)))
+        obstacles = rng.integers(-1, max(rows, cols) + 1, 2 * int(rng.integers(0, 20)))
+        outcomes = []
+        for kernel in (compiled.mark_many_kernel, _grid_kernels.mark_many_kernel):
+            model = CoverageModel((rows, cols))
+            joined = np.zeros(len(cells) // 2, np.int64)
+            changed = np.zeros((len(cells) + len(obstacles)) // 2, np.int64)
+            counts_ = kernel(
+                *model._flat, model._front_view, rows, cols, cells, obstacles, joined, changed
+            )
+            outcomes.append((counts_, model.padded.tolist(), model._front_view.tolist(),
+                             joined.tolist(), changed.tolist()))  # fmt: skip
+        assert outcomes[0] == outcomes[1]
 
 
 def _robot_imports(env_extra: dict[str, str]) -> str:

@@ -93,6 +93,36 @@ def test_mark_many_is_the_model_of_one_peer_at_a_time(
         check(bulk, rule)  # its frontier, mask, count and corners are a scan's
 
 
+@settings(max_examples=200, deadline=None)
+@given(
+    ticks=st.lists(
+        st.tuples(
+            st.lists(st.tuples(st.integers(-2, 13), st.integers(-2, 13)), min_size=16, max_size=60),
+            st.lists(st.tuples(st.integers(-2, 13), st.integers(-2, 13)), max_size=20),
+        ),
+        max_size=5,
+    ),
+    shape=st.tuples(st.integers(1, 12), st.integers(1, 12)),
+)
+def test_the_compiled_mark_many_is_the_loop(ticks: list, shape: tuple[int, int]) -> None:
+    """A large tick (the compiled kernel's case) gives the model, its frontier, its count, its
+    version and its log of changed cells of marking the cells one by one."""
+    bulk, one = CoverageModel(shape), CoverageModel(shape)
+    for cells, obstacles in ticks:
+        bulk.mark_many(cells, obstacles)
+        for cell in cells:
+            one.mark_covered(cell)
+        for cell in obstacles:
+            one.mark_obstacle(cell)
+        assert np.array_equal(bulk.grid, one.grid)
+        assert np.array_equal(bulk.padded, one.padded)
+        assert np.array_equal(bulk.covered, one.covered)
+        assert bulk.covered_count() == one.covered_count()
+        assert bulk.version == one.version
+        assert bulk.frontier_indices().tolist() == one.frontier_indices().tolist()
+        assert bulk.take_changed() == one.take_changed()
+
+
 def check(model: CoverageModel, rule: str) -> None:
     cols = model.shape[1]
     grid = model.grid.copy()

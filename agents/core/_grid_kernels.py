@@ -129,3 +129,72 @@ def label_kernel(uncovered: np.ndarray, labels: np.ndarray, stack: np.ndarray) -
                         top += 1
         count += 1
     return count
+
+
+@njit(cache=True, nogil=True)
+def _lost_uncovered(pad: np.ndarray, front: np.ndarray, i: int, j: int, w: int, cols: int) -> bool:
+    """grid.py's `CoverageModel._lost_uncovered`: covered 4-neighbours of flat cell `i` (padded
+    `j`) that had no other uncovered 4-neighbour leave the frontier; True if any left."""
+    left = False
+    for n, k in ((i + 1, j + 1), (i - cols, j - w), (i - 1, j - 1), (i + cols, j + w)):
+        if pad[k] == 1 and pad[k + 1] and pad[k - w] and pad[k - 1] and pad[k + w]:
+            front[n] = 0
+            left = True
+    return left
+
+
+@njit(cache=True, nogil=True)
+def mark_many_kernel(
+    state: np.ndarray,
+    pad: np.ndarray,
+    covered: np.ndarray,
+    front: np.ndarray,
+    rows: int,
+    cols: int,
+    cells: np.ndarray,
+    obstacles: np.ndarray,
+    joined: np.ndarray,
+    changed: np.ndarray,
+) -> tuple[int, int, int, bool]:
+    """grid.py's `CoverageModel.mark_many` on its flat byte arrays: `cells` and `obstacles` are
+    (row, col) pairs laid flat. Writes the cells that joined the frontier and the cells that
+    changed into `joined` and `changed`; returns (newly covered, joined, changed, any left)."""
+    w = cols + 2
+    new = n_joined = n_changed = 0
+    left = False
+    for k in range(0, cells.shape[0] - 1, 2):
+        r, c = cells[k], cells[k + 1]
+        if r < 0 or r >= rows or c < 0 or c >= cols:
+            continue
+        i = r * cols + c
+        was = state[i]
+        if was == 1:
+            continue
+        state[i] = 1
+        covered[i] = 1
+        new += 1
+        changed[n_changed] = i
+        n_changed += 1
+        j = i + 2 * r + w + 1
+        pad[j] = 1
+        if not (pad[j + 1] and pad[j - w] and pad[j - 1] and pad[j + w]):
+            front[i] = 1
+            joined[n_joined] = i
+            n_joined += 1
+        if was == 0 and _lost_uncovered(pad, front, i, j, w, cols):
+            left = True
+    for k in range(0, obstacles.shape[0] - 1, 2):
+        r, c = obstacles[k], obstacles[k + 1]
+        if r < 0 or r >= rows or c < 0 or c >= cols:
+            continue
+        i = r * cols + c
+        if state[i] != 0:
+            continue
+        state[i] = 2
+        changed[n_changed] = i
+        n_changed += 1
+        j = i + 2 * r + w + 1
+        pad[j] = 2
+        if _lost_uncovered(pad, front, i, j, w, cols):
+            left = True
+    return new, n_joined, n_changed, left

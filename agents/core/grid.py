@@ -30,6 +30,9 @@ NORTH, SOUTH, EAST, WEST = (-1, 0), (1, 0), (0, 1), (0, -1)
 BOUSTROPHEDON_PRIORITY: tuple[Cell, ...] = (NORTH, SOUTH, EAST, WEST)
 FOUR_OFFSETS: tuple[Cell, ...] = (EAST, NORTH, WEST, SOUTH)
 
+_KERNEL_CELLS = 16  # from this many cells on, `mark_many` runs the compiled kernel
+_kernels = None  # agents.core.kernels, imported on first use (it loads compiled code)
+
 # Cell states of the coverage model (unknown and known-free cells are both "uncovered").
 UNCOVERED_STATE, COVERED_STATE, OBSTACLE_STATE = 0, 1, 2
 
@@ -75,6 +78,10 @@ class CoverageModel:
         self.padded = np.frombuffer(self._pad, dtype=np.uint8).reshape(pad.shape)
         self._covered = bytearray(self._rows * self._cols)  # 1 where covered
         self._covered_view = np.frombuffer(self._covered, dtype=np.bool_).reshape(self.shape)
+        # flat uint8 views of the byte arrays, for the compiled `mark_many`
+        self._flat = tuple(
+            np.frombuffer(b, dtype=np.uint8) for b in (self._state, self._pad, self._covered)
+        )
         self._count = 0
         # The frontier: a membership byte per cell, and its sorted flat indices (r * cols + c) as
         # of the last query plus the cells that joined since (some may have left again).
@@ -209,13 +216,50 @@ class CoverageModel:
 
     def mark_many(self, covered: list[Cell], obstacles: list[Cell]) -> None:
         """`mark_covered` of every cell of `covered`, then `mark_obstacle` of every cell of
-        `obstacles`: the same model as any interleaving (a covered cell stays covered)."""
+        `obstacles`: the same model as any interleaving (a covered cell stays covered).
+
+        Many cells at once (a tick of a large team) go through a compiled kernel that does
+        the same; a few are cheaper in Python than the conversion to arrays."""
+        if len(covered) + len(obstacles) >= _KERNEL_CELLS:
+            try:
+                cells = np.array(covered, dtype=np.int64).reshape(-1)
+                more = np.array(obstacles, dtype=np.int64).reshape(-1)
+            except OverflowError:  # a cell far outside any grid: the loop ignores it alike
+                pass
+            else:
+                self._mark_arrays(cells, more)
+                return
         mark = self.mark_covered
         for cell in covered:
             mark(cell)
         mark = self.mark_obstacle
         for cell in obstacles:
             mark(cell)
+
+    def _mark_arrays(self, cells: np.ndarray, obstacles: np.ndarray) -> None:
+        global _kernels
+        if _kernels is None:
+            from agents.core import kernels as _kernels
+        state, pad, covered = self._flat
+        joined = np.empty(len(cells) // 2, dtype=np.int64)
+        changed = np.empty(len(cells) // 2 + len(obstacles) // 2, dtype=np.int64)
+        new, n_joined, n_changed, left = _kernels.mark_many_kernel(
+            state, pad, covered, self._front_view, self._rows, self._cols, cells, obstacles,
+            joined, changed,
+        )  # fmt: skip
+        if not n_changed:
+            return
+        self._count += new
+        self.version += n_changed
+        if n_joined:
+            self._front_joined.extend(joined[:n_joined].tolist())
+        if left:
+            self._front_left = True
+        log = self._changed
+        if log is not None:
+            log.extend(changed[:n_changed].tolist())
+            if len(log) > self._changed_cap:
+                self._changed = None
 
     def mark_obstacle(self, cell: Cell) -> bool:
         r, c = cell

@@ -42,6 +42,12 @@ SIGNATURES: dict[str, tuple[str, str, str]] = {
     ),
     "cut_kernel": ("_grid_kernels", "cut_kernel", "b1(u1[:, ::1], i8, i8, i8, i8)"),
     "label_kernel": ("_grid_kernels", "label_kernel", "i8(b1[:, ::1], i8[::1], i8[::1])"),
+    "mark_many_kernel": (
+        "_grid_kernels",
+        "mark_many_kernel",
+        "Tuple((i8, i8, i8, b1))(u1[::1], u1[::1], u1[::1], u1[::1], i8, i8, i8[::1], i8[::1],"
+        " i8[::1], i8[::1])",
+    ),
 }
 _SOURCES = ("_theta_kernels.py", "_grid_kernels.py")
 
