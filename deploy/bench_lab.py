@@ -27,8 +27,9 @@ from pathlib import Path
 from deploy.bench_security import team_cpu_s
 from deploy.lab import LabTeam
 from deploy.lab_net import lab_network
-from deploy.launcher import Team, TeamConfig
+from deploy.launcher import Team
 from deploy.scenario import build_scenario
+from deploy.team_config import TeamConfig
 from sim_world.simulator import SimOptions, simulate
 
 

@@ -21,8 +21,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from deploy.launcher import Team, TeamConfig, launch_team
+from deploy.launcher import Team, launch_team
 from deploy.scenario import build_scenario
+from deploy.team_config import TeamConfig
 
 
 def team_cpu_s(pids: list[int]) -> float:

@@ -357,8 +357,9 @@ def _zone_cells(args: argparse.Namespace) -> int:
 def _cmd_run(args: argparse.Namespace) -> int:
     import asyncio
 
-    from deploy.launcher import Team, TeamConfig
+    from deploy.launcher import Team
     from deploy.supervisor import RestartPolicy
+    from deploy.team_config import TeamConfig
 
     scenario = _scenario(args)
     if args.step_period <= 0 or args.timeout <= 0 or not args.join_timeout > 0:
@@ -399,8 +400,8 @@ def _cmd_lab(args: argparse.Namespace) -> int:
 
     from deploy.lab import LabTeam, parse_partition, parse_placement, parse_slow
     from deploy.lab_net import MAX_HOSTS, lab_network
-    from deploy.launcher import TeamConfig
     from deploy.supervisor import RestartPolicy
+    from deploy.team_config import TeamConfig
 
     scenario = _scenario(args)
     if not 1 <= args.hosts <= MAX_HOSTS:

@@ -37,7 +37,8 @@ from bus.codec import DropCounter
 from bus.schemas import Tick
 from deploy.errors import ConfigError
 from deploy.lab_net import LabNetwork, host_name
-from deploy.launcher import ProcessInfo, Team, TeamConfig
+from deploy.launcher import ProcessInfo, Team
+from deploy.team_config import TeamConfig
 
 __all__ = [
     "LabTeam",

@@ -29,8 +29,9 @@ import pytest
 from bus.codec import MAX_PAYLOAD_BYTES, encode
 from bus.keys import KeySpace
 from bus.schemas import Pose, Status
-from deploy.launcher import RunOutcome, Team, TeamConfig, launch_team
+from deploy.launcher import RunOutcome, Team, launch_team
 from deploy.scenario import build_scenario
+from deploy.team_config import TeamConfig
 from sim_world.simulator import SimOptions, simulate, write_outputs
 
 pytestmark = pytest.mark.integration

@@ -16,9 +16,10 @@ from pathlib import Path
 import pytest
 
 from deploy.checker import check_run
-from deploy.launcher import Team, TeamConfig
+from deploy.launcher import Team
 from deploy.scenario import build_scenario
 from deploy.supervisor import RestartPolicy
+from deploy.team_config import TeamConfig
 
 pytestmark = pytest.mark.integration
 

@@ -89,8 +89,9 @@ def test_the_launcher_and_the_cli_take_the_roles_defaults() -> None:
     """The team's flags come back from the roles' options: no default is restated."""
     from agents.options import RobotOptions
     from deploy.cli import build_parser
-    from deploy.launcher import Team, TeamConfig
+    from deploy.launcher import Team
     from deploy.scenario import build_scenario
+    from deploy.team_config import TeamConfig
     from sim_world.world_core import WorldOptions
 
     config = TeamConfig(scenario=build_scenario("fig5", robots=2), out_dir=Path("/nonexistent"))

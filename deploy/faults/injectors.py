@@ -31,9 +31,10 @@ from deploy.faults.timing import (
     PAUSE_SHORT_S,
     RESTART_DOWN_S,
 )
-from deploy.launcher import ProcessInfo, TeamConfig
+from deploy.launcher import ProcessInfo
 from deploy.scenario import ScenarioError
 from deploy.supervisor import RestartPolicy
+from deploy.team_config import TeamConfig
 
 __all__ = [
     "chaos_for_all",

@@ -15,7 +15,8 @@ import numpy as np
 from deploy.fault_proxy import FaultProxy
 from deploy.faults.observer import Observer
 from deploy.faults.timing import FAULT_WINDOW
-from deploy.launcher import Team, TeamConfig
+from deploy.launcher import Team
+from deploy.team_config import TeamConfig
 
 __all__ = [
     "Checks",

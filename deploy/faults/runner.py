@@ -37,8 +37,9 @@ from deploy.faults.observer import Observer
 from deploy.faults.report import row_summary
 from deploy.faults.scenarios import SCENARIOS, select_scenarios
 from deploy.faults.timing import DEFAULT_ACTIVE_S, PAUSE_LONG_S
-from deploy.launcher import Team, TeamConfig
+from deploy.launcher import Team
 from deploy.scenario import ScenarioError, build_scenario
+from deploy.team_config import TeamConfig
 
 __all__ = ["run_faults", "run_one"]
 
