@@ -23,7 +23,7 @@ The clock's phases and their transitions are `WorldPhase` and `TRANSITIONS`.
 from __future__ import annotations
 
 import logging
-from collections import Counter, deque
+from collections import Counter
 
 from agents.core.grid import Cell, RobotId
 from agents.core.priority import settle_tick
@@ -51,6 +51,8 @@ from bus.schemas import (
 )
 from sim_world.maps import GridMap
 from sim_world.world import World
+from sim_world.world_admission import Admission
+from sim_world.world_moves_log import MovesLog
 from sim_world.world_near import NearExchange
 from sim_world.world_options import (
     FREE,
@@ -68,7 +70,6 @@ __all__ = [
     "MAX_LOCKSTEP_TEAM",
     "MAX_REASON",
     "MAX_ROBOT_ID",
-    "OFF_ROSTER",
     "TRANSITIONS",
     "WorldCore",
     "WorldOptions",
@@ -79,9 +80,6 @@ __all__ = [
 
 log = logging.getLogger("sweepteam.world")
 
-OFF_ROSTER = "off_roster"  # a sense or move for a robot id the world does not enroll
-NOT_ITS_SESSION = "not_its_session"  # a sense or move for a robot another session placed
-LOG_HISTORY = 4096  # ticks of `worldlog` kept for a monitor that missed some
 # Every Tick carries the outcome of each robot's move (at most ~260 bytes, reasons cut to
 # MAX_REASON characters): this many fit within the codec's 64 KiB cap.
 MAX_LOCKSTEP_TEAM = 200
@@ -113,8 +111,9 @@ class WorldCore:
         self.world = World(grid_map.free, {}, lockstep=self.lockstep)
         near = self.lockstep and options.exchange == "near"  # the near exchange's hook
         self.near = NearExchange(options.zone_cells) if near else None
-        self.roster = roster_of(options)  # None: any id may join
         self.dropped: Counter[str] = Counter()  # requests refused and messages not believed
+        # the roster, and the session that placed each robot (only it may move the robot)
+        self.admission = Admission(roster_of(options), self.dropped)
         self.inc = inc  # a restarted world's ticks are told apart by it
         self.phase = WorldPhase.JOINING if self.lockstep else WorldPhase.FREE
         self.tick = 0
@@ -130,11 +129,7 @@ class WorldCore:
         self._proposals: dict[RobotId, Reserve] = {}
         self._waiting: set[RobotId] = set()
         self._moved: dict[RobotId, MoveReply] = {}
-        # this tick's log, and the logs kept for `logreq`
-        self._moves: list[tuple[int, int, int, int, int]] = []
-        self._refused: list[tuple[int, int, int, int, int]] = []
-        self._reasons: list[str] = []
-        self._logged: deque[WorldLog] = deque(maxlen=LOG_HISTORY)
+        self.moves_log = MovesLog()  # this tick's moves, and the logs kept for `logreq`
         # the clock (all in the `now` values passed in)
         self._created = self._join_started = self._last_join = self._last_report = now
         self._clock_start = now
@@ -146,9 +141,6 @@ class WorldCore:
         self._monitor_seen = False  # latched: a monitor's liveliness token appeared once
         self._monitor_wait_reported = False
         self._told_ticks: dict[RobotId, int] = {}  # a restarted world: the robots' last ticks
-        # the session (its querier id, `bus.transport.QUERIER`) that placed each robot: only it
-        # may move the robot, until that session's liveliness token goes
-        self._sessions: dict[RobotId, str] = {}
         # a RunResult stops the clock once the monitor that sent it is gone (not a forgery)
         self._result_gate: ResultGate[RunResult] = ResultGate()
 
@@ -170,7 +162,7 @@ class WorldCore:
         elif isinstance(msg, SenseRequest):
             return self._on_sense(msg, now, querier)
         elif isinstance(msg, LogRequest):
-            return next((e for e in reversed(self._logged) if e.tick == msg.tick), None)
+            return self.moves_log.find(msg.tick)
         elif isinstance(msg, RunResult):
             self._take_result(self._result_gate.on_result(msg, now))
         return None
@@ -178,8 +170,8 @@ class WorldCore:
     def on_alive(self, robot: RobotId, alive: bool, now: float, zid: str | None = None) -> None:
         """A liveliness token appeared or vanished (robot id 0 is the monitor's); `zid`, the
         session that held it: when the session that placed a robot is gone, another may."""
-        if not alive and zid is not None and self._sessions.get(robot) == zid:
-            del self._sessions[robot]
+        if not alive and zid is not None:
+            self.admission.session_gone(robot, zid)
         if robot == WORLD_ID:
             if alive and not self._monitor_seen:
                 self._monitor_seen = True
@@ -380,33 +372,18 @@ class WorldCore:
         median = told[len(told) // 2]
         self.tick = max(t for t in told if t <= median + self.bounds.tick_slack) + 1
 
-    def _may_speak_for(self, robot: RobotId, querier: str | None) -> bool:
-        """Whether `querier` may speak for `robot`: the session that placed it, or any when it
-        is not bound (yet, or its session is gone) or sessions cannot be told apart."""
-        bound = self._sessions.get(robot)
-        return querier is None or bound is None or bound == querier
-
-    def _same_session(self, robot: RobotId, querier: str | None) -> bool:
-        """`_may_speak_for`, and a refusal is counted."""
-        if self._may_speak_for(robot, querier):
-            return True
-        self.dropped[NOT_ITS_SESSION] += 1
-        if self.dropped[NOT_ITS_SESSION] == 1:
-            log.warning("a session asks for robot %d, placed by another (logged once)", robot)
-        return False
-
     def _bind(self, robot: RobotId, querier: str | None) -> None:
-        if querier is not None and robot in self.world.positions:
-            self._sessions.setdefault(robot, querier)
+        if robot in self.world.positions:
+            self.admission.bind(robot, querier)
 
     def _on_sense(
         self, msg: SenseRequest, now: float, querier: str | None = None
     ) -> SenseReply | None:
-        if not self.enrolled(msg.robot):
+        if not self.admission.enrolled(msg.robot):
             return self._sense_error(msg, f"robot {msg.robot} is not on the world's roster")
         # another session than the placing one is told what surrounds the robot, and nothing
         # it says counts: it neither revives a robot presumed dead nor moves the clock
-        its_own = self._may_speak_for(msg.robot, querier)
+        its_own = self.admission.may_speak_for(msg.robot, querier)
         if not self._clock_started and its_own:
             self._continue_clock(msg.robot, msg.tick)
         placed = msg.robot in self.world.positions
@@ -431,15 +408,6 @@ class WorldCore:
             shape=self.world.shape,
             tick=self.tick,
         )
-
-    def enrolled(self, robot: RobotId) -> bool:
-        """Whether the world places `robot` (its roster); a refusal is counted."""
-        if self.roster is None or robot in self.roster:
-            return True
-        self.dropped[OFF_ROSTER] += 1
-        if self.dropped[OFF_ROSTER] == 1:
-            log.warning("robot %d is not on the roster: refused (logged once)", robot)
-        return False
 
     def _sense_error(self, msg: SenseRequest, error: str) -> SenseReply:
         return SenseReply(
@@ -485,9 +453,9 @@ class WorldCore:
     # -- moving ---------------------------------------------------------------------------------
 
     def _on_move(self, msg: MoveRequest, now: float, querier: str | None = None) -> MoveReply:
-        if msg.robot not in self.world.positions and not self.enrolled(msg.robot):
+        if msg.robot not in self.world.positions and not self.admission.enrolled(msg.robot):
             return self._refusal(msg, "not on the world's roster")
-        if not self._same_session(msg.robot, querier):
+        if not self.admission.same_session(msg.robot, querier):
             return self._refusal(msg, f"robot {msg.robot} was placed by another session")
         cached = self._answered(msg.robot, msg.inc, msg.seq, msg.tick)
         if cached is not None:
@@ -576,12 +544,8 @@ class WorldCore:
         src = self.world.positions[msg.robot]
         outcome = self.world.move(msg.robot, msg.dst)
         if msg.dst is not None and msg.dst != src:
-            entry = (msg.robot, src[0], src[1], msg.dst[0], msg.dst[1])
-            if outcome.granted:
-                self._moves.append(entry)
-            else:
-                self._refused.append(entry)
-                self._reasons.append(outcome.reason)
+            self.moves_log.record(msg.robot, src, msg.dst, outcome.granted, outcome.reason)
+            if not outcome.granted:
                 log.warning(
                     "refused move of robot %d %s -> %s: %s", msg.robot, src, msg.dst, outcome.reason
                 )
@@ -608,20 +572,14 @@ class WorldCore:
 
     def _log_entry(self, now: float) -> WorldLog:
         """This tick's moves (applied and refused) and the positions after them."""
-        entry = WorldLog(
+        return self.moves_log.close(
             seq=self._next_seq(),
             inc=self.inc,
             tick=self.tick,
-            moves=tuple(self._moves),
-            refused=tuple(self._refused),
-            reasons=tuple(self._reasons),
             refusals=self.world.collisions,
-            positions=tuple((r, c[0], c[1]) for r, c in sorted(self.world.positions.items())),
+            positions=self.world.positions,
             elapsed_s=round(now - self._clock_start, 6),
         )
-        self._moves, self._refused, self._reasons = [], [], []
-        self._logged.append(entry)
-        return entry
 
     def _next_seq(self) -> int:
         self._seq += 1

@@ -11,7 +11,8 @@ import pytest
 from bus.options import OptionError
 from bus.schemas import MoveReply, MoveRequest, Reserve, SenseReply, SenseRequest, Tick
 from sim_world.maps import load_map
-from sim_world.world_core import OFF_ROSTER, WorldCore, WorldOptions, parse_roster, roster_of
+from sim_world.world_admission import OFF_ROSTER
+from sim_world.world_core import WorldCore, WorldOptions, parse_roster, roster_of
 
 FIG5 = load_map("fig5")
 # fig5's open top-left corner
