@@ -26,21 +26,6 @@ if TYPE_CHECKING:
     from sim_world.render import RobotTrace
 
 
-def move_event(
-    tick: int, robot: RobotId, src: Cell, dst: Cell, *, granted: bool, reason: str = ""
-) -> dict:
-    """The events.jsonl line of one move the world applied or refused (sim and run alike)."""
-    return {
-        "tick": tick,
-        "robot": robot,
-        "event": "move",
-        "src": list(src),
-        "dst": list(dst),
-        "granted": granted,
-        "reason": reason,
-    }
-
-
 @dataclass(slots=True)
 class RobotRecord:
     start: Cell

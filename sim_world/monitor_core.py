@@ -56,8 +56,17 @@ from bus.schemas import (
     WorldLog,
 )
 from sim_world.maps import GridMap
-from sim_world.monitor import GlobalModel, move_event
-from sim_world.monitor_joins import JoinClock, absent_note, roster_of
+from sim_world.monitor import GlobalModel
+from sim_world.monitor_events import (
+    absent_event,
+    alive_event,
+    claim_event,
+    mode_event,
+    move_event,
+    rebuilt_event,
+    world_restarted_event,
+)
+from sim_world.monitor_joins import JoinClock, UnnamedHeld, absent_note, roster_of
 from sim_world.monitor_options import MonitorOptions, MonitorStartError
 from sim_world.monitor_result import run_result
 from sim_world.monitor_states import (
@@ -83,8 +92,6 @@ from sim_world.monitor_states import (
 
 # STALE (bus.plausibility): an earlier incarnation's message (a fenced or restarted sender)
 FORGED = "forged"  # a robot message in the world's name, or a world log in a robot's
-UNKNOWN_ROBOT = "unknown_robot"  # a robot the world never named (its messages held, then lost)
-MAX_HELD_UNKNOWN = 256  # messages of robots the world has not named yet, held at most
 
 
 GridOf = Callable[[WorldInfo], GridMap]
@@ -144,7 +151,7 @@ class MonitorCore:
         self._log_at = now  # when the last world log was believed
         self._log_high = 0  # the highest tick of a log believed (they may wait, out of order)
         self._stale_logs = 0  # world logs refused as stale since then
-        self._unknown: dict[RobotId, list[Pose | GoalClaim | Status]] = {}
+        self._unknown = UnnamedHeld(self.dropped)  # messages of robots not named yet
         self._done_since: float | None = None  # every live robot said it is done, since
         self.joins = JoinClock(options.join_timeout_s)  # until when robots may join
         self._now = now  # the clock of the message being handled
@@ -218,15 +225,7 @@ class MonitorCore:
         self.alive[robot] = alive
         if self.model is not None and robot in self.model.robots:
             self.model.robots[robot].alive = alive
-        self.events.append(
-            {
-                "tick": self.last_tick,
-                "robot": robot,
-                "event": "alive" if alive else "lost",
-                "zid": zid,
-                "t_s": self._t(now),
-            }
-        )
+        self.events.append(alive_event(self.last_tick, robot, alive, zid, self._t(now)))
 
     def on_model(self, model: tuple[np.ndarray, np.ndarray] | None, now: float) -> None:
         """The robots' (covered, obstacle) a restarted monitor asked for; None: nobody had one."""
@@ -235,14 +234,7 @@ class MonitorCore:
         assert self.model is not None and self.info is not None
         if model is not None and model[0].shape == self.model.free.shape:
             self.model.merge_model(*model)
-            self.events.append(
-                {
-                    "tick": self.info.tick,
-                    "robot": 0,
-                    "event": "monitor_rebuilt",
-                    "covered": int(self.model.covered.sum()),
-                }
-            )
+            self.events.append(rebuilt_event(self.info.tick, int(self.model.covered.sum())))
         self._go(Step.MODEL)
         self._release_held(now)
         self.joins.open(now)
@@ -292,7 +284,7 @@ class MonitorCore:
             self.dropped[FORGED] += 1
             return
         if msg.robot not in self.model.robots:
-            self._hold_unknown(msg)
+            self._unknown.hold(msg)
             return
         verdict = self.freshness.check(
             msg.robot, msg.inc, msg.seq, msg.TAG, now, self._wall_ms(now)
@@ -318,22 +310,9 @@ class MonitorCore:
         if isinstance(msg, Pose):
             if self._modes.get(msg.robot) != msg.mode:
                 self._modes[msg.robot] = msg.mode
-                self.events.append(
-                    {"tick": msg.tick, "robot": msg.robot, "event": "mode", "to": msg.mode}
-                )
+                self.events.append(mode_event(msg.tick, msg.robot, msg.mode))
         elif isinstance(msg, GoalClaim):
-            self.events.append(
-                {
-                    "tick": msg.tick,
-                    "robot": msg.robot,
-                    "event": "claim" if msg.goal else "release",
-                    "goal": list(msg.goal) if msg.goal else None,
-                    "waypoints": [list(w) for w in msg.path],
-                    "seq": msg.seq,
-                    "inc": msg.inc,
-                    "t_s": self._t(now),
-                }
-            )
+            self.events.append(claim_event(msg, self._t(now)))
         elif msg.robot not in self.alive:
             self.alive[msg.robot] = True
 
@@ -431,15 +410,7 @@ class MonitorCore:
                 before[robot] = (sr, sc)
             for cell in before.values():  # the new world placed a body there: it was entered,
                 self.model.cover(cell)  # in the old world's ticks whose log died with it
-            self.events.append(
-                {
-                    "tick": msg.tick,
-                    "robot": 0,
-                    "event": "world_restarted",
-                    "t_s": self._t(now),
-                    "positions": [[r, *cell] for r, cell in sorted(before.items())],
-                }
-            )
+            self.events.append(world_restarted_event(msg.tick, self._t(now), before))
         if msg.inc > 0:
             self._world_inc = msg.inc
         self.joins.world_clock(now, msg.elapsed_s)
@@ -464,23 +435,6 @@ class MonitorCore:
                     move_event(msg.tick, robot, (sr, sc), (dr, dc), granted=False, reason=reason)
                 )
 
-    def _hold_unknown(self, msg: Pose | GoalClaim | Status) -> None:
-        """A robot the world has not told us of yet (it joined since we asked): its messages
-        wait, a bounded number, until the world's info or log names it; a robot the world never
-        names (not on its roster, a phantom) is never believed."""
-        held = self._unknown.setdefault(msg.robot, [])
-        held.append(msg)
-        if sum(len(h) for h in self._unknown.values()) > MAX_HELD_UNKNOWN:
-            busiest = max(self._unknown, key=lambda r: len(self._unknown[r]))
-            self._unknown[busiest].pop(0)
-            self.dropped[UNKNOWN_ROBOT] += 1
-            if not self._unknown[busiest]:
-                del self._unknown[busiest]
-
-    def _release_unknown(self, robot: RobotId, now: float) -> None:
-        for msg in self._unknown.pop(robot, []):
-            self._on_robot(msg, now)
-
     def _know(self, robot: RobotId, cell: Cell) -> None:
         """A robot the world moves or places: in the model, starting where the world's info
         says (or, before the info tells, where the world's log first shows it)."""
@@ -490,7 +444,8 @@ class MonitorCore:
             self.model.add_robot(robot, starts.get(robot, cell))
             if robot in self.alive:
                 self.model.robots[robot].alive = self.alive[robot]
-            self._release_unknown(robot, self._now)
+            for msg in self._unknown.release(robot):
+                self._on_robot(msg, self._now)
 
     # -- joining ----------------------------------------------------------------------------
 
@@ -514,8 +469,7 @@ class MonitorCore:
             self._go(Step.JOINED)
         elif self.joins.over(now):
             self._go(Step.JOIN_TIMEOUT)
-            event = {"tick": self.last_tick, "robot": 0, "event": "absent", "absent": missing}
-            self.events.append({**event, "t_s": self._t(now)})
+            self.events.append(absent_event(self.last_tick, missing, self._t(now)))
             self.outbox.append(Note(absent_note(missing, self.options.join_timeout_s)))
 
     # -- timers and the verdict -------------------------------------------------------------

@@ -26,8 +26,9 @@ from agents.protocol import RobotProtocol
 from bus.schemas import WORLD_ID, Message, Tick, WorldInfo, WorldLog
 from bus.zones import ZONE_CELLS
 from sim_world.maps import GridMap, add_metres
-from sim_world.monitor import GlobalModel, move_event
+from sim_world.monitor import GlobalModel
 from sim_world.monitor_core import MonitorCore, MonitorOptions
+from sim_world.monitor_events import move_event
 from sim_world.render import is_partial, render_coverage
 from sim_world.scheduler import MonitorPeer, RobotPeer, RouterOrder, Scheduler, WorldPeer, join
 from sim_world.world import World
