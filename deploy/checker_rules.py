@@ -55,6 +55,7 @@ import numpy as np
 from agents.core.grid import Cell
 from deploy.checker_claims import ClaimTracker
 from deploy.checker_coverage import judge_coverage
+from deploy.run_dir import event_cell
 from sim_world.monitor_states import INTERRUPTED
 
 DEFAULT_WINDOW_TICKS = 3
@@ -115,16 +116,6 @@ class CheckReport:
         }
 
 
-def _cell(value: Any) -> Cell | None:
-    if (
-        isinstance(value, list | tuple)
-        and len(value) == 2
-        and all(isinstance(v, int) for v in value)
-    ):
-        return int(value[0]), int(value[1])
-    return None
-
-
 def check_events(
     events: Sequence[dict],
     result: dict,
@@ -150,16 +141,16 @@ def check_events(
     for rec in result.get("robots", []):
         if not isinstance(rec, dict) or not isinstance(rec.get("id"), int):
             continue
-        cell = _cell(rec.get("start"))
+        cell = event_cell(rec.get("start"))
         if cell is not None:
             starts[rec["id"]] = cell
-        end = _cell(rec.get("end"))
+        end = event_cell(rec.get("end"))
         if end is not None:
             ends[rec["id"]] = end
         alive_at_end[rec["id"]] = bool(rec.get("alive", True))
     for e in events:
         if e.get("event") == "start" and isinstance(e.get("robot"), int):
-            cell = _cell(e.get("cell"))
+            cell = event_cell(e.get("cell"))
             if cell is not None:
                 starts.setdefault(e["robot"], cell)
 
@@ -300,10 +291,10 @@ def check_events(
         if not isinstance(robot, int) or robot <= 0:
             continue
         if kind != "alive":  # (a joiner's token may show before the world has placed it)
-            place(robot, tick, _cell(e.get("src")) if kind == "move" else None)
+            place(robot, tick, event_cell(e.get("src")) if kind == "move" else None)
 
         if kind == "move":
-            src, dst = _cell(e.get("src")), _cell(e.get("dst"))
+            src, dst = event_cell(e.get("src")), event_cell(e.get("dst"))
             if src is None or dst is None:
                 report.notes.append(f"tick {tick}: move of robot {robot} without src/dst; ignored")
                 continue
@@ -363,11 +354,11 @@ def check_events(
             if tick is not None:
                 last_granted = max(last_granted, tick + offset)
         elif kind == "claim" or (kind == "backtrack" and not explicit_claims):
-            goal = _cell(e.get("goal"))
+            goal = event_cell(e.get("goal"))
             if not claims.is_fresh(robot, e):
                 continue
             waypoints = e.get("waypoints") or []
-            first = _cell(waypoints[0]) if waypoints else None
+            first = event_cell(waypoints[0]) if waypoints else None
             if goal is None:
                 claims.release(robot, mono)
             elif kind == "backtrack" and first == goal:

@@ -25,6 +25,7 @@ import numpy as np
 
 from bus.schemas import WORLD_ID
 from deploy.errors import ConfigError
+from deploy.run_dir import CLAIM_ENDS, CLAIM_STARTS, first_map, map_specs
 
 if TYPE_CHECKING:
     from sim_world.maps import GridMap
@@ -48,8 +49,6 @@ MAX_GRID_FRAMES = 2000
 COVERED_TINT = 0.4  # a covered cell: this much of its first robot's colour, the rest white
 LOG_INFO, LOG_WARNING = 2, 3
 _WARNINGS = ("lost", "stalled", "world_restarted", "monitor_rebuilt", "collision")
-_CLAIM_STARTS = ("backtrack", "claim")
-_CLAIM_ENDS = ("release", "goal_lost", "claim_lost", "arrived", "done")
 
 
 class ExportError(ConfigError):
@@ -101,20 +100,14 @@ def read_run(run_dir: str | Path) -> RunRecord:
 
 def _load_map(run_dir: Path, result: dict) -> GridMap:
     """The run's map as result.json names it: a built-in, or a file as written or beside the run."""
-    from sim_world.maps import MapError, load_map
-
     source = result.get("map_source") or result.get("map")
     if not isinstance(source, str) or not source:
         raise ExportError(f"{run_dir / 'result.json'}: no map_source naming the map")
-    source = source.removeprefix("builtin:")
-    tried = [source] + ([str(run_dir / source)] if not Path(source).is_absolute() else [])
-    error = ""
-    for spec in tried:
-        try:
-            return load_map(spec)
-        except (MapError, OSError, ValueError) as err:
-            error = str(err)
-    raise ExportError(f"cannot load the run's map {source!r}: {error}")
+    tried = map_specs(run_dir, source)  # the name as written first
+    grid_map, error = first_map(tried, errors=(OSError, ValueError))
+    if grid_map is None:
+        raise ExportError(f"cannot load the run's map {tried[0]!r}: {error}")
+    return grid_map
 
 
 def _cell(value: object) -> tuple[int, int] | None:
@@ -253,10 +246,10 @@ class _Frames:
             return self._cover(dst, k)
         if kind == "mode" and isinstance(e.get("to"), str):
             robot.mode = e["to"]
-        elif kind in _CLAIM_STARTS and _cell(e.get("goal")) is not None:
+        elif kind in CLAIM_STARTS and _cell(e.get("goal")) is not None:
             robot.goal = _cell(e.get("goal"))
             robot.path = [c for c in map(_cell, e.get("waypoints") or []) if c is not None]
-        elif kind in _CLAIM_ENDS:
+        elif kind in CLAIM_ENDS:
             robot.goal, robot.path = None, []
             robot.mode = "done" if kind == "done" else robot.mode
         elif kind in ("lost", "alive"):

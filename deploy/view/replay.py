@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from agents.core.grid import Cell
+from deploy.run_dir import CLAIM_ENDS, CLAIM_STARTS, event_cell, first_map, map_specs
 from deploy.view.frames import (
     COVERED,
     NO_OWNER,
@@ -29,12 +30,9 @@ from deploy.view.frames import (
     rle_values,
 )
 from deploy.view.frames import hello as hello_message
-from sim_world.maps import GridMap, MapError, load_map, reachable_mask
+from sim_world.maps import GridMap, reachable_mask
 
 NEVER = np.iinfo(np.int32).max
-# Events that end a robot's claim (sim's brain events, and the monitor's `release` in `run`).
-_CLAIM_ENDS = ("release", "goal_lost", "claim_lost", "arrived", "done")
-_CLAIM_STARTS = ("backtrack", "claim")
 
 
 class ReplayError(ValueError):
@@ -165,16 +163,6 @@ def read_events(path: Path) -> list[dict]:
     return events
 
 
-def _cell(value: object) -> Cell | None:
-    if (
-        isinstance(value, list | tuple)
-        and len(value) == 2
-        and all(isinstance(v, int) for v in value)
-    ):
-        return int(value[0]), int(value[1])
-    return None
-
-
 def load_run_map(run_dir: Path, result: dict, map_spec: str | None) -> GridMap:
     """The run's map: `map_spec` if given, else what result.json names (built-in or a file,
     tried as written and beside the run)."""
@@ -183,15 +171,11 @@ def load_run_map(run_dir: Path, result: dict, map_spec: str | None) -> GridMap:
         source = str(result.get("map_source") or result.get("map") or "")
         if not source:
             raise ReplayError(f"{run_dir}: no result.json naming the map; pass --map")
-        source = source.removeprefix("builtin:")
-        tried = [source] + ([str(run_dir / source)] if not Path(source).is_absolute() else [])
-    error = ""
-    for spec in tried:
-        try:
-            return load_map(spec)
-        except MapError as err:
-            error = str(err)
-    raise ReplayError(f"cannot load the run's map ({error}); pass --map")
+        tried = map_specs(run_dir, source)
+    grid_map, error = first_map(tried)
+    if grid_map is None:
+        raise ReplayError(f"cannot load the run's map ({error}); pass --map")
+    return grid_map
 
 
 def load_timeline(run_dir: str | Path, *, map_spec: str | None = None) -> Timeline:
@@ -217,17 +201,17 @@ def load_timeline(run_dir: str | Path, *, map_spec: str | None = None) -> Timeli
 def _starts(events: list[dict], result: dict) -> dict[int, Cell]:
     starts: dict[int, Cell] = {}
     for rec in result.get("robots", []) or []:
-        cell = _cell(rec.get("start")) if isinstance(rec, dict) else None
+        cell = event_cell(rec.get("start")) if isinstance(rec, dict) else None
         if cell is not None and isinstance(rec.get("id"), int):
             starts[rec["id"]] = cell
     for e in events:
         robot = e.get("robot")
         if not isinstance(robot, int) or robot < 1 or robot in starts:
             continue
-        if e.get("event") == "start" and _cell(e.get("cell")) is not None:
-            starts[robot] = _cell(e.get("cell"))  # type: ignore[assignment]
-        elif e.get("event") == "move" and _cell(e.get("src")) is not None:
-            starts[robot] = _cell(e.get("src"))  # type: ignore[assignment]
+        if e.get("event") == "start" and event_cell(e.get("cell")) is not None:
+            starts[robot] = event_cell(e.get("cell"))  # type: ignore[assignment]
+        elif e.get("event") == "move" and event_cell(e.get("src")) is not None:
+            starts[robot] = event_cell(e.get("src"))  # type: ignore[assignment]
     return starts
 
 
@@ -267,17 +251,17 @@ def build_timeline(events: list[dict], result: dict, grid_map: GridMap) -> Timel
         view = views[robot]
         before = (view.mode, view.goal, view.path, view.alive)
         if kind == "move":
-            dst = _cell(e.get("dst"))
+            dst = event_cell(e.get("dst"))
             if e.get("granted") and dst is not None:
                 moves_at.setdefault(frame, []).append((robot, dst))
                 cover(dst, robot, frame)
             continue
         if kind == "mode" and isinstance(e.get("to"), str):
             view.set_mode(e["to"])
-        elif kind in _CLAIM_STARTS and _cell(e.get("goal")) is not None:
-            view.goal = _cell(e.get("goal"))
-            view.path = tuple(c for c in map(_cell, e.get("waypoints") or []) if c is not None)
-        elif kind in _CLAIM_ENDS:
+        elif kind in CLAIM_STARTS and event_cell(e.get("goal")) is not None:
+            view.goal = event_cell(e.get("goal"))
+            view.path = tuple(c for c in map(event_cell, e.get("waypoints") or []) if c is not None)
+        elif kind in CLAIM_ENDS:
             view.goal, view.path = None, ()
             if kind == "done":
                 view.mode = "done"
