@@ -388,19 +388,25 @@ def _draw_trace(
 ) -> None:
     lw = scale.line_w
     back_style = (0, (scale.dash_on / lw, scale.dash_off / lw))  # dashes scale with lw
-    pts = np.asarray(trace.points, dtype=float).reshape(-1, 2)
-    for a, b, is_back in style_runs(len(pts), trace.backtrack_segments):
-        ax.plot(
-            pts[a : b + 1, 1],
-            pts[a : b + 1, 0],
-            color=color,
-            lw=lw,
-            ls=back_style if is_back else sweep_style,
-            solid_capstyle="round",
-            solid_joinstyle="round",
-            dash_capstyle="butt",
-            zorder=3,
-        )
+    xy = np.asarray(trace.points, dtype=float).reshape(-1, 2)[:, ::-1]  # (col, row) = (x, y)
+    runs = style_runs(len(xy), trace.backtrack_segments)
+    # one collection per line style, not a line per run: a robot that backtracked a hundred
+    # times drew two hundred lines
+    for is_back, style in ((False, sweep_style), (True, back_style)):
+        segments = [xy[a : b + 1] for a, b, back in runs if back == is_back]
+        if segments:
+            ax.add_collection(
+                LineCollection(
+                    segments,
+                    colors=[color],
+                    linewidths=lw,
+                    linestyles=style,
+                    capstyle="round" if style in ("-", "solid") else "butt",
+                    joinstyle="round",
+                    zorder=3,
+                ),
+                autolim=False,
+            )
     (sr, sc), (er, ec) = trace.start, trace.end
     ax.plot(
         [sc],
@@ -558,14 +564,21 @@ def _save(fig: Figure, path: str | os.PathLike[str], dpi: int) -> None:
     fig.savefig(os.fspath(path), dpi=dpi, facecolor="white", format=fmt, metadata=metadata)
 
 
+TITLE_MAX_LENGTHS = 8  # robots whose path lengths the title lists one by one
+
+
 def coverage_title(result: dict) -> str:
     """The coverage figure's title from result.json: the team, the coverage (and a partial
-    run's verdict), each robot's path length (in metres on a map with a scale)."""
-    if "cell_size_m" in result:
-        lengths = ", ".join(f"{r['path_length_m']:.1f}" for r in result["robots"])
-        lengths += f" m ({result['cell_size_m']:g} m cells)"
+    run's verdict), each robot's path length (in metres on a map with a scale), or their range
+    and mean for a large team."""
+    metres = "cell_size_m" in result
+    each = [r["path_length_m" if metres else "path_length"] for r in result["robots"]]
+    if len(each) > TITLE_MAX_LENGTHS:  # a long list runs off the figure: its range and mean
+        lengths = f"{min(each):.1f} to {max(each):.1f} (mean {sum(each) / len(each):.1f})"
     else:
-        lengths = ", ".join(f"{r['path_length']:.1f}" for r in result["robots"])
+        lengths = ", ".join(f"{x:.1f}" for x in each)
+    if metres:
+        lengths += f" m ({result['cell_size_m']:g} m cells)"
     verdict = result.get("verdict")
     cut = f" ({verdict} at tick {result.get('ticks')})" if verdict in (INTERRUPTED, TIMEOUT) else ""
     return (

@@ -12,7 +12,13 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from sim_world.render import RobotTrace, render_coverage, render_map, robot_colors
+from sim_world.render import (
+    RobotTrace,
+    coverage_title,
+    render_coverage,
+    render_map,
+    robot_colors,
+)
 
 # 10 rows x 20 cols: a wall all round, one block at rows 2-3 / cols 3-4 (upper left, so a flipped
 # y axis would show), one at rows 6-7 / cols 13-14.
@@ -246,3 +252,20 @@ def test_figures_as_svg_and_pdf(tmp_path: Path, suffix: str, magic: bytes) -> No
 def test_a_figure_in_another_format_is_an_error(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="png, svg, pdf"):
         render_map(tmp_path / "map.gif", parse(MAP))
+
+
+def test_the_title_lists_a_small_teams_paths_and_sums_up_a_large_ones() -> None:
+    small = {"map": "fig6", "coverage": 1.0, "robots": [{"path_length": x} for x in (1, 2.25)]}
+    assert coverage_title(small) == "fig6: 2 robots, coverage 100.0%, path lengths 1.0, 2.2"
+    large = {
+        "map": "cave",
+        "coverage": 0.5,
+        "verdict": "interrupted",
+        "ticks": 40,
+        "cell_size_m": 0.05,
+        "robots": [{"path_length_m": 10.0 + x} for x in range(32)],
+    }
+    assert coverage_title(large) == (
+        "cave: 32 robots, coverage 50.0% (interrupted at tick 40), path lengths 10.0 to 41.0"
+        " (mean 25.5) m (0.05 m cells)"
+    )
