@@ -32,10 +32,7 @@ class Admission:
         """Whether the world places `robot` (its roster); a refusal is counted."""
         if self.roster is None or robot in self.roster:
             return True
-        self.dropped[OFF_ROSTER] += 1
-        if self.dropped[OFF_ROSTER] == 1:
-            log.warning("robot %d is not on the roster: refused (logged once)", robot)
-        return False
+        return self._refuse(OFF_ROSTER, "robot %d is not on the roster: refused", robot)
 
     def may_speak_for(self, robot: RobotId, querier: str | None) -> bool:
         """Whether `querier` may speak for `robot`: the session that placed it, or any when it
@@ -47,9 +44,15 @@ class Admission:
         """`may_speak_for`, and a refusal is counted."""
         if self.may_speak_for(robot, querier):
             return True
-        self.dropped[NOT_ITS_SESSION] += 1
-        if self.dropped[NOT_ITS_SESSION] == 1:
-            log.warning("a session asks for robot %d, placed by another (logged once)", robot)
+        return self._refuse(
+            NOT_ITS_SESSION, "a session asks for robot %d, placed by another", robot
+        )
+
+    def _refuse(self, reason: str, what: str, robot: RobotId) -> bool:
+        """Count a refusal under `reason`; the first of each reason is logged. False."""
+        self.dropped[reason] += 1
+        if self.dropped[reason] == 1:
+            log.warning(what + " (logged once)", robot)
         return False
 
     def bind(self, robot: RobotId, querier: str | None) -> None:
