@@ -62,6 +62,7 @@ class SimCase:
     seed: int = 0
     max_ticks: int | None = None
     series: str = ""  # "size" | "team" | "bus" (what the case is for)
+    exchange: str = "all"  # lockstep's exchange (bus.zones): all-to-all or near
 
 
 def _maxrss_mb() -> float:
@@ -96,7 +97,9 @@ def run_sim_case(case: SimCase) -> dict[str, Any]:
     outcome = simulate(
         grid_map,
         starts,
-        SimOptions(seed=case.seed, max_ticks=case.max_ticks, placement="corners"),
+        SimOptions(
+            seed=case.seed, max_ticks=case.max_ticks, placement="corners", exchange=case.exchange
+        ),
         wall_clock=time.perf_counter,
     )
     wall_s = time.perf_counter() - t1
@@ -193,14 +196,16 @@ def _cost_guess(case: SimCase) -> float:
 
 def _case_name(case: SimCase) -> str:
     where = case.map or f"{case.size}x{case.size}"
-    return f"{where}/{case.robots}"
+    return f"{where}/{case.robots}" + ("" if case.exchange == "all" else f" {case.exchange}")
 
 
 def case_key(case: SimCase) -> str:
-    """A case's name in a cache folder and in `--cases`: 1024x4, office1024x64 (+ cap, seed)."""
+    """A case's name in a cache folder and in `--cases`: 1024x4, office1024x64, 1024x64near
+    (+ cap, seed)."""
     where = case.map or str(case.size)
     cap = f"-cap{case.max_ticks}" if case.max_ticks else ""
-    return f"{where}x{case.robots}{cap}-seed{case.seed}"
+    near = "" if case.exchange == "all" else case.exchange
+    return f"{where}x{case.robots}{near}{cap}-seed{case.seed}"
 
 
 # --- the simulation-scale section ---------------------------------------------------------------
@@ -328,19 +333,28 @@ def run_sim_bench(
 
 SCALE_SIZES = (128, 256, 512, 1024)
 SCALE_TEAMS = (4, 64)
+SCALE_NEAR_TEAMS = (64,)  # also measured with the near exchange
 SCALE_MAPS = ("office1024", "cave1024")
 
 
+def _scale_series() -> list[tuple[int, str]]:
+    """(team, exchange) of every series: each team all-to-all, the large ones near too."""
+    return [(n, "all") for n in SCALE_TEAMS] + [(n, "near") for n in SCALE_NEAR_TEAMS]
+
+
 def scale_cases(seed: int) -> list[SimCase]:
-    """The pillar floors 128^2..1024^2 and the million-cell built-ins, each with 4 and 64 robots,
-    all to completion."""
+    """The pillar floors 128^2..1024^2 and the million-cell built-ins, each with 4 and 64 robots
+    (64 with both exchanges), all to completion."""
+    series = _scale_series()
     cases = [
-        SimCase(robots=n, size=s, seed=seed, series="scale")
-        for n in SCALE_TEAMS
+        SimCase(robots=n, size=s, seed=seed, series="scale", exchange=x)
+        for n, x in series
         for s in SCALE_SIZES
     ]
     cases += [
-        SimCase(robots=n, map=m, seed=seed, series="map") for n in SCALE_TEAMS for m in SCALE_MAPS
+        SimCase(robots=n, map=m, seed=seed, series="map", exchange=x)
+        for n, x in series
+        for m in SCALE_MAPS
     ]
     return cases
 
@@ -377,10 +391,14 @@ def run_scale_bench(
         if row is not None:
             rows.append(row)
     exponents = {}
-    for n in SCALE_TEAMS:
-        done = [r for r in rows if r["series"] == "scale" and r["robots"] == n and r["complete"]]
+    for n, x in _scale_series():
+        done = [
+            r
+            for r in rows
+            if r["series"] == "scale" and r["robots"] == n and _exchange(r) == x and r["complete"]
+        ]
         cells = [r["free_cells"] for r in done]
-        exponents[str(n)] = {
+        exponents[str(n) if x == "all" else f"{n} {x}"] = {
             "points": len(done),
             "sizes": [r["size"] for r in done],
             "wall_vs_cells": fit_exponent(cells, [r["wall_s"] for r in done]),
@@ -398,12 +416,17 @@ def run_scale_bench(
     }
 
 
+def _exchange(row: dict[str, Any]) -> str:
+    return str(row.get("exchange", "all"))  # rows cached before the near series: all-to-all
+
+
 def _same(row: dict[str, Any], case: SimCase) -> bool:
-    return (row["size"], row["map"], row["robots"], row["seed"]) == (
+    return (row["size"], row["map"], row["robots"], row["seed"], _exchange(row)) == (
         case.size,
         case.map,
         case.robots,
         case.seed,
+        case.exchange,
     )
 
 
@@ -411,20 +434,22 @@ def format_scale_table(doc: dict[str, Any]) -> list[str]:
     lines = [
         "== simulation scale to completion (in-process lockstep, one fresh process per case) ==",
         f"floors: {doc['floor']}; robots start at the corners",
-        f"{'map':>10} {'free':>8} {'n':>3} {'ticks':>7} {'cover':>7} {'wall s':>8} {'cpu s':>8} "
-        f"{'ms/tick':>8} {'peak MB':>8} {'overlap':>7}",
+        f"{'map':>10} {'free':>8} {'n':>3} {'exch':>4} {'ticks':>7} {'cover':>7} {'wall s':>8} "
+        f"{'cpu s':>8} {'ms/tick':>8} {'peak MB':>8} {'overlap':>7}",
     ]
     for r in doc["cases"]:
         name = r["map"] or f"{r['size']}x{r['size']}"
         lines.append(
-            f"{name:>10} {r['free_cells']:>8} {r['robots']:>3} {r['ticks']:>7} "
+            f"{name:>10} {r['free_cells']:>8} {r['robots']:>3} {_exchange(r):>4} {r['ticks']:>7} "
             f"{100 * r['coverage']:>6.2f}% {r['wall_s']:>8.1f} {r['cpu_s']:>8.1f} "
             f"{r['ms_per_tick']:>8.3f} {r['peak_rss_mb']:>8.1f} {r['overlap']:>7.3f}"
         )
     for n, e in doc["growth_exponent"].items():
         wall, cpu = e["wall_vs_cells"], e["cpu_vs_cells"]
+        team, _, exchange = n.partition(" ")
+        who = f"{team} robots" + (f" ({exchange} exchange)" if exchange else "")
         lines.append(
-            f"growth exponent in free cells, {n} robots, sizes {e['sizes']}: wall "
+            f"growth exponent in free cells, {who}, sizes {e['sizes']}: wall "
             f"{'-' if wall is None else f'{wall:.2f}'}, cpu {'-' if cpu is None else f'{cpu:.2f}'}"
             " (1.0 = linear)"
         )

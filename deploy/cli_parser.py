@@ -290,14 +290,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--scale",
         action="store_true",
-        help="sim: 128^2..1024^2 and the 1024^2 built-ins, 4 and 64 robots, all to completion "
-        "(hours: measure it in pieces with --cases and --cache)",
+        help="sim: 128^2..1024^2 and the 1024^2 built-ins, 4 and 64 robots (64 also with the "
+        "near exchange), all to completion (hours: measure it in pieces with --cases and --cache)",
     )
     p.add_argument(
         "--cases",
         default="",
         metavar="LIST",
-        help="with --scale: only these cases, e.g. 1024x4,office1024x64",
+        help="with --scale: only these cases, e.g. 1024x4,office1024x64,1024x64near",
     )
     p.add_argument(
         "--cache",

@@ -15,6 +15,7 @@ from deploy.bench import format_bench_table
 def small_scale(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(bench_sim, "SCALE_SIZES", (12, 16))
     monkeypatch.setattr(bench_sim, "SCALE_TEAMS", (1, 2))
+    monkeypatch.setattr(bench_sim, "SCALE_NEAR_TEAMS", ())
     monkeypatch.setattr(bench_sim, "SCALE_MAPS", ("fig6",))
 
 
@@ -41,7 +42,34 @@ def test_scale_cases_are_measured_in_pieces_and_reused(small_scale: None, tmp_pa
     assert "fig6" in table and "not measured yet" not in table
 
 
+def test_the_near_series_is_its_own_row_and_exponent(
+    small_scale: None, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    monkeypatch.setattr(bench_sim, "SCALE_NEAR_TEAMS", (2,))
+    cache = tmp_path / "cache"
+    doc = bench_sim.run_scale_bench(
+        seed=0, progress=False, cache=cache, only=("12x2near", "16x2near")
+    )
+    assert [(r["size"], r["robots"], r["exchange"]) for r in doc["cases"]] == [
+        (12, 2, "near"),
+        (16, 2, "near"),
+    ]
+    assert all(r["complete"] and r["collisions"] == 0 for r in doc["cases"])
+    assert (cache / "16x2near-seed0.json").is_file() and "16x2-seed0" in doc["missing"]
+    assert doc["growth_exponent"]["2 near"]["points"] == 2
+    assert doc["growth_exponent"]["2"]["points"] == 0  # the all-to-all rows are not these
+    table = "\n".join(bench_sim.format_scale_table(doc))
+    assert "2 robots (near exchange), sizes [12, 16]" in table
+
+
+def test_rows_cached_before_the_exchange_column_are_all_to_all(tmp_path: Path) -> None:
+    row = {"size": 16, "map": "", "robots": 2, "seed": 0}  # what an older cache holds
+    assert bench_sim._same(row, bench_sim.SimCase(robots=2, size=16))
+    assert not bench_sim._same(row, bench_sim.SimCase(robots=2, size=16, exchange="near"))
+
+
 def test_scale_case_names_are_what_cases_takes() -> None:
     names = bench_sim.scale_case_names()
     assert "1024x4" in names and "1024x64" in names and "office1024x64" in names
     assert "cave1024x4" in names and "128x4" in names
+    assert "1024x64near" in names and "cave1024x64near" in names and "1024x4near" not in names
