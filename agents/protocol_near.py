@@ -16,13 +16,76 @@ from agents.core.grid import Cell, RobotId
 from agents.planner import PeerState
 from agents.settle_near import is_fresh_claim, settle_near
 from bus.schemas import MODES, SWEEPING, Reserve, Tick
-from bus.zones import Zone, listen_zones, reach_of
+from bus.zones import Zone, listen_zones
 
 if TYPE_CHECKING:
     from agents.planner import Planner
 
 
 _NO = PeerState(cell=(-1, -1))
+
+
+class TeamTable:
+    """A tick's team as the robots take it in: per entry (robot, cell, mode, claim, settled,
+    (cell, what it sensed)), every robot's cell (the last entry of a robot wins), each robot's
+    first entry, and who stands in which zone. A pure function of the tick, made once per tick
+    and process (`team_table`): in one process every robot takes in the same tick."""
+
+    __slots__ = ("rows", "positions", "first", "by_zone")
+
+    def __init__(self, tick: Tick, size: int) -> None:
+        sensed = {m.robot: m.obstacles for m in tick.moved}
+        rows = []
+        positions: dict[RobotId, Cell] = {}
+        first: dict[RobotId, tuple[int, ...]] = {}
+        for entry in tick.team:
+            r, row, col, mode, goal_row, goal_col, settled = entry
+            cell = positions[r] = (row, col)
+            first.setdefault(r, entry)
+            rows.append(
+                (
+                    r,
+                    cell,
+                    MODES[mode] if 0 <= mode < len(MODES) else SWEEPING,
+                    (goal_row, goal_col) if goal_row >= 0 and goal_col >= 0 else None,
+                    bool(settled),
+                    (cell, sensed.get(r, ())),
+                )
+            )
+        by_zone: dict[Zone, list[RobotId]] = {}
+        for r, (row, col) in positions.items():
+            by_zone.setdefault((row // size, col // size), []).append(r)
+        self.rows = rows
+        self.positions = positions
+        self.first = first
+        self.by_zone = by_zone
+
+    def reach_of(self, robot: RobotId, cell: Cell, size: int) -> frozenset[RobotId]:
+        """`bus.zones.reach_of` of the tick's positions, by zone: the robots whose zone touches
+        that of `cell`, `robot` left out."""
+        zr, zc = cell[0] // size, cell[1] // size
+        by_zone = self.by_zone
+        near = [
+            q
+            for z in ((zr + dr, zc + dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1))
+            for q in by_zone.get(z, ())
+        ]
+        return frozenset(near).difference((robot,))
+
+
+_last_table: tuple[Tick, int, TeamTable] | None = None
+
+
+def team_table(tick: Tick, size: int) -> TeamTable:
+    """The tick's `TeamTable`, made once for the last tick seen (it holds the tick, so the
+    identity cannot be reused meanwhile)."""
+    global _last_table
+    last = _last_table
+    if last is not None and last[0] is tick and last[1] == size:
+        return last[2]
+    table = TeamTable(tick, size)
+    _last_table = (tick, size, table)
+    return table
 
 
 class NearView:
@@ -61,19 +124,14 @@ class NearView:
             self.reach = self.listen = None
             return
         size = self.zone_cells = tick.zone if tick.zone >= 2 else self.zone_cells
-        sensed = {m.robot: m.obstacles for m in tick.moved}
-        positions: dict[RobotId, Cell] = {}
+        table = team_table(tick, size)
         pending, self._pending = self._pending, {}
         now_pending, peers, took, me = self._pending, planner.peers, self.took, self.robot
         learn_tick = tick.tick - 1
         cells: list[Cell] = []  # far peers' cells of the tick before, as their Reserve said
         obstacles: list[Cell] = []
-        mine = None
-        for entry in tick.team:
-            r, row, col, mode, goal_row, goal_col, settled = entry
-            cell = positions[r] = (row, col)
+        for r, cell, mode, goal, settled, then in table.rows:
             if r == me:
-                mine = mine or entry
                 continue
             peer = peers.get(r) or planner.peer(r, cell)
             if r not in took:  # its last Reserve did not reach us: the team's tells M
@@ -84,18 +142,20 @@ class NearView:
                     cells.append(last[0])
                     obstacles.extend(last[1])
             # where it stood at the start of the tick before, as its Reserve would have said
-            now_pending[r] = (cell, sensed.get(r, ()))
+            now_pending[r] = then
             peer.cell = cell
-            peer.mode = MODES[mode] if 0 <= mode < len(MODES) else SWEEPING
-            peer.goal = (goal_row, goal_col) if goal_row >= 0 and goal_col >= 0 else None
-            peer.settled = bool(settled)
+            peer.mode = mode
+            peer.goal = goal
+            peer.settled = settled
         if cells:
             planner.learn_cells(cells, obstacles)
+        positions = table.positions
         here = positions.get(me, planner.cell)
-        self.reach = reach_of(me, here, positions, size)
+        self.reach = table.reach_of(me, here, size)
+        mine = table.first.get(me)
         self._held_goal = (mine[4], mine[5]) if mine is not None and min(mine[4:6]) >= 0 else None
         self.listen = listen_zones(here, size)
-        self._team = frozenset(positions) - {me}
+        self._team = frozenset(positions).difference((me,))
 
     def yield_claim(self, planner: Planner) -> None:
         """A lower id out of reach that claimed our goal in the same tick as we did: the goal

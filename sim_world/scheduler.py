@@ -22,7 +22,7 @@ from __future__ import annotations
 import heapq
 from collections import deque
 from collections.abc import Callable, Iterable, Sequence
-from typing import Protocol
+from typing import Any, Protocol
 
 from agents.core.grid import Cell
 from agents.options import RobotOptions
@@ -43,6 +43,7 @@ from bus.schemas import (
     WorldLog,
 )
 from sim_world.world_core import WorldCore
+from sim_world.zone_routing import ZoneRouting
 
 
 class Rng(Protocol):
@@ -64,6 +65,9 @@ class Peer:
     subscribes: frozenset[type] = frozenset()
     serves: frozenset[type] = frozenset()
     filters: frozenset[type] = frozenset()  # kinds it hears only when `hears` says so
+    # the near exchange: a NearView (`listen`, `zone_cells`) when it hears a Reserve by zone,
+    # as `hears` says (`sim_world.zone_routing` looks it up instead of asking)
+    zone_view: Any = None
 
     def hears(self, msg: Message) -> bool:
         """Whether a publication of a kind in `filters` reaches it (a subscription by key)."""
@@ -167,6 +171,7 @@ class RobotPeer(Peer):
         self._near = getattr(core, "near", None)
         if self._near is not None:
             self.filters = frozenset({Reserve})
+            self.zone_view = self._near
         self.period_s = period_s
         self._next_poll = first_poll_s
         self.events = events
@@ -425,9 +430,13 @@ class Scheduler:
         self._servers: dict[type, Peer] = {}
         self._filtered: set[type] = set()  # kinds some subscriber hears by key (`Peer.hears`)
         self._gone: set[int] = set()  # id() of the peers that were removed
+        self._rank: dict[int, int] = {}  # id(peer) -> when it was added
+        self._zones = ZoneRouting()
 
     def add(self, peer: Peer) -> Peer:
         self.peers.append(peer)
+        self._rank[id(peer)] = len(self._rank)
+        self._zones.add(peer)
         for kind in peer.subscribes:
             self._subscribers[kind] = (*self._subscribers.get(kind, ()), peer)
         for kind in peer.serves:
@@ -441,6 +450,7 @@ class Scheduler:
         token vanishes for every other peer."""
         self._gone.add(id(peer))
         self.peers.remove(peer)
+        self._zones.remove(peer)
         for kind, subs in self._subscribers.items():
             self._subscribers[kind] = tuple(p for p in subs if p is not peer)
         self._recipients.clear()
@@ -455,6 +465,9 @@ class Scheduler:
     def flush(self, peer: Peer) -> None:
         """Route what `peer` left in its outbox, as the wire contract says: a query to its
         server (the answer goes back to the asker), a publication to every other subscriber."""
+        zones = self._zones
+        if zones:
+            zones.refresh(peer)  # it has just run: the zones it listens to may have changed
         for msg in peer.drain():
             kind = type(msg)
             server = self._servers.get(kind)
@@ -466,7 +479,10 @@ class Scheduler:
                 subs = tuple(p for p in self._subscribers.get(kind, ()) if p is not peer)
                 self._recipients[kind, id(peer)] = subs
             if subs and kind in self._filtered:
-                subs = tuple(p for p in subs if p.hears(msg))
+                if kind is Reserve and zones:
+                    subs = zones.hearing(msg, subs, self._rank)  # type: ignore[arg-type]
+                else:
+                    subs = tuple(p for p in subs if p.hears(msg))
             if subs:
                 self.policy.send(self.now, peer, msg, subs, None)
 
