@@ -26,16 +26,18 @@ _NO = PeerState(cell=(-1, -1))
 
 
 class TeamTable:
-    """A tick's team as the robots take it in: per entry (robot, cell, mode, claim, settled,
-    (cell, what it sensed)), every robot's cell (the last entry of a robot wins), each robot's
-    first entry, and who stands in which zone. A pure function of the tick, made once per tick
-    and process (`team_table`): in one process every robot takes in the same tick."""
+    """A tick's team as the robots take it in: per entry (robot, cell, mode, claim, settled);
+    per robot its cell and what it sensed there, its first entry (the last entry of a robot
+    wins but for that); the team, and who stands in which zone. A pure function of the tick,
+    made once per tick and process (`team_table`): in one process every robot takes in the
+    same tick, and none of them changes it."""
 
-    __slots__ = ("rows", "positions", "first", "by_zone")
+    __slots__ = ("rows", "positions", "first", "by_zone", "pending", "robots")
 
     def __init__(self, tick: Tick, size: int) -> None:
         sensed = {m.robot: m.obstacles for m in tick.moved}
         rows = []
+        pending: dict[RobotId, tuple[Cell, tuple[Cell, ...]]] = {}
         positions: dict[RobotId, Cell] = {}
         first: dict[RobotId, tuple[int, ...]] = {}
         for entry in tick.team:
@@ -49,13 +51,15 @@ class TeamTable:
                     MODES[mode] if 0 <= mode < len(MODES) else SWEEPING,
                     (goal_row, goal_col) if goal_row >= 0 and goal_col >= 0 else None,
                     bool(settled),
-                    (cell, sensed.get(r, ())),
                 )
             )
+            pending[r] = (cell, sensed.get(r, ()))
         by_zone: dict[Zone, list[RobotId]] = {}
         for r, (row, col) in positions.items():
             by_zone.setdefault((row // size, col // size), []).append(r)
         self.rows = rows
+        self.pending = pending
+        self.robots = frozenset(positions)
         self.positions = positions
         self.first = first
         self.by_zone = by_zone
@@ -125,12 +129,13 @@ class NearView:
             return
         size = self.zone_cells = tick.zone if tick.zone >= 2 else self.zone_cells
         table = team_table(tick, size)
-        pending, self._pending = self._pending, {}
-        now_pending, peers, took, me = self._pending, planner.peers, self.took, self.robot
+        # what each peer sensed at its cell of this tick's start: M learns it a tick later
+        pending, self._pending = self._pending, table.pending
+        peers, took, me = planner.peers, self.took, self.robot
         learn_tick = tick.tick - 1
         cells: list[Cell] = []  # far peers' cells of the tick before, as their Reserve said
         obstacles: list[Cell] = []
-        for r, cell, mode, goal, settled, then in table.rows:
+        for r, cell, mode, goal, settled in table.rows:
             if r == me:
                 continue
             peer = peers.get(r) or planner.peer(r, cell)
@@ -141,8 +146,6 @@ class NearView:
                         peer.pose_tick = learn_tick
                     cells.append(last[0])
                     obstacles.extend(last[1])
-            # where it stood at the start of the tick before, as its Reserve would have said
-            now_pending[r] = then
             peer.cell = cell
             peer.mode = mode
             peer.goal = goal
@@ -155,14 +158,15 @@ class NearView:
         mine = table.first.get(me)
         self._held_goal = (mine[4], mine[5]) if mine is not None and min(mine[4:6]) >= 0 else None
         self.listen = listen_zones(here, size)
-        self._team = frozenset(positions).difference((me,))
+        self._team = table.robots  # ourselves included
 
     def yield_claim(self, planner: Planner) -> None:
         """A lower id out of reach that claimed our goal in the same tick as we did: the goal
         is its (once our outcome of the last tick is in, before we decide)."""
         goal = planner.goal
         if goal is not None and self.reach is not None:
-            claims = (q for q in self._team if planner.peers.get(q, _NO).goal == goal)
+            me = self.robot
+            claims = (q for q in self._team if q != me and planner.peers.get(q, _NO).goal == goal)
             rival = min(claims, default=0)
             if 0 < rival < self.robot:
                 planner.lose_claim(rival)
