@@ -16,7 +16,7 @@ subscription.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+from collections.abc import Mapping
 
 Cell = tuple[int, int]
 Zone = tuple[int, int]
@@ -80,9 +80,9 @@ def reach_of(robot: int, cell: Cell, positions: Mapping[int, Cell], size: int) -
 
 def listen_zones(cell: Cell, size: int) -> frozenset[Zone]:
     """The zones a robot at `cell` subscribes to: the zones around each cell it may stand on
-    at the start of the next tick (its own and its 8 neighbours)."""
+    at the start of the next tick (its own and its 8 neighbours, clamped at 0). Those cells'
+    zones form a block of at most 2x2, so it is that block grown by a zone on every side."""
     r, c = cell
-    cells: Iterable[Cell] = (
-        (max(r + dr, 0), max(c + dc, 0)) for dr in (-1, 0, 1) for dc in (-1, 0, 1)
-    )
-    return frozenset(z for n in {zone_of(x, size) for x in cells} for z in around(n))
+    rows = range(max(max(r - 1, 0) // size - 1, 0), max(r + 1, 0) // size + 2)
+    cols = range(max(max(c - 1, 0) // size - 1, 0), max(c + 1, 0) // size + 2)
+    return frozenset((zr, zc) for zr in rows for zc in cols)

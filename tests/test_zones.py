@@ -82,6 +82,24 @@ def test_a_robot_listens_to_every_zone_it_may_reach_next_tick(size: int) -> None
                     assert z in zones, (here, there, z)
 
 
+@pytest.mark.parametrize("size", [2, 3, 8])
+def test_listen_zones_are_the_zones_around_every_next_cell(size: int) -> None:
+    """The closed form is the definition: the zones around the zone of each cell the robot may
+    stand on next tick (clamped at 0), for cells off the floor too (a hostile tick's)."""
+    for here in itertools.product(range(-3, 4 * size), repeat=2):
+        cells = {
+            (max(here[0] + dr, 0), max(here[1] + dc, 0))
+            for dr, dc in itertools.product((-1, 0, 1), repeat=2)
+        }
+        expected = {
+            (zr + dr, zc + dc)
+            for zr, zc in {zone_of(x, size) for x in cells}
+            for dr, dc in itertools.product((-1, 0, 1), repeat=2)
+            if zr + dr >= 0 and zc + dc >= 0
+        }
+        assert listen_zones(here, size) == expected, here
+
+
 @pytest.mark.parametrize("bad", [0, 1, -3, True, 2.5, "8"])
 def test_zones_narrower_than_two_cells_are_refused(bad: object) -> None:
     with pytest.raises(ValueError, match="at least 2 cells"):
