@@ -54,8 +54,14 @@ def around(zone: Zone) -> list[Zone]:
     return [(r, c) for r in (zr - 1, zr, zr + 1) for c in (zc - 1, zc, zc + 1) if r >= 0 and c >= 0]
 
 
+_PAIRWISE_UP_TO = 8  # robots: comparing every pair is cheaper than indexing by zone
+
+
 def reach(positions: Mapping[int, Cell], size: int) -> dict[int, frozenset[int]]:
-    """For every robot of `positions`, the other robots in its reach (by zones, not pairs)."""
+    """For every robot of `positions`, the other robots in its reach (a robot's own zone and
+    its neighbours count only where they exist: off the floor, zone numbers are negative)."""
+    if len(positions) <= _PAIRWISE_UP_TO:
+        return _reach_pairwise(positions, size)
     by_zone: dict[Zone, list[int]] = {}
     zones = {}
     for robot, cell in positions.items():
@@ -66,6 +72,20 @@ def reach(positions: Mapping[int, Cell], size: int) -> dict[int, frozenset[int]]
         near = [q for n in around(z) for q in by_zone.get(n, ())]
         out[robot] = frozenset(near) - {robot}
     return out
+
+
+def _reach_pairwise(positions: Mapping[int, Cell], size: int) -> dict[int, frozenset[int]]:
+    """`reach` for a few robots, pair by pair: q is in r's reach when q's zone is one of the
+    zones `around` r's (so not negative)."""
+    zones = [(robot, cell[0] // size, cell[1] // size) for robot, cell in positions.items()]
+    return {
+        r: frozenset(
+            q
+            for q, qr, qc in zones
+            if q != r and qr >= 0 and qc >= 0 and -1 <= qr - zr <= 1 and -1 <= qc - zc <= 1
+        )
+        for r, zr, zc in zones
+    }
 
 
 def reach_of(robot: int, cell: Cell, positions: Mapping[int, Cell], size: int) -> frozenset[int]:

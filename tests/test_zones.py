@@ -13,6 +13,7 @@ from agents.core.priority import settle_tick
 from agents.planner import Planner
 from agents.protocol_near import NearView
 from agents.settle_near import is_fresh_claim, settle_near
+from bus import zones as zones_module
 from bus.codec import decode, encode
 from bus.keys import KeySpace
 from bus.schemas import MODES, MoveReply, Reserve, Tick
@@ -98,6 +99,18 @@ def test_listen_zones_are_the_zones_around_every_next_cell(size: int) -> None:
             if zr + dr >= 0 and zc + dc >= 0
         }
         assert listen_zones(here, size) == expected, here
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_reach_of_a_few_robots_pair_by_pair_is_reach_by_zone(seed: int) -> None:
+    rng = random.Random(seed)
+    for _ in range(400):
+        size = rng.choice((2, 3, 8))
+        n = rng.randrange(1, 9)
+        positions = {r: (rng.randrange(-4, 30), rng.randrange(-4, 30)) for r in range(1, n + 1)}
+        by_zone = zones_module.reach({**positions, 100: (10_000, 10_000)}, size)  # > 8: by zone
+        del by_zone[100]
+        assert reach(positions, size) == by_zone, (positions, size)
 
 
 @pytest.mark.parametrize("bad", [0, 1, -3, True, 2.5, "8"])
