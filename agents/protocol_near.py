@@ -27,10 +27,10 @@ _NO = PeerState(cell=(-1, -1))
 
 class TeamTable:
     """A tick's team as the robots take it in: per entry (robot, cell, mode, claim, settled);
-    per robot its cell and what it sensed there, its first entry (the last entry of a robot
-    wins but for that); the team, and who stands in which zone. A pure function of the tick,
-    made once per tick and process (`team_table`): in one process every robot takes in the
-    same tick, and none of them changes it."""
+    per robot its cell and what it sensed there (from its last entry, should a hostile tick
+    name it twice) and its first entry; the team, and who stands in which zone. A pure
+    function of the tick, made once per tick and process (`team_table`): in one process every
+    robot takes in the same tick, and none of them changes it."""
 
     __slots__ = ("rows", "positions", "first", "by_zone", "pending", "robots")
 

@@ -11,7 +11,7 @@ import pytest
 
 from agents.core.priority import settle_tick
 from agents.planner import Planner
-from agents.protocol_near import NearView
+from agents.protocol_near import NearView, team_table
 from agents.settle_near import is_fresh_claim, settle_near
 from bus import zones as zones_module
 from bus.codec import decode, encode
@@ -264,6 +264,25 @@ def test_the_team_of_a_tick_tells_a_robot_of_the_peers_out_of_reach() -> None:
     view.take_tick(_tick(moved_on, tick=10), planner)  # the same tick again: taken once
     assert not planner.model.is_covered((30, 31))
     assert view.hears(_res(2, (3, 4), None)) and not view.hears(_res(3, (30, 30), None))
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_a_ticks_table_gives_each_robot_its_reach_and_its_own_entry(seed: int) -> None:
+    """One TeamTable serves every robot of the tick: its reach is bus.zones.reach_of of the
+    tick's cells (off-floor ones too), its held claim comes from its first entry."""
+    rng = random.Random(seed)
+    for _ in range(50):
+        team = tuple(
+            (r, rng.randrange(-9, 60), rng.randrange(-9, 60), 0, -1, -1, 0) for r in range(1, 13)
+        )
+        team += ((5, 1, 1, 0, 3, 3, 0),)  # robot 5 twice: its cell is the last entry's
+        table = team_table(_tick(team), 8)
+        assert team_table(_tick(team), 8) is not table  # another tick, another table
+        assert team_table(_tick(team), 3) is not team_table(_tick(team), 8)
+        positions = {e[0]: (e[1], e[2]) for e in team}
+        assert table.positions == positions and table.first[5] == team[4]
+        for r, cell in positions.items():
+            assert table.reach_of(r, cell, 8) == reach_of(r, cell, positions, 8)
 
 
 def test_a_hostile_team_entry_is_taken_without_a_crash() -> None:
