@@ -25,9 +25,7 @@ zenoh-python has no asyncio API and runs callbacks on its own threads. The rules
 Connecting (`open_zenoh`): a ``config_file`` (json5) is loaded first, then our overrides: the
 mode (default: the file's, else ``peer``), ``connect``/``listen`` endpoints when given, and
 multicast scouting (off unless asked for; with it off, the scouting delay defaults to 0 so
-``open`` does not wait 500 ms for scouting replies that cannot come) and, without a file, QoS
-off (one transmission queue per link instead of eight: nothing of ours sets a priority, and
-a session with QoS on still talks to one without).
+``open`` does not wait 500 ms for scouting replies that cannot come).
 
 Pitfall: two *peers* connected to one router only exchange data if they can connect to each
 other directly (the router's gossip tells them where); a peer that listens nowhere hears no
@@ -120,8 +118,6 @@ def build_config(
         insert("scouting/multicast/enabled", scouting_multicast)
     if not scouting_multicast and not is_set("scouting/delay"):
         insert("scouting/delay", 0)
-    if config_file is None:
-        insert("transport/unicast/qos/enabled", False)
     for key, value in (settings or {}).items():
         insert(key, value)
     return config

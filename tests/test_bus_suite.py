@@ -35,7 +35,7 @@ from bus.transport import (
     serve_messages,
     subscribe_messages,
 )
-from bus.zenoh_transport import build_config, open_zenoh
+from bus.zenoh_transport import open_zenoh
 from tests.conftest import TransportFactory
 
 pytestmark = pytest.mark.timeout(30)
@@ -611,35 +611,6 @@ def test_router_command_runs_and_stops_on_sigterm(keys: KeySpace) -> None:
 def test_router_refuses_a_taken_port(zenoh_router: str) -> None:
     with pytest.raises(TransportError, match="Address already in use"):
         open_router([zenoh_router])
-
-
-def test_our_sessions_run_without_qos_unless_a_config_file_says(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    assert build_config(mode="client").get_json("transport/unicast/qos/enabled") == "false"
-    own = tmp_path / "zenoh.json5"
-    own.write_text('{ mode: "client", transport: { unicast: { qos: { enabled: true } } } }')
-    assert build_config(config_file=own).get_json("transport/unicast/qos/enabled") == "true"
-
-
-async def test_a_session_with_qos_talks_to_ours_without(zenoh_router: str, keys: KeySpace) -> None:
-    """An observer on Zenoh's defaults (QoS on) hears what our client publishes (QoS off)."""
-    ours = await open_zenoh(mode="client", connect=[zenoh_router])
-    plain = zenoh.Config()
-    for key, value in (("mode", '"client"'), ("connect/endpoints", f'["{zenoh_router}"]')):
-        plain.insert_json5(key, value)
-    plain.insert_json5("scouting/multicast/enabled", "false")
-    theirs = zenoh.open(plain)
-    got = threading.Event()
-    sub = theirs.declare_subscriber(keys.pose(1), lambda _sample: got.set())
-    try:
-        for _ in range(50):  # until their subscription has reached the router
-            await publish_message(ours, keys.pose(1), Pose(robot=1, seq=1, tick=0, cell=(1, 1)))
-            if await asyncio.to_thread(got.wait, 0.1):
-                break
-        assert got.is_set()
-    finally:
-        sub.undeclare()
-        theirs.close()
-        await ours.close()
 
 
 async def test_client_without_router_fails_fast() -> None:
