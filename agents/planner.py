@@ -153,6 +153,15 @@ class Planner:
         if self.bodies:
             self.bodies.difference_update(cells)
 
+    def learn_cell_arrays(
+        self, cells: np.ndarray, obstacles: np.ndarray, bodies: list[Cell]
+    ) -> None:
+        """`learn_cells` of cells and obstacles laid flat as (row, col) int64 pairs; `bodies`
+        are the same cells as tuples."""
+        self.model.mark_many_flat(cells, obstacles)
+        if self.bodies:
+            self.bodies.difference_update(bodies)
+
     def peer_reserved(
         self,
         robot: RobotId,

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
+import numpy as np
+
 from agents.core.grid import Cell, RobotId
 from agents.planner import PeerState
 from agents.settle_near import is_fresh_claim, settle_near
@@ -23,6 +25,8 @@ if TYPE_CHECKING:
 
 
 _NO = PeerState(cell=(-1, -1))
+_NO_CELLS = np.zeros(0, dtype=np.int64)
+_FLAT_LEARN = 8  # from this many far peers on, M learns them from the table's arrays
 
 
 class TeamTable:
@@ -32,7 +36,7 @@ class TeamTable:
     function of the tick, made once per tick and process (`team_table`): in one process every
     robot takes in the same tick, and none of them changes it."""
 
-    __slots__ = ("rows", "positions", "first", "by_zone", "pending", "robots")
+    __slots__ = ("rows", "positions", "first", "by_zone", "pending", "robots", "_flat")
 
     def __init__(self, tick: Tick, size: int) -> None:
         sensed = {m.robot: m.obstacles for m in tick.moved}
@@ -63,6 +67,22 @@ class TeamTable:
         self.positions = positions
         self.first = first
         self.by_zone = by_zone
+        self._flat: tuple[dict[RobotId, int], np.ndarray, list[np.ndarray]] | None = None
+
+    def pending_flat(self) -> tuple[dict[RobotId, int], np.ndarray, list[np.ndarray]] | None:
+        """`pending` as arrays, made once (every robot of a process learns from them): each
+        robot's index, the cells as an (n, 2) int64 array, what each sensed laid flat. None
+        when a cell does not fit an int64 (a hostile tick): the caller takes the lists."""
+        if self._flat is None:
+            try:
+                index = {r: k for k, r in enumerate(self.pending)}
+                values = self.pending.values()
+                cells = np.array([cell for cell, _ in values], dtype=np.int64).reshape(-1, 2)
+                sensed = [np.array(s, dtype=np.int64).reshape(-1) for _, s in values]
+            except (OverflowError, ValueError):
+                return None
+            self._flat = (index, cells, sensed)
+        return self._flat
 
     def reach_of(self, robot: RobotId, cell: Cell, size: int) -> frozenset[RobotId]:
         """`bus.zones.reach_of` of the tick's positions, by zone: the robots whose zone touches
@@ -103,7 +123,7 @@ class NearView:
         self.took: frozenset[RobotId] = frozenset()  # peers whose Reserve the last commit used
         # per peer, its cell at the start of the last tick and what it sensed there: M learns
         # them a tick later, as from the Reserve it would have sent (the same M as all-to-all)
-        self._pending: dict[RobotId, tuple[Cell, tuple[Cell, ...]]] = {}
+        self._last_table: TeamTable | None = None
         self._taken = (-1, -1)  # (world inc, tick) of the last team taken in
         self._team: frozenset[RobotId] = frozenset()
         self._held_goal: Cell | None = None  # our claim as the world settled it last tick
@@ -130,28 +150,28 @@ class NearView:
         size = self.zone_cells = tick.zone if tick.zone >= 2 else self.zone_cells
         table = team_table(tick, size)
         # what each peer sensed at its cell of this tick's start: M learns it a tick later
-        pending, self._pending = self._pending, table.pending
+        last_table, self._last_table = self._last_table, table
+        pending = last_table.pending if last_table is not None else {}
         peers, took, me = planner.peers, self.took, self.robot
         learn_tick = tick.tick - 1
-        cells: list[Cell] = []  # far peers' cells of the tick before, as their Reserve said
-        obstacles: list[Cell] = []
+        learned: list[RobotId] = []  # far peers whose cell of the tick before M learns now
         for r, cell, mode, goal, settled in table.rows:
             if r == me:
                 continue
             peer = peers.get(r) or planner.peer(r, cell)
             if r not in took:  # its last Reserve did not reach us: the team's tells M
                 peer.ahead, peer.reserved = (), None
-                if (last := pending.get(r)) is not None:
+                if r in pending:
                     if learn_tick > peer.pose_tick:
                         peer.pose_tick = learn_tick
-                    cells.append(last[0])
-                    obstacles.extend(last[1])
+                    learned.append(r)
             peer.cell = cell
             peer.mode = mode
             peer.goal = goal
             peer.settled = settled
-        if cells:
-            planner.learn_cells(cells, obstacles)
+        if learned:
+            assert last_table is not None
+            self._learn(learned, last_table, planner)
         positions = table.positions
         here = positions.get(me, planner.cell)
         self.reach = table.reach_of(me, here, size)
@@ -159,6 +179,26 @@ class NearView:
         self._held_goal = (mine[4], mine[5]) if mine is not None and min(mine[4:6]) >= 0 else None
         self.listen = listen_zones(here, size)
         self._team = table.robots  # ourselves included
+
+    @staticmethod
+    def _learn(learned: list[RobotId], table: TeamTable, planner: Planner) -> None:
+        """M learns the cells of `learned` at `table`'s tick and what they sensed there; many
+        at once from the table's arrays, shared by every robot of the process."""
+        pending = table.pending
+        flat = table.pending_flat() if len(learned) >= _FLAT_LEARN else None
+        if flat is None:
+            cells = [pending[r][0] for r in learned]
+            obstacles = [c for r in learned for c in pending[r][1]]
+            planner.learn_cells(cells, obstacles)
+            return
+        index, cell_array, sensed = flat
+        ks = [index[r] for r in learned]
+        seen = [sensed[k] for k in ks if len(sensed[k])]
+        planner.learn_cell_arrays(
+            cell_array[ks].reshape(-1),
+            np.concatenate(seen) if seen else _NO_CELLS,
+            [pending[r][0] for r in learned],
+        )
 
     def yield_claim(self, planner: Planner) -> None:
         """A lower id out of reach that claimed our goal in the same tick as we did: the goal

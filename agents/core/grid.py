@@ -236,6 +236,16 @@ class CoverageModel:
         for cell in obstacles:
             mark(cell)
 
+    def mark_many_flat(self, cells: np.ndarray, obstacles: np.ndarray) -> None:
+        """`mark_many` of cells and obstacles given as flat int64 (row, col) pairs."""
+        if (len(cells) + len(obstacles)) // 2 >= _KERNEL_CELLS:
+            self._mark_arrays(cells, obstacles)
+            return
+        self.mark_many(
+            list(zip(cells[0::2].tolist(), cells[1::2].tolist(), strict=True)),
+            list(zip(obstacles[0::2].tolist(), obstacles[1::2].tolist(), strict=True)),
+        )
+
     def _mark_arrays(self, cells: np.ndarray, obstacles: np.ndarray) -> None:
         global _kernels
         if _kernels is None:
