@@ -153,6 +153,8 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         )
     if args.timeout is not None and not args.timeout > 0:
         raise UsageError(f"sweepteam sim: error: --timeout must be positive, got {args.timeout}")
+    if args.workers < 1:
+        raise UsageError(f"sweepteam sim: error: --workers must be at least 1, got {args.workers}")
     out = args.out if args.out is not None else Path("out") / scenario.grid_map.name
     options = SimOptions(
         seed=args.seed,
@@ -162,6 +164,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         placement=scenario.placement,
         exchange=args.exchange,
         zone_cells=_zone_cells(args),
+        workers=args.workers,
     )
     reachable = reachable_mask(scenario.grid_map.free, list(scenario.starts))
     label = f"{scenario.grid_map.name} x{scenario.robots}"

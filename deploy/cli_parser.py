@@ -161,6 +161,14 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scenario_flags(p)
     _add_exchange_flags(p)
     p.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        metavar="N",
+        help="share the robots among N processes (this one and N-1 workers): the same run, "
+        "faster for large teams on several cores (default 1)",
+    )
+    p.add_argument(
         "--timeout",
         type=float,
         default=None,

@@ -110,11 +110,15 @@ class WorldPeer(Peer):
 
     def drain(self) -> list[Message]:
         out = self.core.drain_outbox()
+        self.logged(out)
+        return out
+
+    def logged(self, out: list[Message]) -> None:
+        """`on_log` of the world logs among `out`, what the world sent."""
         if self.on_log is not None:
             for msg in out:
                 if isinstance(msg, WorldLog):
                     self.on_log(msg)
-        return out
 
     def next_deadline(self) -> float | None:
         return self.core.next_deadline()
@@ -429,7 +433,7 @@ class Scheduler:
         self._recipients: dict[tuple[type, int], tuple[Peer, ...]] = {}  # but the sender
         self._servers: dict[type, Peer] = {}
         self._filtered: set[type] = set()  # kinds some subscriber hears by key (`Peer.hears`)
-        self._gone: set[int] = set()  # id() of the peers that were removed
+        self.gone: set[int] = set()  # id() of the peers that were removed
         self._rank: dict[int, int] = {}  # id(peer) -> when it was added
         self._zones = ZoneRouting()
 
@@ -448,7 +452,7 @@ class Scheduler:
     def remove(self, peer: Peer, *, robot: int | None = None) -> None:
         """`peer` is gone (killed): nothing reaches it any more; with `robot`, its liveliness
         token vanishes for every other peer."""
-        self._gone.add(id(peer))
+        self.gone.add(id(peer))
         self.peers.remove(peer)
         self._zones.remove(peer)
         for kind, subs in self._subscribers.items():
@@ -465,10 +469,14 @@ class Scheduler:
     def flush(self, peer: Peer) -> None:
         """Route what `peer` left in its outbox, as the wire contract says: a query to its
         server (the answer goes back to the asker), a publication to every other subscriber."""
+        self.route(peer, peer.drain())
+
+    def route(self, peer: Peer, messages: list[Message]) -> None:
+        """`flush` of `messages`, what `peer` left in its outbox."""
         zones = self._zones
         if zones:
             zones.refresh(peer)  # it has just run: the zones it listens to may have changed
-        for msg in peer.drain():
+        for msg in messages:
             kind = type(msg)
             server = self._servers.get(kind)
             if server is not None:
@@ -498,7 +506,7 @@ class Scheduler:
         `limit_s` of virtual time (False)."""
         for peer in list(self.peers):
             self.flush(peer)
-        policy, pop_due, flush, gone = self.policy, self.policy.pop_due, self.flush, self._gone
+        policy, pop_due, flush, gone = self.policy, self.policy.pop_due, self.flush, self.gone
         while not until():
             d = pop_due(self.now)
             if d is not None:  # the common case: no time goes by
@@ -510,18 +518,25 @@ class Scheduler:
                     policy.send(self.now, to, reply, (asker,), None, direct=True)
                 flush(to)
                 continue
-            due = policy.next_time()
-            timer = self._next_timer()
-            if timer is None or (due is not None and due <= timer[0]):
-                if due is None or due > limit_s:
-                    return False
-                self.now = due
-                continue
-            if timer[0] > limit_s:
+            if not self.advance(limit_s):
                 return False
-            self.now = max(self.now, timer[0])
-            timer[1].poll(self.now)
-            self.flush(timer[1])
+        return True
+
+    def advance(self, limit_s: float) -> bool:
+        """Nothing is due now: move the clock to the next arrival, or run the next timer; False
+        when nothing is left to happen before `limit_s` of virtual time."""
+        due = self.policy.next_time()
+        timer = self._next_timer()
+        if timer is None or (due is not None and due <= timer[0]):
+            if due is None or due > limit_s:
+                return False
+            self.now = due
+            return True
+        if timer[0] > limit_s:
+            return False
+        self.now = max(self.now, timer[0])
+        timer[1].poll(self.now)
+        self.flush(timer[1])
         return True
 
     def _next_timer(self) -> tuple[float, Peer] | None:

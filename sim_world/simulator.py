@@ -17,19 +17,21 @@ import json
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from agents.core.grid import Cell, RobotId
 from agents.options import RobotOptions
 from agents.protocol import RobotProtocol
-from bus.schemas import WORLD_ID, Message, Tick, WorldInfo, WorldLog
+from bus.schemas import WORLD_ID, Message, MoveReply, Tick, WorldInfo, WorldLog
 from bus.zones import ZONE_CELLS
 from sim_world.maps import GridMap, add_metres
 from sim_world.monitor import GlobalModel
 from sim_world.monitor_core import MonitorCore, MonitorOptions
 from sim_world.monitor_events import move_event
 from sim_world.render import is_partial, render_coverage
+from sim_world.robot_workers import BatchScheduler, RobotWorkers, WorkerRobot
 from sim_world.scheduler import MonitorPeer, RobotPeer, RouterOrder, Scheduler, WorldPeer, join
 from sim_world.world import World
 from sim_world.world_core import WorldCore, WorldOptions
@@ -46,6 +48,7 @@ class SimOptions:
     exchange: str = "all"  # lockstep's exchange: all-to-all, or near (bus.zones)
     zone_cells: int = ZONE_CELLS
     placement: str = "explicit"
+    workers: int = 1  # >1: the robots run in that many processes (the same run)
 
 
 @dataclass(slots=True)
@@ -54,7 +57,7 @@ class SimOutcome:
     events: list[dict]
     monitor: GlobalModel  # the monitor core's
     world: World
-    robots: dict[RobotId, RobotProtocol]
+    robots: dict[RobotId, RobotProtocol]  # empty for a run with workers: the cores stay there
     complete: bool = field(default=False)
 
 
@@ -97,6 +100,8 @@ class _Run:
         self.interrupt = interrupt
         self.tick = 0
         self.over = False
+        # the robots hear their last outcome elsewhere (`sim_world.robot_workers`)
+        self.tell_last: Callable[[list[MoveReply], float], None] | None = None
         self.verdict = FINISHED
         self._signature: tuple | None = None
         self._changed_at = 0
@@ -130,7 +135,10 @@ class _Run:
                 return False
             self.verdict = STALLED if stalled else MAX_TICKS
         self.over = True
-        for reply in sorted(tick.moved, key=lambda m: m.robot):
+        replies = sorted(tick.moved, key=lambda m: m.robot)
+        if self.tell_last is not None:
+            self.tell_last([m for m in replies if m.robot in self.robots], now)
+        for reply in replies if self.tell_last is None else ():
             robot = self.robots.get(reply.robot)
             if robot is not None:
                 robot.handle(reply, now)
@@ -158,6 +166,36 @@ class _SimRobot(RobotPeer):
         self.events.extend(self.core.drain_events())
 
 
+def _in_workers(
+    robots: dict[RobotId, RobotProtocol], run: _Run, events: list[dict], count: int
+) -> tuple[RobotWorkers, BatchScheduler, dict[RobotId, WorkerRobot]]:
+    """The robots shared out among this process and `count - 1` workers
+    (`sim_world.robot_workers`), with their stand-ins for the scheduler and `run`; `robots` is
+    emptied (the cores are the workers' from now on)."""
+    workers = RobotWorkers(robots, count)
+    stand_ins = {
+        r: WorkerRobot(
+            core, workers, period_s=LOCKSTEP_POLL_S, first_poll_s=LOCKSTEP_POLL_S, events=events
+        )
+        for r, core in sorted(robots.items())
+    }
+    workers.start()
+    robots.clear()
+    run.robots = stand_ins  # type: ignore[assignment]
+
+    def tell_last(replies: list[MoveReply], now: float) -> None:
+        last = workers.finish(replies, now)
+        told = {m.robot for m in replies}
+        for r in sorted(last):
+            got = stand_ins[r].ended(last[r])
+            if r in told:
+                events.extend(got)
+
+    run.tell_last = tell_last
+    scheduler = BatchScheduler(workers, closes=run.closes, tick_now=lambda: run.tick)
+    return workers, scheduler, stand_ins
+
+
 def simulate(
     grid_map: GridMap,
     starts: list[Cell],
@@ -172,6 +210,8 @@ def simulate(
     `on_tick(tick, model)` and `interrupt()` are called once a tick, when the tick before is
     settled; `interrupt` returning a verdict ("interrupted", "timeout") ends the run there.
     `wall_clock` (e.g. `time.perf_counter`) times the run for `wall_time_s`; without one it is 0."""
+    if options.workers < 1:
+        raise ValueError(f"workers must be at least 1, got {options.workers}")
     wall_clock = wall_clock or (lambda: 0.0)
     wall_start = wall_clock()
     ids = list(range(1, len(starts) + 1))
@@ -219,26 +259,34 @@ def simulate(
     run = _Run(
         monitor, world, robots, events, max_ticks=max_ticks, on_tick=on_tick, interrupt=interrupt
     )
-    scheduler = Scheduler(RouterOrder())
-    monitor_peer = MonitorPeer(monitor_core)
-    scheduler.add(monitor_peer)
-    for r in ids:
-        scheduler.add(_SimRobot(robots[r], run, events))
-    scheduler.add(WorldPeer(world, on_log=run.logged))
     # Every message is a few short-lived objects; collecting the youngest generation every
     # 700 allocations (Python's default) costs a run ~8% for nothing to free.
     thresholds = gc.get_threshold()
     gc.set_threshold(100_000, 50, 1000)
+    workers = None
+    team: dict[RobotId, Any] = robots  # what the run's end reads: the cores or their stand-ins
     try:
+        scheduler: Scheduler
+        if options.workers > 1:
+            workers, scheduler, team = _in_workers(robots, run, events, options.workers)
+        else:
+            scheduler = Scheduler(RouterOrder())
+        monitor_peer = MonitorPeer(monitor_core)
+        scheduler.add(monitor_peer)
+        for r in ids:
+            scheduler.add(team[r] if workers else _SimRobot(robots[r], run, events))
+        scheduler.add(WorldPeer(world, on_log=run.logged))
         scheduler.run(until=lambda: run.over)
     finally:
         gc.set_threshold(*thresholds)
+        if workers is not None:
+            workers.close()
     scheduler.deliver_pending(monitor_peer)  # the last tick's log: the moves events.jsonl has
     tick = run.tick
     for r in ids:  # final counters, as a robot process sends them when it stops
-        monitor_core.handle(robots[r].status(), scheduler.now)
+        monitor_core.handle(team[r].status(), scheduler.now)
 
-    finished = all(r.finished for r in robots.values())
+    finished = all(r.finished for r in team.values())
     result = monitor_core.summary(
         collisions=world.world.collisions,
         refusals=dict(world.world.refusals),
@@ -255,8 +303,9 @@ def simulate(
         wall_time_s=round(wall_clock() - wall_start, 3),
     )
     add_metres(result, grid_map)
-    for rec, robot in zip(result["robots"], (robots[r] for r in ids), strict=True):
-        rec["turn_total_rad"] = round(robot.planner.turn_total, 4)
+    for rec, r in zip(result["robots"], ids, strict=True):
+        turns = robots[r].planner.turn_total if r in robots else team[r].turn_total
+        rec["turn_total_rad"] = round(turns, 4)
     events.append(
         {
             "tick": tick,
