@@ -63,6 +63,7 @@ class SimCase:
     max_ticks: int | None = None
     series: str = ""  # "size" | "team" | "bus" (what the case is for)
     exchange: str = "all"  # lockstep's exchange (bus.zones): all-to-all or near
+    procs: int = 1  # processes sharing the robots (`sweepteam sim --workers`)
 
 
 def _maxrss_mb() -> float:
@@ -70,8 +71,16 @@ def _maxrss_mb() -> float:
 
 
 def _cpu_s() -> float:
-    usage = resource.getrusage(resource.RUSAGE_SELF)
-    return usage.ru_utime + usage.ru_stime
+    """This process's CPU and that of its children that have ended (robot workers)."""
+    total = 0.0
+    for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN):
+        usage = resource.getrusage(who)
+        total += usage.ru_utime + usage.ru_stime
+    return total
+
+
+def _children_maxrss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
 
 
 def run_sim_case(case: SimCase) -> dict[str, Any]:
@@ -98,13 +107,17 @@ def run_sim_case(case: SimCase) -> dict[str, Any]:
         grid_map,
         starts,
         SimOptions(
-            seed=case.seed, max_ticks=case.max_ticks, placement="corners", exchange=case.exchange
+            seed=case.seed,
+            max_ticks=case.max_ticks,
+            placement="corners",
+            exchange=case.exchange,
+            workers=case.procs,
         ),
         wall_clock=time.perf_counter,
     )
     wall_s = time.perf_counter() - t1
     cpu_s = _cpu_s() - cpu0
-    peak_mb = _maxrss_mb()
+    peak_mb = _maxrss_mb() + (_children_maxrss_mb() if case.procs > 1 else 0.0)
     r = outcome.result
     free_cells = grid_map.free_cells
     ticks = int(r["ticks"])
@@ -196,16 +209,18 @@ def _cost_guess(case: SimCase) -> float:
 
 def _case_name(case: SimCase) -> str:
     where = case.map or f"{case.size}x{case.size}"
-    return f"{where}/{case.robots}" + ("" if case.exchange == "all" else f" {case.exchange}")
+    name = f"{where}/{case.robots}" + ("" if case.exchange == "all" else f" {case.exchange}")
+    return name + (f" in {case.procs} processes" if case.procs > 1 else "")
 
 
 def case_key(case: SimCase) -> str:
-    """A case's name in a cache folder and in `--cases`: 1024x4, office1024x64, 1024x64near
-    (+ cap, seed)."""
+    """A case's name in a cache folder and in `--cases`: 1024x4, office1024x64, 1024x64near,
+    1024x64nearw2 (the robots in 2 processes) (+ cap, seed)."""
     where = case.map or str(case.size)
     cap = f"-cap{case.max_ticks}" if case.max_ticks else ""
-    near = "" if case.exchange == "all" else case.exchange
-    return f"{where}x{case.robots}{near}{cap}-seed{case.seed}"
+    exchange = "" if case.exchange == "all" else case.exchange
+    procs = f"w{case.procs}" if case.procs > 1 else ""
+    return f"{where}x{case.robots}{exchange}{procs}{cap}-seed{case.seed}"
 
 
 # --- the simulation-scale section ---------------------------------------------------------------
@@ -334,12 +349,28 @@ def run_sim_bench(
 SCALE_SIZES = (128, 256, 512, 1024)
 SCALE_TEAMS = (4, 64)
 SCALE_NEAR_TEAMS = (64,)  # also measured with the near exchange
+SCALE_SHARED_TEAMS = (64,)  # and near, with the robots shared among SCALE_PROCS processes
+SCALE_PROCS = 2
 SCALE_MAPS = ("office1024", "cave1024")
 
 
-def _scale_series() -> list[tuple[int, str]]:
-    """(team, exchange) of every series: each team all-to-all, the large ones near too."""
-    return [(n, "all") for n in SCALE_TEAMS] + [(n, "near") for n in SCALE_NEAR_TEAMS]
+def _scale_series() -> list[tuple[int, str, int]]:
+    """(team, exchange, processes) of every series: each team all-to-all in one process, the
+    large ones near too, in one process and shared among SCALE_PROCS."""
+    return (
+        [(n, "all", 1) for n in SCALE_TEAMS]
+        + [(n, "near", 1) for n in SCALE_NEAR_TEAMS]
+        + [(n, "near", SCALE_PROCS) for n in SCALE_SHARED_TEAMS]
+    )
+
+
+def _series_key(team: int, exchange: str, procs: int) -> str:
+    """The growth exponent's key: "64", "64 near", "64 near w2"."""
+    return " ".join(
+        [str(team)]
+        + ([exchange] if exchange != "all" else [])
+        + ([f"w{procs}"] if procs > 1 else [])
+    )
 
 
 def scale_cases(seed: int) -> list[SimCase]:
@@ -347,13 +378,13 @@ def scale_cases(seed: int) -> list[SimCase]:
     (64 with both exchanges), all to completion."""
     series = _scale_series()
     cases = [
-        SimCase(robots=n, size=s, seed=seed, series="scale", exchange=x)
-        for n, x in series
+        SimCase(robots=n, size=s, seed=seed, series="scale", exchange=x, procs=p)
+        for n, x, p in series
         for s in SCALE_SIZES
     ]
     cases += [
-        SimCase(robots=n, map=m, seed=seed, series="map", exchange=x)
-        for n, x in series
+        SimCase(robots=n, map=m, seed=seed, series="map", exchange=x, procs=p)
+        for n, x, p in series
         for m in SCALE_MAPS
     ]
     return cases
@@ -391,14 +422,16 @@ def run_scale_bench(
         if row is not None:
             rows.append(row)
     exponents = {}
-    for n, x in _scale_series():
+    for n, x, p in _scale_series():
         done = [
             r
             for r in rows
-            if r["series"] == "scale" and r["robots"] == n and _exchange(r) == x and r["complete"]
+            if r["series"] == "scale"
+            and (r["robots"], _exchange(r), _procs(r)) == (n, x, p)
+            and r["complete"]
         ]
         cells = [r["free_cells"] for r in done]
-        exponents[str(n) if x == "all" else f"{n} {x}"] = {
+        exponents[_series_key(n, x, p)] = {
             "points": len(done),
             "sizes": [r["size"] for r in done],
             "wall_vs_cells": fit_exponent(cells, [r["wall_s"] for r in done]),
@@ -420,34 +453,36 @@ def _exchange(row: dict[str, Any]) -> str:
     return str(row.get("exchange", "all"))  # rows cached before the near series: all-to-all
 
 
+def _procs(row: dict[str, Any]) -> int:
+    return int(row.get("procs", 1))  # rows cached before the column: one process
+
+
 def _same(row: dict[str, Any], case: SimCase) -> bool:
-    return (row["size"], row["map"], row["robots"], row["seed"], _exchange(row)) == (
-        case.size,
-        case.map,
-        case.robots,
-        case.seed,
-        case.exchange,
-    )
+    key = (row["size"], row["map"], row["robots"], row["seed"], _exchange(row), _procs(row))
+    return key == (case.size, case.map, case.robots, case.seed, case.exchange, case.procs)
 
 
 def format_scale_table(doc: dict[str, Any]) -> list[str]:
     lines = [
         "== simulation scale to completion (in-process lockstep, one fresh process per case) ==",
         f"floors: {doc['floor']}; robots start at the corners",
-        f"{'map':>10} {'free':>8} {'n':>3} {'exch':>4} {'ticks':>7} {'cover':>7} {'wall s':>8} "
-        f"{'cpu s':>8} {'ms/tick':>8} {'peak MB':>8} {'overlap':>7}",
+        f"{'map':>10} {'free':>8} {'n':>3} {'exch':>4} {'procs':>5} {'ticks':>7} {'cover':>7} "
+        f"{'wall s':>8} {'cpu s':>8} {'ms/tick':>8} {'peak MB':>8} {'overlap':>7}",
     ]
     for r in doc["cases"]:
         name = r["map"] or f"{r['size']}x{r['size']}"
         lines.append(
-            f"{name:>10} {r['free_cells']:>8} {r['robots']:>3} {_exchange(r):>4} {r['ticks']:>7} "
-            f"{100 * r['coverage']:>6.2f}% {r['wall_s']:>8.1f} {r['cpu_s']:>8.1f} "
+            f"{name:>10} {r['free_cells']:>8} {r['robots']:>3} {_exchange(r):>4} {_procs(r):>5} "
+            f"{r['ticks']:>7} {100 * r['coverage']:>6.2f}% {r['wall_s']:>8.1f} {r['cpu_s']:>8.1f} "
             f"{r['ms_per_tick']:>8.3f} {r['peak_rss_mb']:>8.1f} {r['overlap']:>7.3f}"
         )
     for n, e in doc["growth_exponent"].items():
         wall, cpu = e["wall_vs_cells"], e["cpu_vs_cells"]
-        team, _, exchange = n.partition(" ")
+        team, *rest = n.split(" ")
+        exchange = next((x for x in rest if not x.startswith("w")), "")
+        procs = next((x[1:] for x in rest if x.startswith("w")), "")
         who = f"{team} robots" + (f" ({exchange} exchange)" if exchange else "")
+        who += f" in {procs} processes" if procs else ""
         lines.append(
             f"growth exponent in free cells, {who}, sizes {e['sizes']}: wall "
             f"{'-' if wall is None else f'{wall:.2f}'}, cpu {'-' if cpu is None else f'{cpu:.2f}'}"

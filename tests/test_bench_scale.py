@@ -16,6 +16,7 @@ def small_scale(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(bench_sim, "SCALE_SIZES", (12, 16))
     monkeypatch.setattr(bench_sim, "SCALE_TEAMS", (1, 2))
     monkeypatch.setattr(bench_sim, "SCALE_NEAR_TEAMS", ())
+    monkeypatch.setattr(bench_sim, "SCALE_SHARED_TEAMS", ())
     monkeypatch.setattr(bench_sim, "SCALE_MAPS", ("fig6",))
 
 
@@ -62,10 +63,30 @@ def test_the_near_series_is_its_own_row_and_exponent(
     assert "2 robots (near exchange), sizes [12, 16]" in table
 
 
+def test_the_shared_series_runs_the_same_team_in_two_processes(
+    small_scale: None, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    monkeypatch.setattr(bench_sim, "SCALE_NEAR_TEAMS", (3,))
+    monkeypatch.setattr(bench_sim, "SCALE_SHARED_TEAMS", (3,))
+    doc = bench_sim.run_scale_bench(
+        seed=0, progress=False, cache=tmp_path / "cache", only=("16x3near", "16x3nearw2")
+    )
+    one, two = doc["cases"]
+    assert (one["procs"], two["procs"]) == (1, 2)
+    assert two["complete"] and two["collisions"] == 0
+    for field in ("ticks", "makespan", "coverage", "overlap", "messages"):
+        assert one[field] == two[field], field  # the same run
+    assert two["cpu_s"] > 0 and two["peak_rss_mb"] > one["peak_rss_mb"]  # the worker's too
+    assert (tmp_path / "cache" / "16x3nearw2-seed0.json").is_file()
+    table = "\n".join(bench_sim.format_scale_table(doc))
+    assert "3 robots (near exchange) in 2 processes, sizes [16]" in table
+
+
 def test_rows_cached_before_the_exchange_column_are_all_to_all(tmp_path: Path) -> None:
     row = {"size": 16, "map": "", "robots": 2, "seed": 0}  # what an older cache holds
     assert bench_sim._same(row, bench_sim.SimCase(robots=2, size=16))
     assert not bench_sim._same(row, bench_sim.SimCase(robots=2, size=16, exchange="near"))
+    assert not bench_sim._same(row, bench_sim.SimCase(robots=2, size=16, procs=2))
 
 
 def test_scale_case_names_are_what_cases_takes() -> None:
@@ -73,3 +94,4 @@ def test_scale_case_names_are_what_cases_takes() -> None:
     assert "1024x4" in names and "1024x64" in names and "office1024x64" in names
     assert "cave1024x4" in names and "128x4" in names
     assert "1024x64near" in names and "cave1024x64near" in names and "1024x4near" not in names
+    assert "1024x64nearw2" in names and "office1024x64nearw2" in names
