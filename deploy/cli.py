@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 import time
@@ -23,7 +24,7 @@ from deploy.cli_output import (
     note_cut_short,
     print_summary,
 )
-from deploy.cli_parser import NODE_COMMANDS, UsageError, build_parser
+from deploy.cli_parser import NODE_COMMANDS, SIM_SHARED_TEAM, UsageError, build_parser
 from deploy.errors import ConfigError, LaunchError
 from deploy.scenario import ScenarioError, build_scenario
 from deploy.supervisor import MONITOR_LOST
@@ -153,8 +154,9 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         )
     if args.timeout is not None and not args.timeout > 0:
         raise UsageError(f"sweepteam sim: error: --timeout must be positive, got {args.timeout}")
-    if args.workers < 1:
+    if args.workers is not None and args.workers < 1:
         raise UsageError(f"sweepteam sim: error: --workers must be at least 1, got {args.workers}")
+    workers = args.workers or sim_workers(scenario.robots, len(os.sched_getaffinity(0)))
     out = args.out if args.out is not None else Path("out") / scenario.grid_map.name
     options = SimOptions(
         seed=args.seed,
@@ -164,7 +166,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         placement=scenario.placement,
         exchange=args.exchange,
         zone_cells=_zone_cells(args),
-        workers=args.workers,
+        workers=workers,
     )
     reachable = reachable_mask(scenario.grid_map.free, list(scenario.starts))
     label = f"{scenario.grid_map.name} x{scenario.robots}"
@@ -346,6 +348,12 @@ def _lean_robots() -> None:
     from deploy.kernels_build import ensure_built
 
     ensure_built(say=lambda line: print(line, file=sys.stderr))
+
+
+def sim_workers(robots: int, cores: int) -> int:
+    """`sweepteam sim`'s processes without `--workers`: 2 for a large team on 2 or more
+    cores, else 1 (the run is the same either way)."""
+    return 2 if robots >= SIM_SHARED_TEAM and cores >= 2 else 1
 
 
 def _zone_cells(args: argparse.Namespace) -> int:

@@ -20,6 +20,10 @@ from deploy.scenario import PLACEMENTS
 from deploy.supervisor import RESTART_POLICIES
 from sim_world.monitor_options import FIGURE_FORMATS, MonitorOptions
 
+# From this many robots on, `sweepteam sim` shares them between 2 processes unless told (a
+# smaller team runs faster in one: the messages between processes cost more than they share).
+SIM_SHARED_TEAM = 32
+
 MODES = (LOCKSTEP, FREE)
 DESCRIPTION = (
     "Online complete coverage of an unknown floor by a team of robots: in one process (sim)"
@@ -163,10 +167,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--workers",
         type=int,
-        default=1,
+        default=None,
         metavar="N",
         help="share the robots among N processes (this one and N-1 workers): the same run, "
-        "faster for large teams on several cores (default 1)",
+        f"faster for large teams (default: 2 from {SIM_SHARED_TEAM} robots on 2 or more cores, "
+        "else 1)",
     )
     p.add_argument(
         "--timeout",

@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 
 from agents.protocol import RobotProtocol
+from deploy.cli import sim_workers
 from deploy.scenario import build_scenario
 from sim_world.robot_workers import LOCAL, RobotWorkers, WorkerError
 from sim_world.simulator import SimOptions, SimOutcome, simulate
@@ -140,3 +141,8 @@ def test_sim_workers_flag_refuses_less_than_one(tmp_path: Path) -> None:
         "sweepteam sim: error: --workers must be at least 1, got 0"
     ]
     assert not (tmp_path / "x").exists()
+
+
+def test_sim_shares_a_large_team_between_two_processes_unless_told() -> None:
+    assert sim_workers(32, 2) == 2 and sim_workers(64, 8) == 2
+    assert sim_workers(31, 2) == 1 and sim_workers(64, 1) == 1
