@@ -105,15 +105,17 @@ class _Team:
 Last = tuple[list[dict], list[Message], Status, bool, float]
 
 
-def _serve(conn: Connection, team: _Team) -> None:
+def _serve(conn: Connection, team: _Team, theirs: list[Connection]) -> None:
     """A worker's loop: ("batch", now, [(robot, msg)]) answered in chunks, ("poll", now,
     robot), ("finish", now, [last outcome]) or ("stop", ..) in; ("ok", value) or ("error",
     traceback) out."""
 
     def chunk(done: list[Outcome]) -> None:
-        conn.send(("ok", done))
+        conn.send(("ok", done))  # an OSError (the scheduler is gone) ends the worker below
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the scheduler's to take
+    for other in theirs:  # the scheduler's ends came along with the fork: if it dies, we see EOF
+        other.close()
 
     while True:
         try:
@@ -131,9 +133,14 @@ def _serve(conn: Connection, team: _Team) -> None:
             else:
                 conn.send(("ok", None))
                 return
+        except OSError:
+            return
         except Exception:
             reply = ("error", traceback.format_exc())
-        conn.send(reply)
+        try:
+            conn.send(reply)
+        except OSError:  # the scheduler is gone
+            return
 
 
 LOCAL = -1  # the robots this process runs itself
@@ -165,7 +172,10 @@ class RobotWorkers:
                 team = _Team({r: c for r, c in robots.items() if self.worker_of[r] == w})
                 here, there = ctx.Pipe()
                 proc = ctx.Process(
-                    target=_serve, args=(there, team), name=f"sweepteam-robots-{w}", daemon=True
+                    target=_serve,
+                    args=(there, team, [*self._conns, here]),
+                    name=f"sweepteam-robots-{w}",
+                    daemon=True,
                 )
                 proc.start()
                 there.close()

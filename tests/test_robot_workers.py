@@ -5,8 +5,11 @@ from __future__ import annotations
 
 import json
 import multiprocessing
+import os
+import signal
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -146,3 +149,49 @@ def test_sim_workers_flag_refuses_less_than_one(tmp_path: Path) -> None:
 def test_sim_shares_a_large_team_between_two_processes_unless_told() -> None:
     assert sim_workers(32, 2) == 2 and sim_workers(64, 8) == 2
     assert sim_workers(31, 2) == 1 and sim_workers(64, 1) == 1
+
+
+def _children(pid: int) -> list[int]:
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid:
+                found.append(int(entry.name))
+    return found
+
+
+def test_a_worker_ends_when_its_sim_process_is_killed(tmp_path: Path) -> None:
+    sim = subprocess.Popen(
+        [sys.executable, "-m", "deploy.cli", "sim", "--map", "open256", "--robots", "40"]
+        + ["--exchange", "near", "--out", str(tmp_path / "k")],
+        cwd=tmp_path,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        stdin=subprocess.DEVNULL,
+    )
+    workers: list[int] = []
+    try:
+        deadline = time.monotonic() + 60
+        while not workers and time.monotonic() < deadline and sim.poll() is None:
+            time.sleep(0.2)
+            workers = _children(sim.pid)
+        assert workers, "no robot worker started (40 robots take 2 processes by default)"
+        time.sleep(1.0)  # the team is running
+        sim.kill()
+        sim.wait(10)
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and any(Path(f"/proc/{w}").exists() for w in workers):
+            time.sleep(0.1)
+        left = [w for w in workers if Path(f"/proc/{w}").exists()]
+        assert left == [], "a worker outlived its sim process"
+    finally:
+        if sim.poll() is None:
+            sim.kill()
+            sim.wait(10)
+        for w in workers:
+            if Path(f"/proc/{w}").exists():
+                os.kill(w, signal.SIGKILL)
