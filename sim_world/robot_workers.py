@@ -249,8 +249,9 @@ class _Zones:
 
 
 class WorkerRobot(Peer):
-    """A lockstep robot whose core runs in a worker: its outbox, zones and `finished` as of
-    its last delivery; once the run is over (`ended`), its Status and turns too."""
+    """A lockstep robot whose core runs in a worker or in this process's share: its outbox,
+    zones and `finished` as of its last delivery; once the run is over (`ended`), its Status
+    and turns too."""
 
     def __init__(
         self, core: RobotProtocol, workers: RobotWorkers, *, period_s: float,

@@ -138,11 +138,12 @@ class _Run:
         replies = sorted(tick.moved, key=lambda m: m.robot)
         if self.tell_last is not None:
             self.tell_last([m for m in replies if m.robot in self.robots], now)
-        for reply in replies if self.tell_last is None else ():
-            robot = self.robots.get(reply.robot)
-            if robot is not None:
-                robot.handle(reply, now)
-                self.events.extend(robot.drain_events())
+        else:
+            for reply in replies:
+                robot = self.robots.get(reply.robot)
+                if robot is not None:
+                    robot.handle(reply, now)
+                    self.events.extend(robot.drain_events())
         if stalled:
             self.events.append({"tick": self.tick, "robot": WORLD_ID, "event": "stalled"})
         return True

@@ -20,6 +20,7 @@ from deploy.cli import sim_workers
 from deploy.scenario import build_scenario
 from sim_world.robot_workers import LOCAL, RobotWorkers, WorkerError
 from sim_world.simulator import SimOptions, SimOutcome, simulate
+from tests.test_cli import run_module
 
 
 def _run(
@@ -111,23 +112,12 @@ def test_a_robot_failing_in_its_worker_fails_the_run_with_its_traceback(
     assert multiprocessing.active_children() == []
 
 
-def _sim_process(args: list[str], cwd: Path) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "deploy.cli", "sim", *args],
-        cwd=cwd,
-        capture_output=True,
-        text=True,
-        timeout=120,
-        stdin=subprocess.DEVNULL,
-    )
-
-
 def test_sim_workers_flag_writes_the_serial_outputs(tmp_path: Path) -> None:
     args = ["--map", "fig6", "--robots", "4", "--exchange", "near"]
     outputs = {}
     for workers in ("1", "2"):
         out = tmp_path / f"w{workers}"
-        proc = _sim_process([*args, "--workers", workers, "--out", str(out)], tmp_path)
+        proc = run_module(["sim", *args, "--workers", workers, "--out", str(out)], tmp_path)
         assert proc.returncode == 0, proc.stderr
         assert proc.stderr == ""
         result = json.loads((out / "result.json").read_text())
@@ -138,7 +128,9 @@ def test_sim_workers_flag_writes_the_serial_outputs(tmp_path: Path) -> None:
 
 
 def test_sim_workers_flag_refuses_less_than_one(tmp_path: Path) -> None:
-    proc = _sim_process(["--map", "fig6", "--workers", "0", "--out", str(tmp_path / "x")], tmp_path)
+    proc = run_module(
+        ["sim", "--map", "fig6", "--workers", "0", "--out", str(tmp_path / "x")], tmp_path
+    )
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == [
         "sweepteam sim: error: --workers must be at least 1, got 0"
