@@ -183,21 +183,30 @@ def run_sim_cases(
             if kept.is_file():
                 results[i] = json.loads(kept.read_text())
         todo = [i for i in todo if results[i] is None]
-    # Longest first (a rough cost model: cells x ticks), so two workers finish together.
+    # Longest first (a rough cost model: cells x ticks), so two workers finish together; a
+    # case that shares its robots among processes runs alone, after the others.
     order = sorted(todo, key=lambda i: -_cost_guess(cases[i]))
-    with (
-        Progress(len(cases), label=label, unit="runs", enabled=progress) as bar,
-        ProcessPoolExecutor(
-            max_workers=max(workers, 1), mp_context=context, max_tasks_per_child=1
-        ) as pool,
-    ):
-        futures = {pool.submit(run_sim_case, cases[i]): i for i in order}
-        for done, future in enumerate(as_completed(futures), start=1):
-            i = futures[future]
-            results[i] = future.result()
-            if cache is not None:
-                (cache / f"{case_key(cases[i])}.json").write_text(json.dumps(results[i]) + "\n")
-            bar.update(done, case=_case_name(cases[i]))
+    groups = [
+        ([i for i in order if cases[i].procs == 1], max(workers, 1)),
+        ([i for i in order if cases[i].procs > 1], 1),
+    ]
+    done = 0
+    with Progress(len(cases), label=label, unit="runs", enabled=progress) as bar:
+        for group, width in groups:
+            if not group:
+                continue
+            with ProcessPoolExecutor(
+                max_workers=width, mp_context=context, max_tasks_per_child=1
+            ) as pool:
+                futures = {pool.submit(run_sim_case, cases[i]): i for i in group}
+                for future in as_completed(futures):
+                    i = futures[future]
+                    results[i] = future.result()
+                    if cache is not None:
+                        kept = cache / f"{case_key(cases[i])}.json"
+                        kept.write_text(json.dumps(results[i]) + "\n")
+                    done += 1
+                    bar.update(done, case=_case_name(cases[i]))
     return [r for r in results if r is not None]
 
 

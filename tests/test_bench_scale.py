@@ -69,7 +69,11 @@ def test_the_shared_series_runs_the_same_team_in_two_processes(
     monkeypatch.setattr(bench_sim, "SCALE_NEAR_TEAMS", (3,))
     monkeypatch.setattr(bench_sim, "SCALE_SHARED_TEAMS", (3,))
     doc = bench_sim.run_scale_bench(
-        seed=0, progress=False, cache=tmp_path / "cache", only=("16x3near", "16x3nearw2")
+        seed=0,
+        workers=2,  # the shared case runs alone all the same
+        progress=False,
+        cache=tmp_path / "cache",
+        only=("16x3near", "16x3nearw2"),
     )
     one, two = doc["cases"]
     assert (one["procs"], two["procs"]) == (1, 2)
