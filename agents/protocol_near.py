@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from agents.core.grid import Cell, RobotId
+from agents.core.grid import KERNEL_CELLS, Cell, RobotId
 from agents.planner import PeerState
 from agents.settle_near import is_fresh_claim, settle_near
 from bus.schemas import MODES, SWEEPING, Reserve, Tick
@@ -26,7 +26,7 @@ if TYPE_CHECKING:
 
 _NO = PeerState(cell=(-1, -1))
 _NO_CELLS = np.zeros(0, dtype=np.int64)
-_FLAT_LEARN = 8  # from this many far peers on, M learns them from the table's arrays
+_FLAT_LEARN = KERNEL_CELLS  # from this many far peers on, M learns them from the arrays
 
 
 class TeamTable:

@@ -29,6 +29,7 @@ from sim_world.scheduler import (
     LOCKSTEP_ROBOT_TOPICS,
     Delivery,
     Peer,
+    RobotPeer,
     RouterOrder,
     Scheduler,
     WorldPeer,
@@ -266,6 +267,7 @@ class WorkerRobot(Peer):
         if near is not None:
             self.filters = frozenset({Reserve})
             self.zone_view = _Zones(near.zone_cells, near.listen)
+        self._near = self.zone_view
         self.finished = core.finished
         self.period_s = period_s
         self._next_poll = first_poll_s
@@ -275,12 +277,7 @@ class WorkerRobot(Peer):
         self._status: Status | None = None
         self._outbox: list[Message] = core.drain_outbox()  # before the core goes to its worker
 
-    def hears(self, msg: Message) -> bool:
-        view = self.zone_view
-        if view is None or type(msg) is not Reserve or view.listen is None:
-            return True
-        size = view.zone_cells
-        return (msg.cell[0] // size, msg.cell[1] // size) in view.listen
+    hears = RobotPeer.hears  # by the zone mirror (`_near`), as a robot here hears by its view
 
     def apply(self, outcome: Outcome) -> None:
         out, events, zones, finished = outcome

@@ -30,7 +30,7 @@ NORTH, SOUTH, EAST, WEST = (-1, 0), (1, 0), (0, 1), (0, -1)
 BOUSTROPHEDON_PRIORITY: tuple[Cell, ...] = (NORTH, SOUTH, EAST, WEST)
 FOUR_OFFSETS: tuple[Cell, ...] = (EAST, NORTH, WEST, SOUTH)
 
-_KERNEL_CELLS = 16  # from this many cells on, `mark_many` runs the compiled kernel
+KERNEL_CELLS = 16  # from this many cells on, `mark_many` runs the compiled kernel
 _kernels = None  # agents.core.kernels, imported on first use (it loads compiled code)
 
 # Cell states of the coverage model (unknown and known-free cells are both "uncovered").
@@ -220,7 +220,7 @@ class CoverageModel:
 
         Many cells at once (a tick of a large team) go through a compiled kernel that does
         the same; a few are cheaper in Python than the conversion to arrays."""
-        if len(covered) + len(obstacles) >= _KERNEL_CELLS:
+        if len(covered) + len(obstacles) >= KERNEL_CELLS:
             try:
                 cells = np.array(covered, dtype=np.int64).reshape(-1)
                 more = np.array(obstacles, dtype=np.int64).reshape(-1)
@@ -237,14 +237,9 @@ class CoverageModel:
             mark(cell)
 
     def mark_many_flat(self, cells: np.ndarray, obstacles: np.ndarray) -> None:
-        """`mark_many` of cells and obstacles given as flat int64 (row, col) pairs."""
-        if (len(cells) + len(obstacles)) // 2 >= _KERNEL_CELLS:
-            self._mark_arrays(cells, obstacles)
-            return
-        self.mark_many(
-            list(zip(cells[0::2].tolist(), cells[1::2].tolist(), strict=True)),
-            list(zip(obstacles[0::2].tolist(), obstacles[1::2].tolist(), strict=True)),
-        )
+        """`mark_many` of many cells and obstacles given as flat int64 (row, col) pairs: the
+        compiled kernel, whatever their number."""
+        self._mark_arrays(cells, obstacles)
 
     def _mark_arrays(self, cells: np.ndarray, obstacles: np.ndarray) -> None:
         global _kernels
