@@ -25,8 +25,7 @@ if TYPE_CHECKING:
 
 
 _NO = PeerState(cell=(-1, -1))
-_NO_CELLS = np.zeros(0, dtype=np.int64)
-_FLAT_LEARN = KERNEL_CELLS  # from this many far peers on, M learns them from the arrays
+_FLAT_LEARN = KERNEL_CELLS  # from this many far peers on, M learns them in the kernel
 
 
 class TeamTable:
@@ -67,21 +66,23 @@ class TeamTable:
         self.positions = positions
         self.first = first
         self.by_zone = by_zone
-        self._flat: tuple[dict[RobotId, int], np.ndarray, list[np.ndarray]] | None = None
+        self._flat: tuple[dict[RobotId, int], np.ndarray, np.ndarray, np.ndarray] | None = None
 
-    def pending_flat(self) -> tuple[dict[RobotId, int], np.ndarray, list[np.ndarray]] | None:
-        """`pending` as arrays, made once (every robot of a process learns from them): each
-        robot's index, the cells as an (n, 2) int64 array, what each sensed laid flat. None
-        when a cell does not fit an int64 (a hostile tick): the caller takes the lists."""
+    def pending_flat(self) -> tuple[dict[RobotId, int], np.ndarray, np.ndarray, np.ndarray] | None:
+        """`pending` laid flat, made once (every robot of a process learns from it): each
+        robot's entry index, the cells as an (n, 2) int64 array, what they sensed as an (m, 2)
+        one and whose entry each of those is. None when a cell does not fit an int64 (a hostile
+        tick): the caller takes the lists."""
         if self._flat is None:
+            values = self.pending.values()
             try:
-                index = {r: k for k, r in enumerate(self.pending)}
-                values = self.pending.values()
-                cells = np.array([cell for cell, _ in values], dtype=np.int64).reshape(-1, 2)
-                sensed = [np.array(s, dtype=np.int64).reshape(-1) for _, s in values]
-            except (OverflowError, ValueError):
+                cells = np.array([v for cell, _ in values for v in cell], dtype=np.int64)
+                seen = np.array([v for _, s in values for c in s for v in c], dtype=np.int64)
+            except OverflowError:
                 return None
-            self._flat = (index, cells, sensed)
+            owner = np.repeat(np.arange(len(values)), [len(s) for _, s in values])
+            index = {r: k for k, r in enumerate(self.pending)}
+            self._flat = (index, cells.reshape(-1, 2), seen.reshape(-1, 2), owner)
         return self._flat
 
     def reach_of(self, robot: RobotId, cell: Cell, size: int) -> frozenset[RobotId]:
@@ -182,23 +183,21 @@ class NearView:
 
     @staticmethod
     def _learn(learned: list[RobotId], table: TeamTable, planner: Planner) -> None:
-        """M learns the cells of `learned` at `table`'s tick and what they sensed there; many
-        at once from the table's arrays, shared by every robot of the process."""
+        """M learns the cells of `learned` at `table`'s tick and what they sensed there. Many at
+        once in the compiled kernel, from the table's arrays less the entries not learned (few:
+        ourselves, the peers in reach)."""
         pending = table.pending
+        bodies = [pending[r][0] for r in learned]
         flat = table.pending_flat() if len(learned) >= _FLAT_LEARN else None
         if flat is None:
-            cells = [pending[r][0] for r in learned]
-            obstacles = [c for r in learned for c in pending[r][1]]
-            planner.learn_cells(cells, obstacles)
+            planner.learn_cells(bodies, [c for r in learned for c in pending[r][1]])
             return
-        index, cell_array, sensed = flat
-        ks = [index[r] for r in learned]
-        seen = [sensed[k] for k in ks if len(sensed[k])]
-        planner.learn_cell_arrays(
-            cell_array[ks].reshape(-1),
-            np.concatenate(seen) if seen else _NO_CELLS,
-            [pending[r][0] for r in learned],
-        )
+        index, cells, seen, owner = flat
+        if len(learned) < len(index):
+            keep = np.zeros(len(index), dtype=np.bool_)
+            keep[[index[r] for r in learned]] = True
+            cells, seen = cells[keep], seen[keep[owner]]
+        planner.learn_cell_arrays(cells.reshape(-1), seen.reshape(-1), bodies)
 
     def yield_claim(self, planner: Planner) -> None:
         """A lower id out of reach that claimed our goal in the same tick as we did: the goal

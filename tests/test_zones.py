@@ -292,3 +292,50 @@ def test_a_hostile_team_entry_is_taken_without_a_crash() -> None:
     view.take_tick(_tick(team, zone=1), planner)  # zone 1 is no zone: ours stays
     assert view.zone_cells == 8
     assert planner.peers[2].mode == "sweeping" and planner.peers[2].goal is None
+
+
+@pytest.mark.parametrize("hostile", [False, True])
+def test_many_far_peers_join_m_as_one_by_one(
+    hostile: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A big team's far peers join M from the table's arrays in the kernel: the same M as the
+    Python path, with peers in reach, a peer gone from the team, off-floor cells and (hostile)
+    a cell beyond int64."""
+    import agents.protocol_near as near
+
+    rng = random.Random(7)
+    ticks = []
+    for t in range(1, 6):
+        team = [
+            (r, rng.randrange(-2, 42), rng.randrange(-2, 42), 0, -1, -1, 0) for r in range(1, 25)
+        ]
+        if t == 3:
+            team.pop(9)  # robot 10 misses a tick
+        if hostile and t == 2:
+            team[5] = (6, 2**63, 3, 0, -1, -1, 0)
+        moved = tuple(
+            MoveReply(
+                robot=e[0],
+                seq=t,
+                tick=t,
+                granted=True,
+                cell=(e[1], e[2]),
+                obstacles=((e[1] + 1, e[2]), (e[1], e[2] - 1)),
+            )  # fmt: skip
+            for e in team[::2]
+        )
+        ticks.append(_tick(tuple(team), tick=t, moved=moved))
+
+    def run(flat_from: int) -> Planner:
+        monkeypatch.setattr(near, "_FLAT_LEARN", flat_from)
+        planner = Planner(1, shape=(40, 40), start=(0, 0))
+        view = NearView(1, 8)
+        for i, tick in enumerate(ticks):
+            view.took = frozenset({2, 3}) if i % 2 else frozenset()
+            view.take_tick(tick, planner)
+        return planner
+
+    kernel, python = run(2), run(10**9)
+    assert kernel.model.covered_count() == python.model.covered_count() > 20
+    assert (kernel.model.covered == python.model.covered).all()
+    assert (kernel.model.obstacle == python.model.obstacle).all()
