@@ -1,5 +1,7 @@
 """`sweepteam kernels`: compile the planner's kernels ahead of time (agents/core/kernels.py).
 
+Also the project's bytecode (`ensure_bytecode`), for processes that may not write it.
+
 numba's ahead-of-time compiler turns the same numba functions into one extension module that
 imports only numpy; robot processes then load it instead of numba and LLVM. The module is
 written to a temporary name and renamed into place, so concurrent builds never leave a torn file.
@@ -7,8 +9,10 @@ written to a temporary name and renamed into place, so concurrent builds never l
 
 from __future__ import annotations
 
+import compileall
 import importlib
 import shutil
+import sys
 import tempfile
 import time
 import warnings
@@ -64,3 +68,20 @@ def ensure_built(say=print) -> Path | None:
         return None
     say(f"kernels compiled in {time.monotonic() - started:.0f} s: {path}")
     return path
+
+
+PACKAGES = ("agents", "bus", "sim_world", "deploy")
+
+
+def ensure_bytecode(root: Path | None = None, packages: tuple[str, ...] = PACKAGES) -> None:
+    """Where Python writes no bytecode (PYTHONDONTWRITEBYTECODE, as in some CI images) and the
+    install is editable, every process of a team compiled our modules again at start: about
+    0.2 s of CPU each. Compile them once here; up-to-date files are only checked (a stat each),
+    and a folder we may not write is left as it is."""
+    if not sys.dont_write_bytecode:
+        return
+    root = root or Path(kernels.__file__).resolve().parents[2]
+    for package in packages:
+        folder = root / package
+        if folder.is_dir():
+            compileall.compile_dir(folder, quiet=2, workers=1)

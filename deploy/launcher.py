@@ -40,6 +40,7 @@ from bus.router import free_tcp_port
 from bus.snapshot import fetch_model
 from bus.transport import Transport, TransportError
 from deploy.errors import LaunchError
+from deploy.kernels_build import ensure_bytecode
 from deploy.scenario import build_scenario, map_spec
 from deploy.supervisor import Supervisor, lost_monitor_result
 from deploy.team_config import TeamConfig
@@ -294,6 +295,7 @@ class Team:
         """Start every process; `order` (roles, e.g. ["robot", "monitor", "world", "router"])
         scrambles the start order to prove that nobody depends on it."""
         self.issue_pki()
+        ensure_bytecode()  # a team's processes start from .pyc, even where none is written
         plan = self.planned()
         roles = order or ["router", "world", "monitor", "robot"]
         for i, role in enumerate(roles):

@@ -27,9 +27,10 @@ BUS_KINDS = ("inproc", "zenoh_client", "zenoh_peer")
 @pytest.fixture(scope="session", autouse=True)
 def compiled_kernels() -> None:
     """The robot processes tests start load the ahead-of-time kernels, as `sweepteam run`'s do
-    (built once per machine; agents/core/kernels.py)."""
-    from deploy.kernels_build import ensure_built
+    (built once per machine; agents/core/kernels.py), and our bytecode."""
+    from deploy.kernels_build import ensure_built, ensure_bytecode
 
+    ensure_bytecode()
     ensure_built(say=lambda line: None)
 
 

@@ -11,7 +11,7 @@ import pytest
 
 from agents.core import _grid_kernels, _theta_kernels, kernels
 from agents.core.grid import CoverageModel
-from deploy.kernels_build import build
+from deploy.kernels_build import build, ensure_bytecode
 
 
 @pytest.fixture(scope="module")
@@ -131,3 +131,18 @@ def test_build_is_idempotent_and_reports_the_module(compiled) -> None:
     )
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == f"compiled ahead of time: {kernels.compiled_path()}"
+
+
+@pytest.mark.parametrize("writes", [False, True])
+def test_bytecode_is_compiled_once_where_python_writes_none(
+    tmp_path, monkeypatch: pytest.MonkeyPatch, writes: bool
+) -> None:
+    """Under PYTHONDONTWRITEBYTECODE every process of a team would compile our modules again:
+    the launcher compiles them once; where Python writes bytecode itself it leaves that to it."""
+    package = tmp_path / "pkg" / "sub"
+    package.mkdir(parents=True)
+    (package / "mod.py").write_text("X = 1\n")
+    monkeypatch.setattr(sys, "dont_write_bytecode", not writes)
+    ensure_bytecode(tmp_path, ("pkg", "missing"))
+    compiled = list(tmp_path.rglob("*.pyc"))
+    assert [p.name.split(".")[0] for p in compiled] == ([] if writes else ["mod"])
