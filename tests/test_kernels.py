@@ -97,6 +97,18 @@ def test_grid_kernels_give_the_same_answers(compiled) -> None:
             outcomes.append((counts_, model.padded.tolist(), model._front_view.tolist(),
                              joined.tolist(), changed.tolist()))  # fmt: skip
         assert outcomes[0] == outcomes[1]
+        pad = np.pad(state, 1, constant_values=2).reshape(-1)
+        some = np.unique(rng.integers(0, rows * cols, int(rng.integers(0, 30))))
+        touched = rng.integers(0, rows * cols, int(rng.integers(0, 12)))
+        member = rng.integers(0, 2, rows * cols).astype(np.uint8)
+        for strict in (False, True):
+            same = (
+                (k.corners_among_kernel(pad, cols, some, strict),
+                 k.corners_update_kernel(pad, rows, cols, touched, some, strict),
+                 k.frontier_update_kernel(member, some, touched, strict))  # fmt: skip
+                for k in (compiled, _grid_kernels)
+            )
+            assert [a.tolist() for a in next(same)] == [a.tolist() for a in next(same)]
 
 
 def _robot_imports(env_extra: dict[str, str]) -> str:

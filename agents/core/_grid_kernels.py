@@ -198,3 +198,117 @@ def mark_many_kernel(
         if _lost_uncovered(pad, front, i, j, w, cols):
             left = True
     return new, n_joined, n_changed, left
+
+
+# backtracking.py's _OFFSETS as padded-row steps (s1..s8) and Eq. 2's (a, b) pairs
+_EQ2_A = (0, 0, 4, 4, 2, 2, 6, 6)
+_EQ2_B = (1, 7, 3, 5, 1, 3, 5, 7)
+
+
+@njit(cache=True, nogil=True)
+def _is_corner(pad: np.ndarray, w: int, cols: int, i: int, strict: bool) -> bool:
+    """backtracking.py's `_corners_among` for flat cell `i`: covered, and mu(s) >= 1 (> 1
+    strict) on the padded state (0 uncovered, 1 covered; the border is wall)."""
+    j = i + 2 * (i // cols) + w + 1
+    if pad[j] != 1:
+        return False
+    around = (
+        pad[j + 1] == 0,
+        pad[j - w + 1] == 0,
+        pad[j - w] == 0,
+        pad[j - w - 1] == 0,
+        pad[j - 1] == 0,
+        pad[j + w - 1] == 0,
+        pad[j + w] == 0,
+        pad[j + w + 1] == 0,
+    )
+    score = 0
+    for k in range(8):
+        if around[_EQ2_A[k]] and not around[_EQ2_B[k]]:
+            score += 1
+    return score > 1 if strict else score >= 1
+
+
+@njit(cache=True, nogil=True)
+def corners_among_kernel(pad: np.ndarray, cols: int, cells: np.ndarray, strict: bool) -> np.ndarray:
+    """The cells of `cells` (sorted flat indices) that are backtracking points, in order."""
+    w = cols + 2
+    out = np.empty(cells.shape[0], dtype=np.int64)
+    n = 0
+    for k in range(cells.shape[0]):
+        if _is_corner(pad, w, cols, cells[k], strict):
+            out[n] = cells[k]
+            n += 1
+    return out[:n]
+
+
+@njit(cache=True, nogil=True)
+def corners_update_kernel(
+    pad: np.ndarray, rows: int, cols: int, changed: np.ndarray, old: np.ndarray, strict: bool
+) -> np.ndarray:
+    """The backtracking points `old` (sorted flat indices) after the cells `changed` changed:
+    each changed cell and its 8 neighbours are judged again (a cell's mu depends on those)."""
+    w = cols + 2
+    near = np.empty(9 * changed.shape[0], dtype=np.int64)
+    m = 0
+    for k in range(changed.shape[0]):
+        r, c = changed[k] // cols, changed[k] % cols
+        for dr in (-1, 0, 1):
+            for dc in (-1, 0, 1):
+                nr, nc = r + dr, c + dc
+                if 0 <= nr < rows and 0 <= nc < cols:
+                    near[m] = nr * cols + nc
+                    m += 1
+    near = np.sort(near[:m])
+    out = np.empty(old.shape[0] + m, dtype=np.int64)
+    n = i = j = 0
+    while j < m:
+        cell = near[j]
+        j += 1
+        if j < m and near[j] == cell:
+            continue  # the last of equal ones is judged
+        while i < old.shape[0] and old[i] < cell:
+            out[n] = old[i]
+            n += 1
+            i += 1
+        if i < old.shape[0] and old[i] == cell:
+            i += 1
+        if _is_corner(pad, w, cols, cell, strict):
+            out[n] = cell
+            n += 1
+    while i < old.shape[0]:
+        out[n] = old[i]
+        n += 1
+        i += 1
+    return out[:n]
+
+
+@njit(cache=True, nogil=True)
+def frontier_update_kernel(
+    member: np.ndarray, old: np.ndarray, joined: np.ndarray, left: bool
+) -> np.ndarray:
+    """grid.py's sorted frontier `old` brought up to date: without the cells that left it (when
+    any did: `member` is 0 there), with the cells of `joined` that are in it now."""
+    joined = np.sort(joined)
+    out = np.empty(old.shape[0] + joined.shape[0], dtype=np.int64)
+    n = i = j = 0
+    while j < joined.shape[0]:
+        cell = joined[j]
+        j += 1
+        if (j < joined.shape[0] and joined[j] == cell) or member[cell] != 1:
+            continue
+        while i < old.shape[0] and old[i] < cell:
+            if not left or member[old[i]] == 1:
+                out[n] = old[i]
+                n += 1
+            i += 1
+        if i < old.shape[0] and old[i] == cell:
+            i += 1  # left and joined again
+        out[n] = cell
+        n += 1
+    while i < old.shape[0]:
+        if not left or member[old[i]] == 1:
+            out[n] = old[i]
+            n += 1
+        i += 1
+    return out[:n]

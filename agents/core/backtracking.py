@@ -11,7 +11,7 @@ from collections.abc import Collection, Iterable
 
 import numpy as np
 
-from agents.core.grid import COVERED_STATE, UNCOVERED_STATE, Cell, CoverageModel
+from agents.core.grid import Cell, CoverageModel
 
 RELAXED = "relaxed"  # mu(s) >= 1 (default)
 STRICT = "strict"  # mu(s) > 1, as printed in the paper
@@ -20,11 +20,6 @@ CORNER_RULES = (RELAXED, STRICT)
 # The eight (a, b) pairs of Eq. 2 as indices into s1..s8 (0-based): v(s1,s2), v(s1,s8), ...
 _EQ2_PAIRS = ((0, 1), (0, 7), (4, 3), (4, 5), (2, 1), (2, 3), (6, 5), (6, 7))
 _OFFSETS = ((0, 1), (-1, 1), (-1, 0), (-1, -1), (0, -1), (1, -1), (1, 0), (1, 1))
-_PAIR_A = np.array([a for a, _ in _EQ2_PAIRS])
-_PAIR_B = np.array([b for _, b in _EQ2_PAIRS])
-# a cell and its 8 neighbours: whose mu a change of the cell can change
-_NEAR_R = np.array([0, *(dr for dr, _ in _OFFSETS)], dtype=np.int64)
-_NEAR_C = np.array([0, *(dc for _, dc in _OFFSETS)], dtype=np.int64)
 
 
 def corner_score(model: CoverageModel, s: Cell) -> int:
@@ -64,43 +59,35 @@ def backtracking_indices(model: CoverageModel, rule: str = RELAXED) -> np.ndarra
     changed = model.take_changed()
     cache = model.corner_cache
     frontier = model.frontier_indices()
+    strict = rule == STRICT
     if cache is None or cache[0] != rule or changed is None or 9 * len(changed) > len(frontier):
         corners = _corners_among(model, frontier, rule)  # no cheaper than judging anew
     elif not changed:
         corners = cache[1]
     else:
-        cols, rows = model.shape[1], model.shape[0]
-        touched = np.unique(np.asarray(changed, dtype=np.int64))
-        r, c = np.divmod(touched, cols)
-        near_r = (r[:, None] + _NEAR_R).reshape(-1)
-        near_c = (c[:, None] + _NEAR_C).reshape(-1)
-        inside = (near_r >= 0) & (near_r < rows) & (near_c >= 0) & (near_c < cols)
-        near = np.unique(near_r[inside] * cols + near_c[inside])
-        old = cache[1]
-        at = np.searchsorted(old, near)
-        hit = at < len(old)
-        hit[hit] = old[at[hit]] == near[hit]
-        keep = np.ones(len(old), dtype=bool)
-        keep[at[hit]] = False  # re-judged below
-        kept, joined = old[keep], _corners_among(model, near, rule)
-        corners = np.insert(kept, np.searchsorted(kept, joined), joined)  # both sorted, disjoint
+        rows, cols = model.shape
+        touched = np.array(changed, dtype=np.int64)
+        corners = _kernels().corners_update_kernel(
+            model.padded.reshape(-1), rows, cols, touched, cache[1], strict
+        )
     model.corner_cache = (rule, corners)
     return corners
 
 
 def _corners_among(model: CoverageModel, cells: np.ndarray, rule: str) -> np.ndarray:
     """The cells of `cells` (sorted flat indices) that are covered with mu(s) >= 1 (> 1 strict):
-    corner_score for all at once, on the padded state (its border is wall)."""
+    corner_score for each, on the padded state (its border is wall), compiled."""
     if not len(cells):
         return cells.astype(np.int64)
-    cols, w = model.shape[1], model.padded_cols
-    padded = model.padded.reshape(-1)
-    centre = cells + 2 * (cells // cols) + w + 1
-    offsets = np.array([dr * w + dc for dr, dc in _OFFSETS], dtype=np.int64)
-    around = padded[centre[:, None] + offsets] == UNCOVERED_STATE  # (n, 8)
-    pairs = around[:, _PAIR_A] & ~around[:, _PAIR_B]  # v(a, b) of Eq. 2, per pair
-    keep = pairs.sum(axis=1) > 1 if rule == STRICT else pairs.any(axis=1)
-    return cells[keep & (padded[centre] == COVERED_STATE)]
+    return _kernels().corners_among_kernel(
+        model.padded.reshape(-1), model.shape[1], cells, rule == STRICT
+    )
+
+
+def _kernels():
+    from agents.core import kernels  # compiled: loaded with the first call, not the module
+
+    return kernels
 
 
 def find_frontier_points(model: CoverageModel) -> list[Cell]:

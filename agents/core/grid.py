@@ -158,23 +158,18 @@ class CoverageModel:
 
         Brought up to date from the cells that joined or left since the last query: the cost
         is the frontier's length in numpy, not a sort of it."""
-        joined, member = self._front_joined, self._front_view
+        joined = self._front_joined
         if not joined and not self._front_left:
             return self._front_sorted
-        indices = self._front_sorted
-        if self._front_left:
-            indices = indices[member[indices] == 1]
-        if joined:
-            new = np.unique(np.array(joined, dtype=np.int64))
-            new = new[member[new] == 1]
-            at = np.searchsorted(indices, new)
-            known = at < len(indices)
-            known[known] = indices[at[known]] == new[known]  # left and joined again
-            indices = np.insert(indices, at[~known], new[~known])
-        self._front_sorted = indices
+        global _kernels
+        if _kernels is None:
+            from agents.core import kernels as _kernels
+        self._front_sorted = _kernels.frontier_update_kernel(
+            self._front_view, self._front_sorted, np.array(joined, dtype=np.int64), self._front_left
+        )
         self._front_joined = []
         self._front_left = False
-        return indices
+        return self._front_sorted
 
     def covered_count(self) -> int:
         return self._count

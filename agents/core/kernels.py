@@ -48,6 +48,21 @@ SIGNATURES: dict[str, tuple[str, str, str]] = {
         "Tuple((i8, i8, i8, b1))(u1[::1], u1[::1], u1[::1], u1[::1], i8, i8, i8[::1], i8[::1],"
         " i8[::1], i8[::1])",
     ),
+    "corners_among_kernel": (
+        "_grid_kernels",
+        "corners_among_kernel",
+        "i8[::1](u1[::1], i8, i8[::1], b1)",
+    ),
+    "corners_update_kernel": (
+        "_grid_kernels",
+        "corners_update_kernel",
+        "i8[::1](u1[::1], i8, i8, i8[::1], i8[::1], b1)",
+    ),
+    "frontier_update_kernel": (
+        "_grid_kernels",
+        "frontier_update_kernel",
+        "i8[::1](u1[::1], i8[::1], i8[::1], b1)",
+    ),
 }
 _SOURCES = ("_theta_kernels.py", "_grid_kernels.py")
 
