@@ -13,12 +13,19 @@ tick number is the protocol's (`tick`).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from agents.core.backtracking import RELAXED
-from agents.core.following import Step, route_steps, segment_distance, segment_heading, wrap_angle
+from agents.core.following import (
+    RouteSteps,
+    Step,
+    segment_distance,
+    segment_heading,
+    wrap_angle,
+)
 from agents.core.grid import Cell, CoverageModel, RobotId, neighbours4
 from agents.core.sidestep import find_sidestep
 from agents.planner_backtrack import begin_backtrack, needs_check
@@ -76,7 +83,7 @@ class Planner:
         self.heading = heading
         self.mode = Mode.SWEEPING
         self.goal: Cell | None = None
-        self.route: list[Step] = []
+        self.route: Sequence[Step] = []
         self.route_index = 0
         self.peers: dict[RobotId, PeerState] = {}
         self.model.mark_covered(start)
@@ -401,9 +408,8 @@ class Planner:
             self.point = here
         passable = self.model.covered
         self.waypoints = tuple(waypoints)
-        self.route = route_steps(
-            self.waypoints, lambda c: self.model.in_bounds(c) and bool(passable[c])
-        )
+        in_bounds = self.model.in_bounds
+        self.route = RouteSteps(self.waypoints, lambda c: in_bounds(c) and bool(passable[c]))
         self.route_index = 0
         self.set_mode(mode)
 

@@ -11,6 +11,7 @@ Drawings: ``#`` known obstacle, ``c`` covered, ``.`` uncovered, ``S`` the cell u
 from __future__ import annotations
 
 import math
+import random
 from collections.abc import Sequence
 from types import SimpleNamespace
 
@@ -39,6 +40,7 @@ from agents.core.boustrophedon import (
     uncovered_sides,
 )
 from agents.core.following import (
+    RouteSteps,
     route_steps,
     segment_distance,
     segment_heading,
@@ -788,6 +790,28 @@ def test_route_steps_diagonal_of_length_2_83_takes_3_steps() -> None:
     assert sum(s.length for s in steps) == pytest.approx(segment_distance((0, 0), (2, 2)))
     assert [s.cell for s in steps] == [(1, 1), (1, 1), (2, 2)]
     _check_route([(0, 0), (2, 2)])
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_a_route_laid_out_as_it_is_read_is_the_whole_route(seed: int) -> None:
+    """A planner reads a few steps of a route, by index and by slice, in any order: each is the
+    step `route_steps` gives (with the same passable cells)."""
+    rng = random.Random(seed)
+    waypoints = [(rng.randrange(12), rng.randrange(12)) for _ in range(rng.randrange(1, 7))]
+    blocked = {(rng.randrange(12), rng.randrange(12)) for _ in range(40)}
+    whole = route_steps(waypoints, lambda c: c not in blocked)
+    lazy = RouteSteps(waypoints, lambda c: c not in blocked)
+    assert len(lazy) == len(whole) and bool(lazy) == bool(whole)
+    for _ in range(20):
+        i = rng.randrange(-2, len(whole) + 3)
+        if rng.random() < 0.5:
+            assert lazy[i : i + 3] == whole[i : i + 3]
+        elif -len(whole) <= i < len(whole):
+            assert lazy[i] == whole[i]
+        else:
+            with pytest.raises(IndexError):
+                lazy[i]
+    assert list(lazy) == whole
 
 
 def test_route_steps_straight_segments() -> None:

@@ -7,6 +7,7 @@ one partial (docs/design.md section 4); `route_steps` gives the cell the robot o
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -62,20 +63,53 @@ def route_steps(
     occupies the cell containing that point; where the point lies on a cell boundary, the first
     passable of the touching cells is taken.
     """
-    steps: list[Step] = []
-    for i in range(1, len(waypoints)):
-        a, b = waypoints[i - 1], waypoints[i]
-        d = segment_distance(a, b)
-        n = math.ceil(d - 1e-9)
-        travelled = 0.0
-        for k in range(1, n + 1):
-            f = min(1.0, k / d)
-            pr, pc = a[0] + (b[0] - a[0]) * f, a[1] + (b[1] - a[1]) * f
-            options = [(r, c) for r in _cells_containing(pr) for c in _cells_containing(pc)]
-            cell = options[0]
-            if is_passable is not None:
-                cell = next((o for o in options if is_passable(o)), cell)
-            length = min(d, float(k)) - travelled
-            travelled += length
-            steps.append(Step(cell=cell, point=(pr, pc), length=length, waypoint=i))
-    return steps
+    return list(RouteSteps(waypoints, is_passable))
+
+
+class RouteSteps(Sequence[Step]):
+    """`route_steps` made segment by segment as they are read: a robot that plans again every
+    tick reads a few steps of a long route. `is_passable` must not change meanwhile (the caller
+    passes a snapshot)."""
+
+    def __init__(
+        self, waypoints: Sequence[Cell], is_passable: Callable[[Cell], bool] | None = None
+    ) -> None:
+        self._waypoints = tuple(waypoints)
+        self._passable = is_passable
+        self._steps: list[Step] = []
+        self._segment = 1  # the next segment to lay out
+        self._len = sum(
+            math.ceil(segment_distance(a, b) - 1e-9) for a, b in itertools.pairwise(self._waypoints)
+        )
+
+    def __len__(self) -> int:
+        return self._len
+
+    def __getitem__(self, index):  # type: ignore[override]
+        if isinstance(index, slice):
+            start, stop, step = index.indices(self._len)
+            self._lay_out(max(start, stop) if step > 0 else self._len)
+            return self._steps[index]
+        self._lay_out(index + 1 if index >= 0 else self._len)
+        return self._steps[index]
+
+    def _lay_out(self, count: int) -> None:
+        """Lay out segments until at least `count` steps are known."""
+        steps, waypoints, is_passable = self._steps, self._waypoints, self._passable
+        while len(steps) < count and self._segment < len(waypoints):
+            i = self._segment
+            self._segment += 1
+            a, b = waypoints[i - 1], waypoints[i]
+            d = segment_distance(a, b)
+            n = math.ceil(d - 1e-9)
+            travelled = 0.0
+            for k in range(1, n + 1):
+                f = min(1.0, k / d)
+                pr, pc = a[0] + (b[0] - a[0]) * f, a[1] + (b[1] - a[1]) * f
+                options = [(r, c) for r in _cells_containing(pr) for c in _cells_containing(pc)]
+                cell = options[0]
+                if is_passable is not None:
+                    cell = next((o for o in options if is_passable(o)), cell)
+                length = min(d, float(k)) - travelled
+                travelled += length
+                steps.append(Step(cell=cell, point=(pr, pc), length=length, waypoint=i))
