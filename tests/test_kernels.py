@@ -105,7 +105,8 @@ def test_grid_kernels_give_the_same_answers(compiled) -> None:
             same = (
                 (k.corners_among_kernel(pad, cols, some, strict),
                  k.corners_update_kernel(pad, rows, cols, touched, some, strict),
-                 k.frontier_update_kernel(member, some, touched, strict))  # fmt: skip
+                 k.frontier_update_kernel(member, some, touched, strict),
+                 k.drop_kernel(some, touched))  # fmt: skip
                 for k in (compiled, _grid_kernels)
             )
             assert [a.tolist() for a in next(same)] == [a.tolist() for a in next(same)]

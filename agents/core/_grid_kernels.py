@@ -312,3 +312,20 @@ def frontier_update_kernel(
             n += 1
         i += 1
     return out[:n]
+
+
+@njit(cache=True, nogil=True)
+def drop_kernel(points: np.ndarray, gone: np.ndarray) -> np.ndarray:
+    """backtracking.py's `drop_indices`: `points` (sorted) without those in `gone`, in order."""
+    gone = np.sort(gone)
+    out = np.empty(points.shape[0], dtype=np.int64)
+    n = j = 0
+    for i in range(points.shape[0]):
+        p = points[i]
+        while j < gone.shape[0] and gone[j] < p:
+            j += 1
+        if j < gone.shape[0] and gone[j] == p:
+            continue
+        out[n] = p
+        n += 1
+    return out[:n]

@@ -147,12 +147,4 @@ def drop_indices(points: np.ndarray, gone: np.ndarray) -> np.ndarray:
     """`points` (sorted flat indices) without those in `gone`, in order."""
     if not len(gone) or not len(points):
         return points
-    # points are sorted: find each removed index by bisection (np.isin costs far more here)
-    at = np.searchsorted(points, gone)
-    hit = at < len(points)
-    at = at[hit][points[at[hit]] == gone[hit]]
-    if not len(at):
-        return points
-    keep = np.ones(len(points), dtype=bool)
-    keep[at] = False
-    return points[keep]
+    return _kernels().drop_kernel(points, gone)

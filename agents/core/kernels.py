@@ -63,6 +63,7 @@ SIGNATURES: dict[str, tuple[str, str, str]] = {
         "frontier_update_kernel",
         "i8[::1](u1[::1], i8[::1], i8[::1], b1)",
     ),
+    "drop_kernel": ("_grid_kernels", "drop_kernel", "i8[::1](i8[::1], i8[::1])"),
 }
 _SOURCES = ("_theta_kernels.py", "_grid_kernels.py")
 
