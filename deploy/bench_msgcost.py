@@ -2,10 +2,12 @@
 
 A publisher process sends Reserve-sized messages (bursts of 4, as four robots do in a tick) through
 a router; a subscriber process measures its own CPU time (all threads, zenoh's included) per
-message received: a bare zenoh-python callback; the same callback handing every message to an
-event loop (`call_soon_threadsafe`); and our whole receiving path (`bus.zenoh_transport` +
-`subscribe_messages`: copy, hand-over, strict decode, handler); the last two on asyncio's own
-loop and on uvloop (what the processes run on).
+message received: Zenoh alone (a ring channel nobody reads: no Python per message); a bare
+zenoh-python callback, on Zenoh's thread, then on it keeping its thread state as our transport
+does, then zenoh-python's indirect one (a Python thread fed by a channel); the callback handing
+every message to an event loop (`call_soon_threadsafe`); and our whole receiving path
+(`bus.zenoh_transport` + `subscribe_messages`: copy, hand-over, strict decode, handler); the
+last two on asyncio's own loop and on uvloop (what the processes run on).
 """
 
 from __future__ import annotations
@@ -20,13 +22,17 @@ from bus.router import free_tcp_port
 KEYEXPR = "msgcost/v1/robot/*/reserve"
 # (way, event loop): the processes run on uvloop where it is installed (bus/process.py)
 WAYS = (
+    ("zenoh", "-"),
     ("raw", "-"),
+    ("kept", "-"),
+    ("indirect", "-"),
     ("loop", "asyncio"),
     ("loop", "uvloop"),
     ("stack", "asyncio"),
     ("stack", "uvloop"),
 )
 SECONDS = 4.0
+PAUSE_S = 0.002  # between the publisher's bursts of 4
 
 
 def _session(endpoint: str):
@@ -69,18 +75,29 @@ def subscribe(endpoint: str, way: str, loop_name: str = "asyncio") -> None:
             def on_sample(sample: zenoh.Sample) -> None:
                 sample.payload.to_bytes()
                 str(sample.key_expr)
-                if way == "raw":
+                if way in ("raw", "kept", "indirect"):
                     count[0] += 1
                 else:
                     loop.call_soon_threadsafe(bump)
 
-            session.declare_subscriber(KEYEXPR, zenoh.handlers.Callback(on_sample, indirect=False))
+            if way == "zenoh":  # Zenoh queues them, read after the clock stops: its own cost
+                queued = session.declare_subscriber(KEYEXPR, zenoh.handlers.FifoChannel(1 << 17))
+            elif way == "kept":
+                from bus.zenoh_transport import _direct
+
+                session.declare_subscriber(KEYEXPR, _direct(on_sample))
+            else:
+                handler = zenoh.handlers.Callback(on_sample, indirect=way == "indirect")
+                session.declare_subscriber(KEYEXPR, handler)
         await asyncio.sleep(1.5)
+        if way == "zenoh":
+            _drain(queued)
         cpu0, n0 = time.process_time(), count[0]
         await asyncio.sleep(SECONDS)
-        n = count[0] - n0
-        us = (time.process_time() - cpu0) / n * 1e6 if n else float("nan")
-        label = f"{way} ({loop_name})" if way != "raw" else way
+        cpu = time.process_time() - cpu0
+        n = count[0] - n0 if way != "zenoh" else _drain(queued)
+        us = cpu / n * 1e6 if n else float("nan")
+        label = f"{way} ({loop_name})" if loop_name != "-" else way
         print(f"{label:>16}: {n} messages, {us:.0f} us CPU per message received", flush=True)
 
     factory = None
@@ -93,6 +110,14 @@ def subscribe(endpoint: str, way: str, loop_name: str = "asyncio") -> None:
             return
     with asyncio.Runner(loop_factory=factory) as runner:
         runner.run(main())
+
+
+def _drain(subscriber) -> int:
+    """Take what a channel subscriber holds; how many there were."""
+    n = 0
+    while subscriber.try_recv() is not None:
+        n += 1
+    return n
 
 
 def publish(endpoint: str) -> None:
@@ -118,7 +143,7 @@ def publish(endpoint: str) -> None:
                     )
                 )
             )
-        time.sleep(0.002)
+        time.sleep(PAUSE_S)
 
 
 def main() -> int:
