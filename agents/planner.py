@@ -160,14 +160,13 @@ class Planner:
         if self.bodies:
             self.bodies.difference_update(cells)
 
-    def learn_cell_arrays(
-        self, cells: np.ndarray, obstacles: np.ndarray, bodies: list[Cell]
-    ) -> None:
-        """`learn_cells` of cells and obstacles laid flat as (row, col) int64 pairs; `bodies`
-        are the same cells as tuples."""
+    def learn_cell_arrays(self, cells: np.ndarray, obstacles: np.ndarray) -> None:
+        """`learn_cells` of cells and obstacles laid flat as (row, col) int64 pairs."""
         self.model.mark_many_flat(cells, obstacles)
         if self.bodies:
-            self.bodies.difference_update(bodies)
+            self.bodies.difference_update(
+                zip(cells[0::2].tolist(), cells[1::2].tolist(), strict=True)
+            )
 
     def peer_reserved(
         self,

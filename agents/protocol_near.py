@@ -187,17 +187,17 @@ class NearView:
         once in the compiled kernel, from the table's arrays less the entries not learned (few:
         ourselves, the peers in reach)."""
         pending = table.pending
-        bodies = [pending[r][0] for r in learned]
         flat = table.pending_flat() if len(learned) >= _FLAT_LEARN else None
         if flat is None:
-            planner.learn_cells(bodies, [c for r in learned for c in pending[r][1]])
+            cells = [pending[r][0] for r in learned]
+            planner.learn_cells(cells, [c for r in learned for c in pending[r][1]])
             return
         index, cells, seen, owner = flat
         if len(learned) < len(index):
             keep = np.zeros(len(index), dtype=np.bool_)
             keep[[index[r] for r in learned]] = True
             cells, seen = cells[keep], seen[keep[owner]]
-        planner.learn_cell_arrays(cells.reshape(-1), seen.reshape(-1), bodies)
+        planner.learn_cell_arrays(cells.reshape(-1), seen.reshape(-1))
 
     def yield_claim(self, planner: Planner) -> None:
         """A lower id out of reach that claimed our goal in the same tick as we did: the goal

@@ -10,6 +10,7 @@ written to a temporary name and renamed into place, so concurrent builds never l
 from __future__ import annotations
 
 import compileall
+import functools
 import importlib
 import shutil
 import sys
@@ -73,6 +74,7 @@ def ensure_built(say=print) -> Path | None:
 PACKAGES = ("agents", "bus", "sim_world", "deploy")
 
 
+@functools.cache  # once per process: every team a process starts would check again
 def ensure_bytecode(root: Path | None = None, packages: tuple[str, ...] = PACKAGES) -> None:
     """Where Python writes no bytecode (PYTHONDONTWRITEBYTECODE, as in some CI images) and the
     install is editable, every process of a team compiled our modules again at start: about

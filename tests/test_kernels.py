@@ -103,10 +103,12 @@ def test_grid_kernels_give_the_same_answers(compiled) -> None:
         member = rng.integers(0, 2, rows * cols).astype(np.uint8)
         for strict in (False, True):
             same = (
-                (k.corners_among_kernel(pad, cols, some, strict),
-                 k.corners_update_kernel(pad, rows, cols, touched, some, strict),
-                 k.frontier_update_kernel(member, some, touched, strict),
-                 k.drop_kernel(some, touched))  # fmt: skip
+                (
+                    k.corners_among_kernel(pad, cols, some, strict),
+                    k.corners_update_kernel(pad, rows, cols, touched, some, strict),
+                    k.frontier_update_kernel(member, some, touched, strict),
+                    k.drop_kernel(some, touched),
+                )
                 for k in (compiled, _grid_kernels)
             )
             assert [a.tolist() for a in next(same)] == [a.tolist() for a in next(same)]

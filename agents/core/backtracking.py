@@ -11,7 +11,7 @@ from collections.abc import Collection, Iterable
 
 import numpy as np
 
-from agents.core.grid import Cell, CoverageModel
+from agents.core.grid import Cell, CoverageModel, compiled_kernels
 
 RELAXED = "relaxed"  # mu(s) >= 1 (default)
 STRICT = "strict"  # mu(s) > 1, as printed in the paper
@@ -59,7 +59,6 @@ def backtracking_indices(model: CoverageModel, rule: str = RELAXED) -> np.ndarra
     changed = model.take_changed()
     cache = model.corner_cache
     frontier = model.frontier_indices()
-    strict = rule == STRICT
     if cache is None or cache[0] != rule or changed is None or 9 * len(changed) > len(frontier):
         corners = _corners_among(model, frontier, rule)  # no cheaper than judging anew
     elif not changed:
@@ -67,8 +66,8 @@ def backtracking_indices(model: CoverageModel, rule: str = RELAXED) -> np.ndarra
     else:
         rows, cols = model.shape
         touched = np.array(changed, dtype=np.int64)
-        corners = _kernels().corners_update_kernel(
-            model.padded.reshape(-1), rows, cols, touched, cache[1], strict
+        corners = compiled_kernels().corners_update_kernel(
+            model.padded.reshape(-1), rows, cols, touched, cache[1], rule == STRICT
         )
     model.corner_cache = (rule, corners)
     return corners
@@ -79,15 +78,9 @@ def _corners_among(model: CoverageModel, cells: np.ndarray, rule: str) -> np.nda
     corner_score for each, on the padded state (its border is wall), compiled."""
     if not len(cells):
         return cells.astype(np.int64)
-    return _kernels().corners_among_kernel(
+    return compiled_kernels().corners_among_kernel(
         model.padded.reshape(-1), model.shape[1], cells, rule == STRICT
     )
-
-
-def _kernels():
-    from agents.core import kernels  # compiled: loaded with the first call, not the module
-
-    return kernels
 
 
 def find_frontier_points(model: CoverageModel) -> list[Cell]:
@@ -147,4 +140,4 @@ def drop_indices(points: np.ndarray, gone: np.ndarray) -> np.ndarray:
     """`points` (sorted flat indices) without those in `gone`, in order."""
     if not len(gone) or not len(points):
         return points
-    return _kernels().drop_kernel(points, gone)
+    return compiled_kernels().drop_kernel(points, gone)

@@ -33,6 +33,16 @@ FOUR_OFFSETS: tuple[Cell, ...] = (EAST, NORTH, WEST, SOUTH)
 KERNEL_CELLS = 16  # from this many cells on, `mark_many` runs the compiled kernel
 _kernels = None  # agents.core.kernels, imported on first use (it loads compiled code)
 
+
+def compiled_kernels():
+    """agents.core.kernels, imported on the first call: a process that only holds models (the
+    world, the monitor) never loads compiled code."""
+    global _kernels
+    if _kernels is None:
+        from agents.core import kernels as _kernels
+    return _kernels
+
+
 # Cell states of the coverage model (unknown and known-free cells are both "uncovered").
 UNCOVERED_STATE, COVERED_STATE, OBSTACLE_STATE = 0, 1, 2
 
@@ -156,15 +166,12 @@ class CoverageModel:
     def frontier_indices(self) -> np.ndarray:
         """The frontier as sorted flat indices (r * cols + c); do not modify the array.
 
-        Brought up to date from the cells that joined or left since the last query: the cost
-        is the frontier's length in numpy, not a sort of it."""
+        Brought up to date from the cells that joined or left since the last query, in one
+        compiled pass over the frontier, not a sort of it."""
         joined = self._front_joined
         if not joined and not self._front_left:
             return self._front_sorted
-        global _kernels
-        if _kernels is None:
-            from agents.core import kernels as _kernels
-        self._front_sorted = _kernels.frontier_update_kernel(
+        self._front_sorted = compiled_kernels().frontier_update_kernel(
             self._front_view, self._front_sorted, np.array(joined, dtype=np.int64), self._front_left
         )
         self._front_joined = []
@@ -237,13 +244,10 @@ class CoverageModel:
         self._mark_arrays(cells, obstacles)
 
     def _mark_arrays(self, cells: np.ndarray, obstacles: np.ndarray) -> None:
-        global _kernels
-        if _kernels is None:
-            from agents.core import kernels as _kernels
         state, pad, covered = self._flat
         joined = np.empty(len(cells) // 2, dtype=np.int64)
         changed = np.empty(len(cells) // 2 + len(obstacles) // 2, dtype=np.int64)
-        new, n_joined, n_changed, left = _kernels.mark_many_kernel(
+        new, n_joined, n_changed, left = compiled_kernels().mark_many_kernel(
             state, pad, covered, self._front_view, self._rows, self._cols, cells, obstacles,
             joined, changed,
         )  # fmt: skip
