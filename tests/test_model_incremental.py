@@ -120,7 +120,7 @@ def test_the_compiled_mark_many_is_the_loop(ticks: list, shape: tuple[int, int])
         assert bulk.covered_count() == one.covered_count()
         assert bulk.version == one.version
         assert bulk.frontier_indices().tolist() == one.frontier_indices().tolist()
-        assert bulk.take_changed() == one.take_changed()
+        assert np.array_equal(bulk.take_changed(), one.take_changed())
 
 
 def check(model: CoverageModel, rule: str) -> None:

@@ -61,13 +61,12 @@ def backtracking_indices(model: CoverageModel, rule: str = RELAXED) -> np.ndarra
     frontier = model.frontier_indices()
     if cache is None or cache[0] != rule or changed is None or 9 * len(changed) > len(frontier):
         corners = _corners_among(model, frontier, rule)  # no cheaper than judging anew
-    elif not changed:
+    elif not len(changed):
         corners = cache[1]
     else:
         rows, cols = model.shape
-        touched = np.array(changed, dtype=np.int64)
         corners = compiled_kernels().corners_update_kernel(
-            model.padded.reshape(-1), rows, cols, touched, cache[1], rule == STRICT
+            model.padded.reshape(-1), rows, cols, changed, cache[1], rule == STRICT
         )
     model.corner_cache = (rule, corners)
     return corners

@@ -58,6 +58,16 @@ def neighbours4(cell: Cell) -> list[Cell]:
     return [(r + dr, c + dc) for dr, dc in FOUR_OFFSETS]
 
 
+_RUNS = 256  # arrays a log of cells holds before they are joined into one
+
+
+def _add_run(runs: list[np.ndarray], cells: np.ndarray) -> None:
+    """Append `cells` to a log kept as arrays; a long log is joined first (bounded count)."""
+    if len(runs) >= _RUNS:
+        runs[:] = [np.concatenate(runs)]
+    runs.append(cells)
+
+
 class CoverageModel:
     """What one robot knows of the floor: covered cells (M), known obstacles, unknown rest.
 
@@ -99,11 +109,14 @@ class CoverageModel:
         self._front_view = np.frombuffer(self._front, dtype=np.uint8)
         self._front_sorted = np.empty(0, dtype=np.int64)
         self._front_joined: list[int] = []
+        self._front_joined_runs: list[np.ndarray] = []  # and those the kernel marked, as arrays
         self._front_left = False  # some cell left since the last query
         self.version = 0  # bumped on every change, so callers can cache derived data
         # Cells whose state changed since `take_changed` last drained them (None: too many to
         # be worth it), so that derived sets (the corners) can be brought up to date locally.
         self._changed: list[int] | None = []
+        self._changed_runs: list[np.ndarray] = []  # ... the kernel's, as arrays
+        self._changed_n = 0  # how many the two hold
         self._changed_cap = max(64, self._rows * self._cols // 16)  # past it a full scan is cheaper
         self.corner_cache: tuple[str, np.ndarray] | None = None  # owned by backtracking.py
 
@@ -168,13 +181,17 @@ class CoverageModel:
 
         Brought up to date from the cells that joined or left since the last query, in one
         compiled pass over the frontier, not a sort of it."""
-        joined = self._front_joined
-        if not joined and not self._front_left:
+        joined, runs = self._front_joined, self._front_joined_runs
+        if not joined and not runs and not self._front_left:
             return self._front_sorted
+        cells = np.array(joined, dtype=np.int64)
+        if runs:
+            cells = np.concatenate([cells, *runs])
         self._front_sorted = compiled_kernels().frontier_update_kernel(
-            self._front_view, self._front_sorted, np.array(joined, dtype=np.int64), self._front_left
+            self._front_view, self._front_sorted, cells, self._front_left
         )
         self._front_joined = []
+        self._front_joined_runs = []
         self._front_left = False
         return self._front_sorted
 
@@ -201,11 +218,7 @@ class CoverageModel:
         self._covered[i] = 1
         self._count += 1
         self.version += 1
-        changed = self._changed
-        if changed is not None:
-            changed.append(i)
-            if len(changed) > self._changed_cap:
-                self._changed = None
+        self._note_changed(i)
         pad, w = self._pad, self.padded_cols
         j = i + 2 * r + w + 1  # (r + 1) * w + (c + 1)
         pad[j] = COVERED_STATE
@@ -255,15 +268,15 @@ class CoverageModel:
             return
         self._count += new
         self.version += n_changed
-        if n_joined:
-            self._front_joined.extend(joined[:n_joined].tolist())
+        if n_joined:  # kept as arrays: their only readers take arrays
+            _add_run(self._front_joined_runs, joined[:n_joined])
         if left:
             self._front_left = True
-        log = self._changed
-        if log is not None:
-            log.extend(changed[:n_changed].tolist())
-            if len(log) > self._changed_cap:
-                self._changed = None
+        if self._changed is not None:
+            _add_run(self._changed_runs, changed[:n_changed])
+            self._changed_n += n_changed
+            if self._changed_n > self._changed_cap:
+                self._drop_changed()
 
     def mark_obstacle(self, cell: Cell) -> bool:
         r, c = cell
@@ -295,13 +308,21 @@ class CoverageModel:
         changed = self._changed
         if changed is not None:
             changed.append(i)
-            if len(changed) > self._changed_cap:
-                self._changed = None
+            self._changed_n += 1
+            if self._changed_n > self._changed_cap:
+                self._drop_changed()
 
-    def take_changed(self) -> list[int] | None:
-        """The flat indices of the cells changed since the last call (None: too many)."""
-        changed, self._changed = self._changed, []
-        return changed
+    def _drop_changed(self) -> None:
+        self._changed, self._changed_runs, self._changed_n = None, [], 0
+
+    def take_changed(self) -> np.ndarray | None:
+        """The flat indices (int64) of the cells changed since the last call (None: too many)."""
+        changed, runs = self._changed, self._changed_runs
+        self._changed, self._changed_runs, self._changed_n = [], [], 0
+        if changed is None:
+            return None
+        cells = np.array(changed, dtype=np.int64)
+        return np.concatenate([cells, *runs]) if runs else cells
 
     def merge_obstacles(self, cells: Iterable[Cell]) -> int:
         return sum(self.mark_obstacle(c) for c in cells)
