@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
 
 import numpy as np
@@ -386,29 +387,19 @@ class Planner:
         """What our claim bids (the path's cost), where the strategy bids at all."""
         return round(self.goal_cost, 6) if self.goal is not None and self.strategy.bids else 0.0
 
-    def passable(self, occupied: set[Cell] | None) -> np.ndarray:
-        """Where a route may go: covered cells, but those with a robot on them (not ours)."""
-        passable = self.model.covered
-        if occupied:
-            rows, cols = zip(*occupied, strict=True)
-            inside = [
-                (r, c)
-                for r, c in zip(rows, cols, strict=True)
-                if self.model.in_bounds((r, c)) and (r, c) != self.cell
-            ]
-            for cell in inside:
-                passable[cell] = False
-        return passable
+    def passable(self, occupied: set[Cell] | None) -> AbstractContextManager[np.ndarray]:
+        """Where a route may go, for a `with` block: covered cells, but those with a robot on
+        them (not ours). M's own mask, not a copy: a search reads it within the block."""
+        here = self.cell
+        return self.model.covered_without(c for c in occupied or () if c != here)
 
     def start_route(self, waypoints: tuple[Cell, ...] | list[Cell], mode: Mode) -> None:
         here = (float(self.cell[0]), float(self.cell[1]))
         if self.point != here:  # re-planned mid-segment: walk back onto the cell centre
             self.path_length += math.hypot(self.point[0] - here[0], self.point[1] - here[1])
             self.point = here
-        passable = self.model.covered
         self.waypoints = tuple(waypoints)
-        in_bounds = self.model.in_bounds
-        self.route = RouteSteps(self.waypoints, lambda c: in_bounds(c) and bool(passable[c]))
+        self.route = RouteSteps(self.waypoints, self.model.covered_near(self.waypoints))
         self.route_index = 0
         self.set_mode(mode)
 
@@ -519,7 +510,8 @@ class Planner:
         self, blocker: RobotId, others: dict[RobotId, PeerState], occupied: set[Cell]
     ) -> bool:
         peer = others[blocker]
-        cells = find_sidestep(self.passable(occupied), self.cell, {peer.cell, *peer.ahead})
+        with self.passable(occupied) as passable:
+            cells = find_sidestep(passable, self.cell, {peer.cell, *peer.ahead})
         if not cells:
             return False
         self.yields += 1

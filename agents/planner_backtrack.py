@@ -71,7 +71,8 @@ def begin_backtrack(
         # through a dead robot's body
         bodies = occupied - {p.cell for p in others.values()}
         for blocked in (occupied, bodies):
-            plan = plan_to_nearest_indices(planner.passable(blocked), planner.cell, goals)
+            with planner.passable(blocked) as passable:
+                plan = plan_to_nearest_indices(passable, planner.cell, goals)
             if plan is not None:
                 break
         if plan is not None:

@@ -15,6 +15,7 @@ import random
 from collections.abc import Sequence
 from types import SimpleNamespace
 
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -1072,3 +1073,28 @@ def test_settle_tick_never_enters_an_occupied_cell() -> None:
     positions = {1: (0, 0), 2: (0, 1), 3: (2, 2), 4: (2, 3)}
     _, granted = settle_tick(positions, {1: _res((1, 0)), 2: _res((0, 0)), 3: _res((2, 3))})
     assert granted == {1: (1, 0), 2: None, 3: None}
+
+
+@given(st.randoms(use_true_random=False))
+@settings(max_examples=60, deadline=None)
+def test_route_on_the_box_snapshot_is_the_route_on_a_whole_copy(rng) -> None:
+    """`CoverageModel.covered_near` answers a route's reads as a copy of the whole M made then
+    would, however M grows afterwards; `covered_without` clears cells only inside its block."""
+    model = CoverageModel((12, 12))
+    for _ in range(70):
+        model.mark_covered((rng.randrange(12), rng.randrange(12)))
+    waypoints = [(rng.randrange(12), rng.randrange(12)) for _ in range(rng.randrange(1, 7))]
+    whole = model.covered
+    lazy = RouteSteps(waypoints, model.covered_near(waypoints))
+    for _ in range(60):  # M grows before the route is read
+        model.mark_covered((rng.randrange(12), rng.randrange(12)))
+    assert list(lazy) == route_steps(waypoints, lambda c: bool(whole[c]))
+    held = {(rng.randrange(-1, 13), rng.randrange(-1, 13)) for _ in range(10)}
+    before = model.covered
+    with model.covered_without(held) as mask:
+        expect = before.copy()
+        for r, c in held:
+            if 0 <= r < 12 and 0 <= c < 12:
+                expect[r, c] = False
+        assert np.array_equal(mask, expect)
+    assert np.array_equal(model.covered, before)

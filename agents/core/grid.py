@@ -7,7 +7,8 @@ counter-clockwise from east: s1=E, s2=NE, s3=N, s4=NW, s5=W, s6=SW, s7=S, s8=SE.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 
 import numpy as np
 
@@ -165,6 +166,41 @@ class CoverageModel:
     def covered(self) -> np.ndarray:
         """M as a bool array (a new array)."""
         return self._covered_view.copy()
+
+    @contextmanager
+    def covered_without(self, cells: Iterable[Cell]) -> Iterator[np.ndarray]:
+        """M as a bool array less `cells`, for the block: the model's own mask with those cells
+        cleared, set again after (a planner's search reads it; nothing changes M meanwhile)."""
+        mask, rows, cols = self._covered_view, self._rows, self._cols
+        cleared = [(r, c) for r, c in cells if 0 <= r < rows and 0 <= c < cols and mask[r, c]]
+        for cell in cleared:
+            mask[cell] = False
+        try:
+            yield mask
+        finally:
+            for cell in cleared:
+                mask[cell] = True
+
+    def covered_near(self, cells: Iterable[Cell]) -> Callable[[Cell], bool]:
+        """Whether a cell is covered now, as a function that keeps answering so: a snapshot of
+        the box around `cells` (one cell wider), which holds every cell a route through them
+        reads; beyond it, M as it is then."""
+        cells = list(cells) or [(0, 0)]
+        rows, cols = self._rows, self._cols
+        r0 = max(min(r for r, _ in cells) - 1, 0)
+        r1 = min(max(r for r, _ in cells) + 2, rows)
+        c0 = max(min(c for _, c in cells) - 1, 0)
+        c1 = min(max(c for _, c in cells) + 2, cols)
+        box = self._covered_view[r0:r1, c0:c1].copy()
+        live = self._covered_view
+
+        def covered(cell: Cell) -> bool:
+            r, c = cell
+            if r0 <= r < r1 and c0 <= c < c1:
+                return bool(box[r - r0, c - c0])
+            return 0 <= r < rows and 0 <= c < cols and bool(live[r, c])
+
+        return covered
 
     @property
     def obstacle(self) -> np.ndarray:
