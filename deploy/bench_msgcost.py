@@ -1,6 +1,7 @@
 """What one received Zenoh message costs a Python process, in CPU: `python -m deploy.bench_msgcost`.
 
-A publisher process sends Reserve-sized messages (bursts of 4, as four robots do in a tick) through
+A publisher process sends Reserve-sized messages (bursts of 4, as four robots do in a tick;
+`--burst 1`: each alone, as a robot of a large team hears its peers' reservations) through
 a router; a subscriber process measures its own CPU time (all threads, zenoh's included) per
 message received: Zenoh alone (a ring channel nobody reads: no Python per message); a bare
 zenoh-python callback, on Zenoh's thread, then on it keeping its thread state as our transport
@@ -32,7 +33,8 @@ WAYS = (
     ("stack", "uvloop"),
 )
 SECONDS = 4.0
-PAUSE_S = 0.002  # between the publisher's bursts of 4
+BURST = 4  # messages the publisher sends at once (`--burst N`: 1 for messages that come alone)
+PAUSE_PER_MESSAGE_S = 0.0005  # the pause between bursts, per message of a burst
 
 
 def _session(endpoint: str):
@@ -120,7 +122,7 @@ def _drain(subscriber) -> int:
     return n
 
 
-def publish(endpoint: str) -> None:
+def publish(endpoint: str, burst: int = BURST) -> None:
     from bus.codec import encode
     from bus.schemas import Reserve
 
@@ -128,7 +130,7 @@ def publish(endpoint: str) -> None:
     publisher = session.declare_publisher("msgcost/v1/robot/1/reserve")
     end, seq = time.monotonic() + SECONDS + 2.5, 0
     while time.monotonic() < end:
-        for _ in range(4):
+        for _ in range(burst):
             seq += 1
             publisher.put(
                 encode(
@@ -143,10 +145,16 @@ def publish(endpoint: str) -> None:
                     )
                 )
             )
-        time.sleep(PAUSE_S)
+        time.sleep(PAUSE_PER_MESSAGE_S * burst)
 
 
-def main() -> int:
+def main(argv: list[str]) -> int:
+    burst = BURST
+    if argv[:1] == ["--burst"] and len(argv) == 2 and argv[1].isdigit() and int(argv[1]) >= 1:
+        burst = int(argv[1])
+    elif argv:
+        print("usage: python -m deploy.bench_msgcost [--burst N]", file=sys.stderr)
+        return 2
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     me = [sys.executable, "-m", "deploy.bench_msgcost"]
     router = subprocess.Popen(
@@ -157,7 +165,7 @@ def main() -> int:
         for way, loop_name in WAYS:
             sub = subprocess.Popen([*me, "--subscribe", endpoint, way, loop_name])
             time.sleep(0.5)
-            subprocess.run([*me, "--publish", endpoint], check=True)
+            subprocess.run([*me, "--publish", endpoint, str(burst)], check=True)
             sub.wait(timeout=30)
     finally:
         router.terminate()
@@ -169,6 +177,6 @@ if __name__ == "__main__":
     if len(sys.argv) >= 3 and sys.argv[1] == "--subscribe":
         subscribe(sys.argv[2], sys.argv[3], *sys.argv[4:5])
     elif len(sys.argv) >= 3 and sys.argv[1] == "--publish":
-        publish(sys.argv[2])
+        publish(sys.argv[2], *(int(n) for n in sys.argv[3:4]))
     else:
-        sys.exit(main())
+        sys.exit(main(sys.argv[1:]))
