@@ -1085,10 +1085,18 @@ def test_route_on_the_box_snapshot_is_the_route_on_a_whole_copy(rng) -> None:
         model.mark_covered((rng.randrange(12), rng.randrange(12)))
     waypoints = [(rng.randrange(12), rng.randrange(12)) for _ in range(rng.randrange(1, 7))]
     whole = model.covered
-    lazy = RouteSteps(waypoints, model.covered_near(waypoints))
+    near = model.covered_near(waypoints)
+    reads: list[tuple[Cell, bool]] = []
+
+    def covered(cell: Cell) -> bool:
+        reads.append((cell, near(cell)))
+        return reads[-1][1]
+
+    lazy = RouteSteps(waypoints, covered)
     for _ in range(60):  # M grows before the route is read
         model.mark_covered((rng.randrange(12), rng.randrange(12)))
     assert list(lazy) == route_steps(waypoints, lambda c: bool(whole[c]))
+    assert all(answer == bool(whole[c]) for c, answer in reads)  # every read, as the copy
     held = {(rng.randrange(-1, 13), rng.randrange(-1, 13)) for _ in range(10)}
     before = model.covered
     with model.covered_without(held) as mask:

@@ -69,6 +69,12 @@ def _add_run(runs: list[np.ndarray], cells: np.ndarray) -> None:
     runs.append(cells)
 
 
+def _log_cells(ints: list[int], runs: list[np.ndarray]) -> np.ndarray:
+    """A log of cells kept as Python ints and the kernel's runs, as one int64 array."""
+    cells = np.array(ints, dtype=np.int64)
+    return np.concatenate([cells, *runs]) if runs else cells
+
+
 class CoverageModel:
     """What one robot knows of the floor: covered cells (M), known obstacles, unknown rest.
 
@@ -220,11 +226,8 @@ class CoverageModel:
         joined, runs = self._front_joined, self._front_joined_runs
         if not joined and not runs and not self._front_left:
             return self._front_sorted
-        cells = np.array(joined, dtype=np.int64)
-        if runs:
-            cells = np.concatenate([cells, *runs])
         self._front_sorted = compiled_kernels().frontier_update_kernel(
-            self._front_view, self._front_sorted, cells, self._front_left
+            self._front_view, self._front_sorted, _log_cells(joined, runs), self._front_left
         )
         self._front_joined = []
         self._front_joined_runs = []
@@ -355,10 +358,7 @@ class CoverageModel:
         """The flat indices (int64) of the cells changed since the last call (None: too many)."""
         changed, runs = self._changed, self._changed_runs
         self._changed, self._changed_runs, self._changed_n = [], [], 0
-        if changed is None:
-            return None
-        cells = np.array(changed, dtype=np.int64)
-        return np.concatenate([cells, *runs]) if runs else cells
+        return None if changed is None else _log_cells(changed, runs)
 
     def merge_obstacles(self, cells: Iterable[Cell]) -> int:
         return sum(self.mark_obstacle(c) for c in cells)
