@@ -81,8 +81,10 @@ class RobotOptions:
     query_timeout_s: float = 1.0
     query_retries: int = 5
     join_retry_s: float = 0.2  # between two join queries the world did not answer
-    clock_period_s: float = 0.01  # how often the protocol sees the clock alone in free mode
-    lockstep_clock_period_s: float = 0.05  # ... and in lockstep (re-sends and timeouts only)
+    # the longest the shell's clock sleeps between the protocol's deadlines: free mode steps on
+    # it; lockstep's deadlines (re-sends, timeouts) are for lost messages and silent peers
+    clock_period_s: float = 0.01
+    lockstep_clock_period_s: float = 0.25
 
     @property
     def lockstep(self) -> bool:

@@ -7,7 +7,8 @@ robot process (`agents.robot_node`, its shell) run exactly this code:
 - `handle(msg, now)` for every message received: the world's ticks and answers, the peers'
   reservations (and in free mode their poses and claims), the run's result;
 - `poll(now)` for the clock alone: re-sends, phase timeouts, the hold of an early tick, pings of
-  a silent world, free-mode steps;
+  a silent world, free-mode steps; `next_deadline(now)` says when it next has work (a shell
+  that polls then, and after every message, misses nothing);
 - `no_answer(query, now)` when a query got no answer (the robot then holds its position);
 - `caught_up(covered, obstacles, now)` once a robot that joined a run under way has M again;
 - `loop_stalled(seconds, now)` when the shell's loop did not run for a while: the protocol decides
@@ -203,6 +204,26 @@ class RobotProtocol:
             self.holds_token = True
             self.excluded_ticks = 0
         self.rules.poll(now)
+
+    def next_deadline(self, now: float) -> float | None:
+        """The earliest time `poll` has something to do (at most `now`: at once; None: nothing
+        until a message comes). It changes only with what comes in and with `poll` itself."""
+        if self.phase is Phase.CATCHING_UP:
+            return None
+        o = self.options
+        if (
+            self._last_ping is None
+            or self.rejoin_due is not None
+            or self.excluded_ticks >= o.rejoin_after_ticks
+        ):
+            return now
+        due = self.rules.next_deadline()
+        if o.lockstep:
+            silent = max(self.last_tick_at, self._last_ping) + o.world_silence_s
+            due = silent if due is None else min(due, silent)
+        if self._fenced_until is not None:
+            due = self._fenced_until if due is None else min(due, self._fenced_until)
+        return due
 
     def no_answer(self, query: Message, now: float) -> None:
         """A query of ours got no answer from the world: a move was then not made."""

@@ -56,6 +56,15 @@ class FreeRules:
         elif p.phase is Phase.RESERVES:
             self._try_commit(now)
 
+    def next_deadline(self) -> float | None:
+        """When `poll` next has something to do here: the next step, the window's end."""
+        p, o = self.p, self.p.options
+        if p.phase is Phase.WAIT_TICK:
+            return self._next_step_at
+        if p.phase is Phase.RESERVES:
+            return self._step_started + o.window_fraction * o.step_period_s
+        return None
+
     def move_answered(self, reply: MoveReply, now: float) -> None:
         if self.p.phase is Phase.MOVING and reply.tick == self.p.tick:
             self.p.moved(reply)

@@ -18,8 +18,10 @@ Tick t, all message-driven:
    answered from its memory) and what arrives meanwhile is held until the answer is in.
 
 A peer that misses the phase deadline (`phase_timeout_s`) is left out of it: the others keep its
-last cell as occupied. Our pose and reservation are sent again every `resend_s` until the tick
-ends, so that a lost message delays a tick and never stalls it.
+last cell as occupied. Our pose and reservation are sent again until the tick ends, so that a
+lost message delays a tick and never stalls it: every `resend_s`, or every `RESEND_TICKS` of the
+team's recent tick time when the team ticks slower than that (a re-send of a tick that is only
+slow loads every peer in reach for nothing), and at least twice a phase timeout.
 """
 
 from __future__ import annotations
@@ -38,6 +40,8 @@ if TYPE_CHECKING:
 
 
 SEQ_PER_TICK = 16  # a robot sends a few messages a tick (pose, reserve, claims, status)
+RESEND_TICKS = 2.0  # re-send after this many of the team's recent tick times, if above resend_s
+PACE_WEIGHT = 0.2  # the weight of the newest tick time in `tick_pace` (a moving average)
 
 
 class LockstepRules:
@@ -57,6 +61,8 @@ class LockstepRules:
         self._held: tuple[Tick, float] | None = None  # a tick that came before a reservation
         self._asked: MoveRequest | None = None  # the move the world is asked about
         self._tick_at = 0.0  # when we last took in a tick of the world we follow
+        self.tick_pace: float | None = None  # the recent time between two ticks in a row
+        self._paced = -1  # the last tick counted in it
         self._behind = 0  # ticks refused as stale since then (a forged world or tick ahead?)
         o = protocol.options
         self.near = NearView(protocol.robot, o.zone_cells) if o.near else None
@@ -84,7 +90,7 @@ class LockstepRules:
         p, o = self.p, self.p.options
         if self._held is not None and now - self._held[1] >= o.late_reserve_s:
             self._release_held(now)
-        if self._resend and now - self._sent_at >= o.resend_s:
+        if self._resend and now - self._sent_at >= self.resend_after:
             # a lost message must not stall a tick: our pose and reservation of this tick again
             # (same seq: whoever has them drops the copies), until the next tick starts
             self._sent_at = now
@@ -96,6 +102,27 @@ class LockstepRules:
             self._close_phase(now, "phase_timeout")
             if self._held is not None:
                 self._release_held(now)
+
+    @property
+    def resend_after(self) -> float:
+        """How long our pose and reservation of this tick wait for the tick to end before they
+        go out again: `resend_s`, or longer when the team ticks slower (never past half the
+        phase timeout, so that a lost copy is sent again before a peer leaves us out)."""
+        o = self.p.options
+        slow = RESEND_TICKS * self.tick_pace if self.tick_pace is not None else 0.0
+        return min(max(o.resend_s, slow), max(o.resend_s, o.phase_timeout_s / 2))
+
+    def next_deadline(self) -> float | None:
+        """When `poll` next has something to do here (None: nothing until a message comes)."""
+        p, o = self.p, self.p.options
+        due = []
+        if self._held is not None:
+            due.append(self._held[1] + o.late_reserve_s)
+        if self._resend:
+            due.append(self._sent_at + self.resend_after)
+        if p.phase in (Phase.RESERVES, Phase.HOLDING_TICK):
+            due.append(p.phase_since + o.phase_timeout_s)
+        return min(due, default=None)
 
     def move_answered(self, reply: MoveReply, now: float) -> None:
         """The world's outcome of our move: from the in-process world, or the answer to asking."""
@@ -176,6 +203,10 @@ class LockstepRules:
             self._resync(tick)
             p.not_believed(RESYNC)
         self._behind = 0
+        if ahead == 1 and tick.inc == self.world_inc and tick.tick > self._paced:
+            self._paced = tick.tick  # the time one tick takes the team (a held tick counts once)
+            pace = self.tick_pace
+            self.tick_pace = since if pace is None else pace + PACE_WEIGHT * (since - pace)
         self._tick_at = now
         return True
 

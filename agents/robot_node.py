@@ -79,6 +79,14 @@ _LOGGED_EVENTS = frozenset(
 )
 
 
+_CLOCK_MIN_S = 0.001  # the clock's shortest sleep (a deadline is met once it has passed)
+
+
+def _resolve(wake: asyncio.Future[None]) -> None:
+    if not wake.done():
+        wake.set_result(None)
+
+
 class RobotStartError(Exception):
     """The robot cannot start (bad start cell, no world); the message is one line."""
 
@@ -112,6 +120,8 @@ class RobotNode:
         # the near exchange: one subscription per zone we listen to (key -> subscription)
         self._zone_subs: dict[str, Closeable] = {}
         self._listening: frozenset[tuple[int, int]] | None = None  # the zones `_zone_subs` are of
+        self._clock_wake: asyncio.Future[None] | None = None  # the clock's sleep, until _clock_at
+        self._clock_at = 0.0
 
     def now(self) -> float:
         return self._loop.time()
@@ -198,6 +208,7 @@ class RobotNode:
             return
         self.protocol.handle(msg, self.now())
         self._flush()
+        self._wake_clock()
 
     def _on_monitor(self, key: str, alive: bool) -> None:
         parsed = self.keys.parse_alive_key(key)
@@ -212,6 +223,7 @@ class RobotNode:
             return
         self.protocol.handle(result, self.now())
         self._flush()
+        self._wake_clock()
 
     def _flush(self) -> None:
         protocol = self.protocol
@@ -315,29 +327,56 @@ class RobotNode:
     async def _clock(self, stop: asyncio.Event) -> None:
         protocol = self.protocol
         assert protocol is not None
+        # the clock sleeps until the protocol's next deadline (`_wake_clock` brings it forward
+        # when a message makes one earlier), `period` at most: lockstep's timers are for lost
+        # messages and silent peers; free mode steps on it
         opts = self.options
-        # lockstep: the clock only re-sends and times phases out, the world's messages drive the
-        # rest; free mode steps on it
         period = opts.clock_period_s if not opts.lockstep else opts.lockstep_clock_period_s
+        stopping = asyncio.ensure_future(stop.wait())
+        stopping.add_done_callback(lambda _: self._wake_clock(at_once=True))
         last = self.now()
-        while not stop.is_set() and protocol.result is None:
-            now = self.now()
-            protocol.loop_stalled(now - last, now)  # SIGSTOP, a stuck call: it decides
-            protocol.poll(now)
-            if protocol.rejoin_due is not None:
-                self.incarnation = max(self.incarnation + 1, time.time_ns() // 1_000_000)
-                log.warning(
-                    "robot %d: rejoining with incarnation %d: %s",
-                    self.robot,
-                    self.incarnation,
-                    protocol.rejoin_due,
-                )
-                protocol.rejoin(self.incarnation, now)
+        try:
+            while not stop.is_set() and protocol.result is None:
+                now = self.now()
+                protocol.loop_stalled(now - last, now)  # SIGSTOP, a stuck call: it decides
                 protocol.poll(now)
-            self._flush()
-            last = self.now()
-            await asyncio.sleep(period)
+                if protocol.rejoin_due is not None:
+                    self.incarnation = max(self.incarnation + 1, time.time_ns() // 1_000_000)
+                    log.warning(
+                        "robot %d: rejoining with incarnation %d: %s",
+                        self.robot,
+                        self.incarnation,
+                        protocol.rejoin_due,
+                    )
+                    protocol.rejoin(self.incarnation, now)
+                    protocol.poll(now)
+                self._flush()
+                last = self.now()
+                due = protocol.next_deadline(last)
+                delay = period if due is None else min(max(due - last, _CLOCK_MIN_S), period)
+                self._clock_at = last + delay
+                self._clock_wake = wake = self._loop.create_future()
+                timer = self._loop.call_at(self._clock_at, _resolve, wake)
+                try:
+                    await wake
+                finally:
+                    timer.cancel()
+                    self._clock_wake = None
+        finally:
+            stopping.cancel()
         stop.set()
+
+    def _wake_clock(self, *, at_once: bool = False) -> None:
+        """After a message: wake the clock now if the protocol's next deadline came earlier than
+        the clock's (or the run is over)."""
+        wake, protocol = self._clock_wake, self.protocol
+        if wake is None or wake.done() or protocol is None:
+            return
+        if not at_once and protocol.result is None:
+            due = protocol.next_deadline(self.now())
+            if due is None or due >= self._clock_at - _CLOCK_MIN_S:
+                return
+        wake.set_result(None)
 
     async def run(self, stop: asyncio.Event) -> int:
         keys = self.keys
