@@ -80,6 +80,10 @@ _LOGGED_EVENTS = frozenset(
 
 
 _CLOCK_MIN_S = 0.001  # the clock's shortest sleep (a deadline is met once it has passed)
+# Lockstep phases in which a peer's reservation changes nothing anyone waits for before our next
+# tick (the commit is not sent): it may wait for the loop's next wake (a tick, the clock)
+# instead of waking it. A held tick waits for one, so then each wakes the loop.
+_RESERVES_MAY_WAIT = frozenset({Phase.WAIT_TICK, Phase.RESERVES, Phase.MOVING})
 
 
 def _resolve(wake: asyncio.Future[None]) -> None:
@@ -121,6 +125,7 @@ class RobotNode:
         self._zone_subs: dict[str, Closeable] = {}
         self._listening: frozenset[tuple[int, int]] | None = None  # the zones `_zone_subs` are of
         self._clock_wake: asyncio.Future[None] | None = None  # the clock's sleep, until _clock_at
+        self._letting_wait = False  # whether peers' reservations may wait for the next wake
         self._clock_at = 0.0
 
     def now(self) -> float:
@@ -242,6 +247,11 @@ class RobotNode:
             self.token = None
         if protocol.near is not None:
             self._listen(protocol.near.listen)
+        if (may_wait := self.options.lockstep and protocol.phase in _RESERVES_MAY_WAIT) != (
+            self._letting_wait
+        ):
+            self._letting_wait = may_wait
+            self.transport.let_wait(may_wait)
 
     def _listen(self, zones: frozenset[tuple[int, int]] | None) -> None:
         """Near exchange: subscribe to the reservations of `zones` (None: of every zone), the
@@ -261,6 +271,7 @@ class RobotNode:
                 drops=self.drops,
                 keys=keys,
                 remote_only=True,
+                quiet=True,  # `_may_wait`
             )
         for key in self._zone_subs.keys() - wanted:
             self._zone_subs.pop(key).close()
@@ -337,6 +348,7 @@ class RobotNode:
         last = self.now()
         try:
             while not stop.is_set() and protocol.result is None:
+                self.transport.take_waiting()  # reservations before the clock's verdicts
                 now = self.now()
                 protocol.loop_stalled(now - last, now)  # SIGSTOP, a stuck call: it decides
                 protocol.poll(now)
@@ -395,6 +407,7 @@ class RobotNode:
                     drops=self.drops,
                     keys=keys,
                     remote_only=True,  # the protocol ignores its own publications anyway
+                    quiet=self.options.lockstep,  # `_may_wait`
                 )
                 for kind in kinds
             ),

@@ -474,9 +474,15 @@ class ChaosTransport:
         return self._inner.shed_counts()
 
     def subscribe(
-        self, keyexpr: str, handler: SampleHandler, *, remote_only: bool = False
+        self, keyexpr: str, handler: SampleHandler, *, remote_only: bool = False, quiet: bool = False
     ) -> Closeable:
-        return self._inner.subscribe(keyexpr, handler, remote_only=remote_only)
+        return self._inner.subscribe(keyexpr, handler, remote_only=remote_only, quiet=quiet)
+
+    def let_wait(self, allowed: bool) -> None:
+        self._inner.let_wait(allowed)
+
+    def take_waiting(self) -> None:
+        self._inner.take_waiting()
 
     async def query(self, key: str, payload: bytes, *, timeout_s: float) -> list[tuple[str, bytes]]:
         return await self._inner.query(key, payload, timeout_s=timeout_s)

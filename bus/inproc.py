@@ -274,12 +274,19 @@ class InProcTransport:
         self._bus._publish(key, bytes(payload), origin=self)
 
     def subscribe(
-        self, keyexpr: str, handler: SampleHandler, *, remote_only: bool = False
+        self, keyexpr: str, handler: SampleHandler, *, remote_only: bool = False, quiet: bool = False
     ) -> Closeable:
+        """`quiet` is allowed, not used: every sample is handled as it comes."""
         validate_keyexpr(keyexpr)
         reg = self._bridge.register(f"subscription {keyexpr}")
         self._bus._add(self._bus._hub.subs, _Entry(self, reg, keyexpr, handler, remote_only))
         return reg
+
+    def let_wait(self, allowed: bool) -> None:
+        pass  # nothing waits here
+
+    def take_waiting(self) -> None:
+        pass
 
     async def query(self, key: str, payload: bytes, *, timeout_s: float) -> list[tuple[str, bytes]]:
         self._bridge.check_open()

@@ -9,8 +9,13 @@ Interface (all handlers run on the event loop thread, never on a Zenoh thread)::
     class Transport(Protocol):
         zid: str                                           # property; alphanumeric session id
         async def publish(key, payload: bytes) -> None     # never blocks on congestion (DROP)
-        def subscribe(keyexpr, handler: (key, payload) -> None, *, remote_only=False) -> Closeable
+        def subscribe(keyexpr, handler: (key, payload) -> None, *, remote_only=False,
+                      quiet=False) -> Closeable
             # remote_only: not what this same transport publishes (a robot's own messages)
+            # quiet: while let_wait(True) holds, its samples wait without waking the loop; they
+            # run, in order with the rest, at the loop's next wake or at take_waiting()
+        def let_wait(allowed: bool) -> None                # False: wake for what waits, at once
+        def take_waiting() -> None                         # on the loop: run what waits now
         async def query(key, payload, *, timeout_s) -> list[(key, payload)]
             # every matching server is asked; [] when nobody answers within timeout_s
         def serve(keyexpr, handler: (key, payload) -> bytes | None | Awaitable[...]) -> Closeable
@@ -140,8 +145,12 @@ class Transport(Protocol):
     async def publish(self, key: str, payload: bytes) -> None: ...
 
     def subscribe(
-        self, keyexpr: str, handler: SampleHandler, *, remote_only: bool = False
+        self, keyexpr: str, handler: SampleHandler, *, remote_only: bool = False, quiet: bool = False
     ) -> Closeable: ...
+
+    def let_wait(self, allowed: bool) -> None: ...
+
+    def take_waiting(self) -> None: ...
 
     async def query(
         self, key: str, payload: bytes, *, timeout_s: float
@@ -239,6 +248,7 @@ class LoopBridge:
         self.limits = self._inbox.limits
         self._pacer = DrainPacer()
         self._wake_pending = False
+        self._let_wait = False  # whether quiet samples may wait for the loop's next wake
 
     # --- thread side ---
     def post(self, fn: Callable[..., None], *args: Any) -> bool:
@@ -262,10 +272,12 @@ class LoopBridge:
         zid: str = "",
         kind: str = SAMPLE,
         channel: Registration | None = None,
+        quiet: bool = False,
     ) -> str:
         """What a peer sent, `size` bytes on `key` (from session `zid`) for registration
         `channel`: `make()` gives the (fn, args) to run on the loop, and is called only if the
-        inbox lets it in. Returns `bus.shedding.ACCEPTED` or the reason it was shed."""
+        inbox lets it in; a `quiet` one wakes no one while `let_wait` allows. Returns
+        `bus.shedding.ACCEPTED` or the reason it was shed."""
         now = time.monotonic()
         where = None if channel is None else id(channel)
         with self._lock:
@@ -273,11 +285,29 @@ class LoopBridge:
                 make, key=key, size=size, zid=zid, now=now, kind=kind, channel=where
             )
             wake = verdict == ACCEPTED and not self._wake_pending
+            if wake and quiet and self._let_wait:
+                wake = False
             if wake:
                 self._wake_pending = True
         if wake:
             self._wake()
         return verdict
+
+    def let_wait(self, allowed: bool) -> None:
+        """Whether quiet samples may wait for the loop's next wake; when no longer, the loop
+        is woken for those that wait."""
+        with self._lock:
+            self._let_wait = allowed
+            wake = not allowed and len(self._inbox) > 0 and not self._wake_pending
+            if wake:
+                self._wake_pending = True
+        if wake:
+            self._wake()
+
+    def take_waiting(self) -> None:
+        """On the loop: run what waits in the inbox now."""
+        if len(self._inbox):
+            self._drain_inbox()
 
     def count_shed(self, reason: str) -> None:
         """A receive the transport refused itself (e.g. a query's replies beyond the bound)."""
@@ -390,9 +420,11 @@ def subscribe_messages(
     drops: DropCounter,
     keys: KeySpace | None = None,
     remote_only: bool = False,
+    quiet: bool = False,
 ) -> Closeable:
     """Subscribe and decode. With `keys`, a payload on a robot's key must come from that robot;
-    with `remote_only`, what this transport publishes itself is not delivered back to it."""
+    with `remote_only`, what this transport publishes itself is not delivered back to it;
+    `quiet`: see `Transport.subscribe`."""
 
     senders: dict[str, int | None] = {}  # key -> the robot it names, parsed once (bounded)
 
@@ -408,7 +440,7 @@ def subscribe_messages(
         if msg is not None:
             handler(key, msg)
 
-    return transport.subscribe(keyexpr, on_sample, remote_only=remote_only)
+    return transport.subscribe(keyexpr, on_sample, remote_only=remote_only, quiet=quiet)
 
 
 def serve_messages(

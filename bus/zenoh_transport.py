@@ -224,7 +224,7 @@ class ZenohTransport:
             raise TransportError(f"{self.name}: cannot publish on {key!r}: {exc}") from None
 
     def subscribe(
-        self, keyexpr: str, handler: SampleHandler, *, remote_only: bool = False
+        self, keyexpr: str, handler: SampleHandler, *, remote_only: bool = False, quiet: bool = False
     ) -> Closeable:
         bridge = self._bridge
         reg = bridge.register(f"subscription {keyexpr}")
@@ -237,6 +237,7 @@ class ZenohTransport:
                 size=len(payload),
                 zid=_attached(sample.attachment),
                 channel=reg,
+                quiet=quiet,
             )
 
         origin = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
@@ -248,6 +249,12 @@ class ZenohTransport:
         )
         reg.set_undeclare(sub.undeclare)
         return reg
+
+    def let_wait(self, allowed: bool) -> None:
+        self._bridge.let_wait(allowed)
+
+    def take_waiting(self) -> None:
+        self._bridge.take_waiting()
 
     # --- query/reply ---
 

@@ -113,6 +113,43 @@ async def test_pubsub_delivers_by_wildcard(transports: TransportFactory, keys: K
     assert got["robots"] == {keys.pose(1), keys.claim(2)}
 
 
+async def test_quiet_samples_wait_for_the_next_wake_in_order(
+    transports: TransportFactory, keys: KeySpace
+) -> None:
+    """While `let_wait(True)`, a quiet subscription's samples wake no one (Zenoh; the in-process
+    bus hands every sample over at once, which the contract allows): they run, in their order,
+    when a loud sample wakes the loop, at `take_waiting()`, or once waiting is not allowed."""
+    pub = await transports.make("pub")
+    sub = await transports.make("sub")
+    got: list[bytes] = []
+    sub.subscribe(keys.reserve(1), lambda _k, p: got.append(p), quiet=True)
+    sub.subscribe(keys.world_tick(), lambda _k, p: got.append(p))
+    await eventually(lambda: b"r0" in got, poke=lambda: pub.publish(keys.reserve(1), b"r0"))
+    await eventually(lambda: b"t0" in got, poke=lambda: pub.publish(keys.world_tick(), b"t0"))
+    got.clear()
+
+    async def quiet_ones(*names: bytes) -> None:
+        for name in names:
+            await pub.publish(keys.reserve(1), name)
+        await asyncio.sleep(0.3)  # they are here by now, waiting (Zenoh) or handled
+
+    sub.let_wait(True)
+    await quiet_ones(b"r1", b"r2")
+    assert got == ([b"r1", b"r2"] if not transports.is_zenoh else [])
+    await pub.publish(keys.world_tick(), b"t1")  # a loud one wakes the loop for all three
+    await eventually(lambda: len(got) == 3, what="the loud sample")
+    assert got == [b"r1", b"r2", b"t1"]
+    await quiet_ones(b"r3")
+    assert got[3:] == ([b"r3"] if not transports.is_zenoh else [])
+    sub.take_waiting()
+    assert got[3:] == [b"r3"]
+    await quiet_ones(b"r4")
+    sub.let_wait(False)  # what waits is woken for
+    await eventually(lambda: got[4:] == [b"r4"], what="the waiting sample")
+    await pub.publish(keys.reserve(1), b"r5")  # and quiet ones wake the loop again
+    await eventually(lambda: got[5:] == [b"r5"], what="a quiet sample, not waiting")
+
+
 async def test_remote_only_skips_own_publications(
     transports: TransportFactory, keys: KeySpace
 ) -> None:
