@@ -25,7 +25,10 @@ zenoh-python has no asyncio API and runs callbacks on its own threads. The rules
 Connecting (`open_zenoh`): a ``config_file`` (json5) is loaded first, then our overrides: the
 mode (default: the file's, else ``peer``), ``connect``/``listen`` endpoints when given, and
 multicast scouting (off unless asked for; with it off, the scouting delay defaults to 0 so
-``open`` does not wait 500 ms for scouting replies that cannot come).
+``open`` does not wait 500 ms for scouting replies that cannot come), and Zenoh's shared memory
+transport (off: on one machine it has every receiver of a message over 3 KB, such as a large
+team's ``tick``, map its sender's 16 MB pool, which counts in each robot's RSS, and it cost a
+robot more CPU per tick than copying; docs/performance.md).
 
 Pitfall: two *peers* connected to one router only exchange data if they can connect to each
 other directly (the router's gossip tells them where); a peer that listens nowhere hears no
@@ -82,10 +85,12 @@ def build_config(
     listen: Sequence[str] = (),
     config_file: str | Path | None = None,
     scouting_multicast: bool | None = False,
+    shared_memory: bool | None = False,
     settings: Mapping[str, Any] | None = None,
 ) -> zenoh.Config:
-    """A Zenoh config: `config_file` (json5) if given, then our overrides (module docstring),
-    then `settings` (config key -> value, e.g. TLS and access control from bus.zenoh_security)."""
+    """A Zenoh config: `config_file` (json5) if given, then our overrides (module docstring;
+    None: the file's or Zenoh's default), then `settings` (config key -> value, e.g. TLS and
+    access control from bus.zenoh_security)."""
     if mode is not None and mode not in _MODES:
         raise ValueError(f"zenoh mode must be one of {_MODES}, not {mode!r}")
     for what, endpoints in (("connect", connect), ("listen", listen)):
@@ -118,6 +123,8 @@ def build_config(
         insert("scouting/multicast/enabled", scouting_multicast)
     if not scouting_multicast and not is_set("scouting/delay"):
         insert("scouting/delay", 0)
+    if shared_memory is not None:
+        insert("transport/shared_memory/enabled", shared_memory)
     for key, value in (settings or {}).items():
         insert(key, value)
     return config

@@ -10,12 +10,14 @@ must arrive did.
 from __future__ import annotations
 
 import asyncio
+import json
 import signal
 import subprocess
 import sys
 import threading
 import time
 from collections.abc import Awaitable, Callable
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -35,7 +37,7 @@ from bus.transport import (
     serve_messages,
     subscribe_messages,
 )
-from bus.zenoh_transport import open_zenoh
+from bus.zenoh_transport import build_config, open_zenoh
 from tests.conftest import TransportFactory
 
 pytestmark = pytest.mark.timeout(30)
@@ -745,3 +747,18 @@ def test_chaos_config_is_validated() -> None:
         ChaosConfig(delay_s=(0.2, 0.1))
     with pytest.raises(ValueError, match="Generator"):
         InProcBus(chaos=ChaosConfig(drop=0.1))
+
+
+def test_our_zenoh_configs_turn_shared_memory_off_unless_asked(tmp_path: Path) -> None:
+    """Off by default (every receiver of a large message would map its sender's pool); on when
+    asked; None keeps what the config file says."""
+
+    def shm(config: zenoh.Config) -> bool:
+        return bool(json.loads(config.get_json("transport/shared_memory/enabled")))
+
+    assert not shm(build_config(mode="client"))
+    assert shm(build_config(mode="client", shared_memory=True))
+    on = tmp_path / "on.json5"
+    on.write_text('{ transport: { shared_memory: { enabled: true } } }')
+    assert shm(build_config(config_file=on, shared_memory=None))
+    assert not shm(build_config(config_file=on))  # our override, as for scouting
