@@ -21,7 +21,7 @@ A peer that misses the phase deadline (`phase_timeout_s`) is left out of it: the
 last cell as occupied. Our pose and reservation are sent again until the tick ends, so that a
 lost message delays a tick and never stalls it: every `resend_s`, or every `RESEND_TICKS` of the
 team's recent tick time when the team ticks slower than that (a re-send of a tick that is only
-slow loads every peer in reach for nothing), and at least twice a phase timeout.
+slow loads every peer in reach for nothing), and at least twice within a phase timeout.
 """
 
 from __future__ import annotations

@@ -271,7 +271,7 @@ class RobotNode:
                 drops=self.drops,
                 keys=keys,
                 remote_only=True,
-                quiet=True,  # `_may_wait`
+                quiet=True,  # `_RESERVES_MAY_WAIT`
             )
         for key in self._zone_subs.keys() - wanted:
             self._zone_subs.pop(key).close()
@@ -407,7 +407,7 @@ class RobotNode:
                     drops=self.drops,
                     keys=keys,
                     remote_only=True,  # the protocol ignores its own publications anyway
-                    quiet=self.options.lockstep,  # `_may_wait`
+                    quiet=self.options.lockstep,  # `_RESERVES_MAY_WAIT`
                 )
                 for kind in kinds
             ),

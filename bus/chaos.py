@@ -474,7 +474,12 @@ class ChaosTransport:
         return self._inner.shed_counts()
 
     def subscribe(
-        self, keyexpr: str, handler: SampleHandler, *, remote_only: bool = False, quiet: bool = False
+        self,
+        keyexpr: str,
+        handler: SampleHandler,
+        *,
+        remote_only: bool = False,
+        quiet: bool = False,
     ) -> Closeable:
         return self._inner.subscribe(keyexpr, handler, remote_only=remote_only, quiet=quiet)
 

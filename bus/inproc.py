@@ -274,7 +274,12 @@ class InProcTransport:
         self._bus._publish(key, bytes(payload), origin=self)
 
     def subscribe(
-        self, keyexpr: str, handler: SampleHandler, *, remote_only: bool = False, quiet: bool = False
+        self,
+        keyexpr: str,
+        handler: SampleHandler,
+        *,
+        remote_only: bool = False,
+        quiet: bool = False,
     ) -> Closeable:
         """`quiet` is allowed, not used: every sample is handled as it comes."""
         validate_keyexpr(keyexpr)

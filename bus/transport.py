@@ -145,7 +145,12 @@ class Transport(Protocol):
     async def publish(self, key: str, payload: bytes) -> None: ...
 
     def subscribe(
-        self, keyexpr: str, handler: SampleHandler, *, remote_only: bool = False, quiet: bool = False
+        self,
+        keyexpr: str,
+        handler: SampleHandler,
+        *,
+        remote_only: bool = False,
+        quiet: bool = False,
     ) -> Closeable: ...
 
     def let_wait(self, allowed: bool) -> None: ...

@@ -231,7 +231,12 @@ class ZenohTransport:
             raise TransportError(f"{self.name}: cannot publish on {key!r}: {exc}") from None
 
     def subscribe(
-        self, keyexpr: str, handler: SampleHandler, *, remote_only: bool = False, quiet: bool = False
+        self,
+        keyexpr: str,
+        handler: SampleHandler,
+        *,
+        remote_only: bool = False,
+        quiet: bool = False,
     ) -> Closeable:
         bridge = self._bridge
         reg = bridge.register(f"subscription {keyexpr}")
