@@ -384,9 +384,16 @@ def check_events(
     coverage_facts, uncovered = judge_coverage(
         result, free, starts, ends, alive_at_end, positions, covered, report.notes
     )
-    if uncovered is not None and result.get("verdict") == INTERRUPTED:
-        # A partial run (Ctrl-C, SIGTERM): the team never had the time to cover the rest.
-        report.notes.append(f"coverage: not judged, the run was interrupted ({uncovered})")
+    if result.get("verdict") == INTERRUPTED:
+        # A partial run (Ctrl-C, SIGTERM): the team never had the time to cover the rest (its
+        # robots may all have left before the monitor, so none counts as a survivor)
+        missing = uncovered or (
+            f"{coverage_facts['uncovered']} reachable cells were never covered"
+            if coverage_facts.get("uncovered")
+            else None
+        )
+        if missing is not None:
+            report.notes.append(f"coverage: not judged, the run was interrupted ({missing})")
     elif uncovered is not None:
         violations.append(
             Violation("coverage", None, tuple(coverage_facts["survivors"]), uncovered)

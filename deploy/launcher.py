@@ -492,23 +492,26 @@ class Team:
     def stop_all(
         self, grace_s: float = STOP_GRACE_S, monitor_grace_s: float = MONITOR_STOP_GRACE_S
     ) -> None:
-        """SIGCONT + SIGTERM to every process we started; SIGKILL to what is left after grace_s
-        (the monitor: after monitor_grace_s, once it has written its result files)."""
+        """SIGCONT + SIGTERM to every process we started, the monitor first: it writes its
+        result files while the team it judges still runs (robots that left first would count as
+        dead); SIGKILL to what is left after monitor_grace_s (the monitor), then grace_s."""
         live = [p for p in self.processes if p.popen is not None and p.returncode() is None]
-        for p in reversed(live):  # robots first, router last
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(p.pid, signal.SIGCONT)  # type: ignore[arg-type]
-                os.kill(p.pid, signal.SIGTERM)  # type: ignore[arg-type]
-        start = time.monotonic()
-        for p in sorted(live, key=lambda p: p.role == "monitor"):  # the monitor last
-            grace = max(grace_s, monitor_grace_s) if p.role == "monitor" else grace_s
-            remaining = max(0.0, start + grace - time.monotonic())
-            try:
-                p.popen.wait(remaining)  # type: ignore[union-attr]
-            except subprocess.TimeoutExpired:
+        monitors = [p for p in live if p.role == "monitor"]
+        rest = [p for p in reversed(live) if p.role != "monitor"]  # robots first, router last
+        for group, grace in ((monitors, max(grace_s, monitor_grace_s)), (rest, grace_s)):
+            for p in group:
                 with contextlib.suppress(ProcessLookupError):
-                    os.kill(p.pid, signal.SIGKILL)  # type: ignore[arg-type]
-                p.popen.wait()  # type: ignore[union-attr]
+                    os.kill(p.pid, signal.SIGCONT)  # type: ignore[arg-type]
+                    os.kill(p.pid, signal.SIGTERM)  # type: ignore[arg-type]
+            start = time.monotonic()
+            for p in group:
+                remaining = max(0.0, start + grace - time.monotonic())
+                try:
+                    p.popen.wait(remaining)  # type: ignore[union-attr]
+                except subprocess.TimeoutExpired:
+                    with contextlib.suppress(ProcessLookupError):
+                        os.kill(p.pid, signal.SIGKILL)  # type: ignore[arg-type]
+                    p.popen.wait()  # type: ignore[union-attr]
 
 
 @asynccontextmanager
