@@ -387,13 +387,10 @@ def check_events(
     if result.get("verdict") == INTERRUPTED:
         # A partial run (Ctrl-C, SIGTERM): the team never had the time to cover the rest (its
         # robots may all have left before the monitor, so none counts as a survivor)
-        missing = uncovered or (
-            f"{coverage_facts['uncovered']} reachable cells were never covered"
-            if coverage_facts.get("uncovered")
-            else None
-        )
-        if missing is not None:
-            report.notes.append(f"coverage: not judged, the run was interrupted ({missing})")
+        if uncovered is None and coverage_facts.get("uncovered"):
+            uncovered = f"{coverage_facts['uncovered']} reachable cells were never covered"
+        if uncovered is not None:
+            report.notes.append(f"coverage: not judged, the run was interrupted ({uncovered})")
     elif uncovered is not None:
         violations.append(
             Violation("coverage", None, tuple(coverage_facts["survivors"]), uncovered)

@@ -56,11 +56,13 @@ class DeadlinePeer(RobotPeer):
     def __init__(self, core, events: list[dict]) -> None:  # type: ignore[no-untyped-def]
         super().__init__(core, lockstep=True, period_s=CAP_S, first_poll_s=0.0, events=events)
         self.polls = 0
+        self.sooner = 0  # polls a deadline brought before the cap
 
     def _arm(self, now: float) -> None:
         due = self.core.next_deadline(now)
-        if due is not None:
-            self._next_poll = min(self._next_poll, max(due, now + 0.001))
+        if due is not None and max(due, now + 0.001) < self._next_poll:
+            self._next_poll = max(due, now + 0.001)
+            self.sooner += 1
 
     def deliver(self, msg: Message, now: float) -> None:
         super().deliver(msg, now)
@@ -118,3 +120,4 @@ def test_a_team_polled_only_at_its_deadlines_covers_the_floor_through_losses(see
     assert policy.stats["reserve"]["dropped"] > 20
     polls = sum(p.polls for p in robots)
     assert polls < len(robots) * elapsed / 0.05  # fewer than a clock of 50 ms would make
+    assert sum(p.sooner for p in robots) > polls / 2  # the deadlines, not the cap, drove them
