@@ -8,7 +8,8 @@ a generation's robot deliveries in the workers at once (each worker its robots',
 order) and the world's and the monitor's here meanwhile, then walks the generation in order as
 `Scheduler.run` would: it routes what each delivery sent with every robot's zones as they were
 at that point of the serial run (the zone index is refreshed in the same order), so the queue,
-the events and the result are those of the serial run (tests/test_robot_workers.py). The first
+the events and the result are those of the serial run (tests/test_robot_workers.py). While it
+waits for a worker's outcome it makes its own robots' next ones, in their order. The first
 `Tick` of each tick is a barrier: the run's end is judged there (`closes`) once every delivery
 before it is done, as `sweepteam sim` does in its robots' `deliver`.
 """
@@ -379,9 +380,11 @@ class BatchScheduler(Scheduler):
                 mine.append((to.robot, msg))
             else:
                 slots.append(None)
-        for worker, mine in batches.items():
+        replies: dict[int, int] = {}  # the replies each worker still owes: its chunks, its rest
+        for worker, theirs in batches.items():
             if worker != LOCAL:
-                workers.send(worker, "batch", now, mine)
+                workers.send(worker, "batch", now, theirs)
+                replies[worker] = len(theirs) // CHUNK + 1
         # meanwhile the world's and the monitor's deliveries (what they send waits its turn)
         results: dict[int, list[Outcome]] = {w: [] for w in batches}
         early: list[tuple[Message | None, list[Message]] | None] = []
@@ -392,19 +395,32 @@ class BatchScheduler(Scheduler):
             reply = to.deliver(msg, now)
             sent = to.core.drain_outbox() if isinstance(to, WorldPeer) else to.drain()
             early.append((reply, sent))
+        ours, local_team, mine = results[LOCAL], workers.local, batches[LOCAL]
+
+        def take(worker: int) -> None:
+            results[worker].extend(workers.recv(worker))
+            replies[worker] -= 1
+
+        def one_of_ours() -> None:  # our next robot's outcome, made before its turn if need be
+            ours.append(local_team.batch([mine[len(ours)]], now)[0])
+            for w, left in replies.items():  # what is there already: never let them wait
+                if left and workers.ready(w):
+                    take(w)
+
         for (to, _, asker), slot, done in zip(items, slots, early, strict=True):
             if slot is not None:
                 worker, k = slot
-                if worker == LOCAL:  # ours, in turn: routing goes on while the workers work
-                    to.apply(workers.local.batch([batches[LOCAL][k]], now)[0])  # type: ignore[attr-defined]
-                    for w, got in results.items():  # what is there already: never let them wait
-                        if w != LOCAL and workers.ready(w):
-                            got += workers.recv(w)
-                else:
-                    got = results[worker]
+                got = results[worker]
+                if worker == LOCAL:
+                    while len(ours) <= k:
+                        one_of_ours()
+                else:  # while a worker's outcome is not there, ours are made ahead
                     while len(got) <= k:
-                        got += workers.recv(worker)
-                    to.apply(got[k])  # type: ignore[attr-defined]
+                        if len(ours) < len(mine) and not workers.ready(worker):
+                            one_of_ours()
+                        else:
+                            take(worker)
+                to.apply(got[k])  # type: ignore[attr-defined]
                 self.flush(to)
             elif done is not None:
                 reply, sent = done
@@ -413,3 +429,6 @@ class BatchScheduler(Scheduler):
                 if isinstance(to, WorldPeer):
                     to.logged(sent)
                 self.route(to, sent)
+        for w, left in replies.items():  # the empty rest after a last full chunk
+            for _ in range(left):
+                take(w)
