@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import gc
 import multiprocessing
+import select
 import signal
 import traceback
 from collections.abc import Callable
@@ -162,6 +163,7 @@ class RobotWorkers:
         self._count = count
         self._robots: dict[int, RobotProtocol] | None = robots
         self._conns: list[Connection] = []
+        self._polls: list[select.poll] = []
         self._procs: list[Any] = []
 
     def start(self) -> None:
@@ -183,6 +185,8 @@ class RobotWorkers:
                 there.close()
                 self._conns.append(here)
                 self._procs.append(proc)
+                self._polls.append(select.poll())
+                self._polls[-1].register(here.fileno(), select.POLLIN)
         finally:
             gc.unfreeze()
 
@@ -199,8 +203,9 @@ class RobotWorkers:
         return value
 
     def ready(self, worker: int) -> bool:
-        """Whether `worker` has sent something not yet received."""
-        return self._conns[worker].poll()
+        """Whether `worker` has sent something not yet received (a poll made once per pipe:
+        `Connection.poll` builds a selector at every call)."""
+        return bool(self._polls[worker].poll(0))
 
     def deliver(self, robot: int, msg: Message, now: float) -> Outcome:
         worker = self.worker_of[robot]
