@@ -42,7 +42,7 @@ from sim_world.scheduler import (
 Outcome = tuple[list[Message], list[dict], tuple[int, Any] | None, bool]
 
 _STOP_S = 5.0  # how long a worker gets to stop before it is terminated
-CHUNK = 4  # outcomes a worker sends at once: the scheduler routes them while it goes on
+CHUNK = 16  # outcomes a worker sends at once: the scheduler routes them while it goes on
 
 
 class WorkerError(RuntimeError):
