@@ -18,6 +18,7 @@ import pytest
 from agents.protocol import RobotProtocol
 from deploy.cli import sim_workers
 from deploy.scenario import build_scenario
+from sim_world import robot_workers
 from sim_world.robot_workers import LOCAL, RobotWorkers, WorkerError
 from sim_world.simulator import SimOptions, SimOutcome, simulate
 from tests.test_cli import run_module
@@ -53,6 +54,20 @@ def test_workers_give_the_serial_run(
         assert result_w == result, f"{workers} workers"
         assert events_w == events, f"{workers} workers"
         assert shared.robots == {}  # the cores stayed in the workers
+    assert multiprocessing.active_children() == []
+
+
+@pytest.mark.parametrize("chunk", [3, 4])
+def test_workers_sending_many_chunks_give_the_serial_run(
+    chunk: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # the worker's deliveries of a segment in several chunks; where a segment ends on a full
+    # chunk, the empty rest after it must not be left in the pipe (the finish would read it)
+    _, result, events = _run("cave", 12, "near", 1, max_ticks=60)
+    monkeypatch.setattr(robot_workers, "CHUNK", chunk)  # the fork takes it along
+    _, result_w, events_w = _run("cave", 12, "near", 2, max_ticks=60)
+    assert result_w == result
+    assert events_w == events
     assert multiprocessing.active_children() == []
 
 
