@@ -157,7 +157,7 @@ class RobotWorkers:
         if count < 2:
             raise ValueError(f"robot workers need at least 2 processes, got {count}")
         ids = sorted(robots)
-        deal = [LOCAL] + [w for w in range(count - 1) for _ in range(2)]
+        deal = [LOCAL, *range(count - 1)]
         self.worker_of = {r: deal[k % len(deal)] for k, r in enumerate(ids)}
         self.local = _Team({r: robots[r] for r in ids if self.worker_of[r] == LOCAL})
         self._count = count
