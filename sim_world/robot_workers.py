@@ -103,6 +103,12 @@ class _Team:
         }
 
 
+def _replies_to(items: int) -> int:
+    """How many replies `_Team.batch` of `items` deliveries sends: its full chunks, then the
+    rest (empty after a last full chunk)."""
+    return items // CHUNK + 1
+
+
 # A robot at the end of a run: its events of its last outcome, outbox, Status, `finished` and
 # the planner's turns (what `simulate` reads of a core once the run is over).
 Last = tuple[list[dict], list[Message], Status, bool, float]
@@ -380,16 +386,16 @@ class BatchScheduler(Scheduler):
         slots: list[tuple[int, int] | None] = []
         for to, msg, _ in items:
             if isinstance(to, WorkerRobot) and not to.over and id(to) not in gone:
-                mine = batches.setdefault(to.worker, [])
-                slots.append((to.worker, len(mine)))
-                mine.append((to.robot, msg))
+                share = batches.setdefault(to.worker, [])
+                slots.append((to.worker, len(share)))
+                share.append((to.robot, msg))
             else:
                 slots.append(None)
         replies: dict[int, int] = {}  # the replies each worker still owes: its chunks, its rest
         for worker, theirs in batches.items():
             if worker != LOCAL:
                 workers.send(worker, "batch", now, theirs)
-                replies[worker] = len(theirs) // CHUNK + 1
+                replies[worker] = _replies_to(len(theirs))
         # meanwhile the world's and the monitor's deliveries (what they send waits its turn)
         results: dict[int, list[Outcome]] = {w: [] for w in batches}
         early: list[tuple[Message | None, list[Message]] | None] = []
