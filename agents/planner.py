@@ -161,12 +161,18 @@ class Planner:
         if self.bodies:
             self.bodies.difference_update(cells)
 
-    def learn_cell_arrays(self, cells: np.ndarray, obstacles: np.ndarray) -> None:
-        """`learn_cells` of cells and obstacles laid flat as (row, col) int64 pairs."""
-        self.model.mark_many_flat(cells, obstacles)
+    def learn_cell_arrays(
+        self, cells: np.ndarray, obstacles: np.ndarray, owner: np.ndarray, skip: np.ndarray
+    ) -> None:
+        """`learn_cells` of cells and obstacles laid flat as (row, col) int64 pairs, but the
+        entries in `skip` (`CoverageModel.mark_many_flat`)."""
+        self.model.mark_many_flat(cells, obstacles, owner, skip)
         if self.bodies:
+            left_out = set(skip.tolist())
             self.bodies.difference_update(
-                zip(cells[0::2].tolist(), cells[1::2].tolist(), strict=True)
+                (r, c)
+                for p, (r, c) in enumerate(zip(cells[0::2].tolist(), cells[1::2].tolist()))
+                if p not in left_out
             )
 
     def peer_reserved(

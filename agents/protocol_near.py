@@ -26,6 +26,7 @@ if TYPE_CHECKING:
 
 _NO = PeerState(cell=(-1, -1))
 _FLAT_LEARN = KERNEL_CELLS  # from this many far peers on, M learns them in the kernel
+_NO_ENTRY = np.empty(0, dtype=np.int64)  # no entries for the kernel to leave out
 
 
 class TeamTable:
@@ -35,7 +36,7 @@ class TeamTable:
     function of the tick, made once per tick and process (`team_table`): in one process every
     robot takes in the same tick, and none of them changes it."""
 
-    __slots__ = ("rows", "positions", "first", "by_zone", "pending", "robots", "_flat")
+    __slots__ = ("rows", "positions", "first", "by_zone", "pending", "robots", "unique", "_flat")
 
     def __init__(self, tick: Tick, size: int) -> None:
         sensed = {m.robot: m.obstacles for m in tick.moved}
@@ -63,6 +64,7 @@ class TeamTable:
         self.rows = rows
         self.pending = pending
         self.robots = frozenset(positions)
+        self.unique = len(rows) == len(positions)  # no robot named twice
         self.positions = positions
         self.first = first
         self.by_zone = by_zone
@@ -70,9 +72,9 @@ class TeamTable:
 
     def pending_flat(self) -> tuple[dict[RobotId, int], np.ndarray, np.ndarray, np.ndarray] | None:
         """`pending` laid flat, made once (every robot of a process learns from it): each
-        robot's entry index, the cells as an (n, 2) int64 array, what they sensed as an (m, 2)
-        one and whose entry each of those is. None when a cell does not fit an int64 (a hostile
-        tick): the caller takes the lists."""
+        robot's entry index, the cells as int64 (row, col) pairs laid flat, what they sensed
+        likewise and whose entry each of those pairs is. None when a cell does not fit an int64
+        (a hostile tick): the caller takes the lists."""
         if self._flat is None:
             values = self.pending.values()
             try:
@@ -80,9 +82,9 @@ class TeamTable:
                 seen = np.array([v for _, s in values for c in s for v in c], dtype=np.int64)
             except OverflowError:
                 return None
-            owner = np.repeat(np.arange(len(values)), [len(s) for _, s in values])
+            owner = np.repeat(np.arange(len(values), dtype=np.int64), [len(s) for _, s in values])
             index = {r: k for k, r in enumerate(self.pending)}
-            self._flat = (index, cells.reshape(-1, 2), seen.reshape(-1, 2), owner)
+            self._flat = (index, cells, seen, owner)
         return self._flat
 
     def reach_of(self, robot: RobotId, cell: Cell, size: int) -> frozenset[RobotId]:
@@ -156,8 +158,11 @@ class NearView:
         peers, took, me = planner.peers, self.took, self.robot
         learn_tick = tick.tick - 1
         learned: list[RobotId] = []  # far peers whose cell of the tick before M learns now
+        skipped: list[RobotId] = []  # and those of `pending` it does not: ourselves, the near
         for r, cell, mode, goal, settled in table.rows:
             if r == me:
+                if r in pending:
+                    skipped.append(r)
                 continue
             peer = peers.get(r) or planner.peer(r, cell)
             if r not in took:  # its last Reserve did not reach us: the team's tells M
@@ -166,13 +171,18 @@ class NearView:
                     if learn_tick > peer.pose_tick:
                         peer.pose_tick = learn_tick
                     learned.append(r)
+            elif r in pending:
+                skipped.append(r)
             peer.cell = cell
             peer.mode = mode
             peer.goal = goal
             peer.settled = settled
         if learned:
             assert last_table is not None
-            self._learn(learned, last_table, planner)
+            # every entry of `pending` is one or the other, once each, unless a robot left
+            # the team or the tick names one twice: then the learned are picked out instead
+            whole = table.unique and len(learned) + len(skipped) == len(pending)
+            self._learn(learned, skipped if whole else None, last_table, planner)
         positions = table.positions
         here = positions.get(me, planner.cell)
         self.reach = table.reach_of(me, here, size)
@@ -182,10 +192,16 @@ class NearView:
         self._team = table.robots  # ourselves included
 
     @staticmethod
-    def _learn(learned: list[RobotId], table: TeamTable, planner: Planner) -> None:
+    def _learn(
+        learned: list[RobotId],
+        skipped: list[RobotId] | None,
+        table: TeamTable,
+        planner: Planner,
+    ) -> None:
         """M learns the cells of `learned` at `table`'s tick and what they sensed there. Many at
-        once in the compiled kernel, from the table's arrays less the entries not learned (few:
-        ourselves, the peers in reach)."""
+        once in the compiled kernel, from the table's arrays: with `skipped` (the rest of the
+        table's entries, few: ourselves, the peers in reach) the kernel leaves those out, else
+        the learned entries are picked out of the arrays first."""
         pending = table.pending
         flat = table.pending_flat() if len(learned) >= _FLAT_LEARN else None
         if flat is None:
@@ -193,11 +209,14 @@ class NearView:
             planner.learn_cells(cells, [c for r in learned for c in pending[r][1]])
             return
         index, cells, seen, owner = flat
-        if len(learned) < len(index):
-            keep = np.zeros(len(index), dtype=np.bool_)
-            keep[[index[r] for r in learned]] = True
-            cells, seen = cells[keep], seen[keep[owner]]
-        planner.learn_cell_arrays(cells.reshape(-1), seen.reshape(-1))
+        if skipped is not None:
+            skip = np.array([index[r] for r in skipped], dtype=np.int64)
+            planner.learn_cell_arrays(cells, seen, owner, skip)
+            return
+        keep = np.zeros(len(index), dtype=np.bool_)
+        keep[[index[r] for r in learned]] = True
+        cells, seen = cells.reshape(-1, 2)[keep], seen.reshape(-1, 2)[keep[owner]]
+        planner.learn_cell_arrays(cells.reshape(-1), seen.reshape(-1), _NO_ENTRY, _NO_ENTRY)
 
     def yield_claim(self, planner: Planner) -> None:
         """A lower id out of reach that claimed our goal in the same tick as we did: the goal

@@ -86,14 +86,17 @@ def test_grid_kernels_give_the_same_answers(compiled) -> None:
         assert labels[0].tolist() == labels[1].tolist()
         cells = rng.integers(-1, max(rows, cols) + 1, 2 * int(rng.integers(0, 40)))
         obstacles = rng.integers(-1, max(rows, cols) + 1, 2 * int(rng.integers(0, 20)))
+        owner = rng.integers(0, max(len(cells) // 2, 1), len(obstacles) // 2)
+        skip = np.unique(rng.integers(0, max(len(cells) // 2, 1), int(rng.integers(0, 4))))
         outcomes = []
         for kernel in (compiled.mark_many_kernel, _grid_kernels.mark_many_kernel):
             model = CoverageModel((rows, cols))
             joined = np.zeros(len(cells) // 2, np.int64)
             changed = np.zeros((len(cells) + len(obstacles)) // 2, np.int64)
             counts_ = kernel(
-                *model._flat, model._front_view, rows, cols, cells, obstacles, joined, changed
-            )
+                *model._flat, model._front_view, rows, cols, cells, obstacles, owner, skip,
+                joined, changed,
+            )  # fmt: skip
             outcomes.append((counts_, model.padded.tolist(), model._front_view.tolist(),
                              joined.tolist(), changed.tolist()))  # fmt: skip
         assert outcomes[0] == outcomes[1]

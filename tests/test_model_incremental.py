@@ -123,6 +123,42 @@ def test_the_compiled_mark_many_is_the_loop(ticks: list, shape: tuple[int, int])
         assert np.array_equal(bulk.take_changed(), one.take_changed())
 
 
+@settings(max_examples=200, deadline=None)
+@given(
+    entries=st.lists(
+        st.tuples(
+            st.tuples(st.integers(-2, 13), st.integers(-2, 13)),
+            st.lists(st.tuples(st.integers(-2, 13), st.integers(-2, 13)), max_size=4),
+        ),
+        min_size=1,
+        max_size=20,
+    ),
+    left_out=st.sets(st.integers(0, 19), max_size=4),
+    shape=st.tuples(st.integers(1, 12), st.integers(1, 12)),
+)
+def test_marking_all_entries_but_some_is_marking_the_others(
+    entries: list, left_out: set[int], shape: tuple[int, int]
+) -> None:
+    """Entries (a peer's cell, what it sensed) laid flat and marked but those in `skip` give
+    the model of marking only the others."""
+    kept = [e for p, e in enumerate(entries) if p not in left_out]
+    cells = np.array([v for cell, _ in entries for v in cell], dtype=np.int64)
+    seen = np.array([v for _, obs in entries for o in obs for v in o], dtype=np.int64)
+    owner = np.array([p for p, (_, obs) in enumerate(entries) for _ in obs], dtype=np.int64)
+    skip = np.array(sorted(left_out), dtype=np.int64)
+    flat, one = CoverageModel(shape), CoverageModel(shape)
+    flat.mark_many_flat(cells, seen, owner, skip)
+    one.mark_many_flat(
+        np.array([v for cell, _ in kept for v in cell], dtype=np.int64),
+        np.array([v for _, obs in kept for o in obs for v in o], dtype=np.int64),
+    )
+    assert np.array_equal(flat.padded, one.padded)
+    assert flat.covered_count() == one.covered_count()
+    assert flat.version == one.version
+    assert flat.frontier_indices().tolist() == one.frontier_indices().tolist()
+    assert np.array_equal(flat.take_changed(), one.take_changed())
+
+
 def check(model: CoverageModel, rule: str) -> None:
     cols = model.shape[1]
     grid = model.grid.copy()

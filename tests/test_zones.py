@@ -299,8 +299,8 @@ def test_many_far_peers_join_m_as_one_by_one(
     hostile: bool, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """A big team's far peers join M from the table's arrays in the kernel: the same M as the
-    Python path, with peers in reach, a peer gone from the team, off-floor cells and (hostile)
-    a cell beyond int64."""
+    Python path, with peers in reach, a peer gone from the team, one named twice, off-floor
+    cells and (hostile) a cell beyond int64."""
     import agents.protocol_near as near
 
     rng = random.Random(7)
@@ -311,6 +311,8 @@ def test_many_far_peers_join_m_as_one_by_one(
         ]
         if t == 3:
             team.pop(9)  # robot 10 misses a tick
+        if t == 4:
+            team.append(team[3])  # robot 4 named twice
         if hostile and t == 2:
             team[5] = (6, 2**63, 3, 0, -1, -1, 0)
         moved = tuple(

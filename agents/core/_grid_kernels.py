@@ -132,6 +132,15 @@ def label_kernel(uncovered: np.ndarray, labels: np.ndarray, stack: np.ndarray) -
 
 
 @njit(cache=True, nogil=True)
+def _among(few: np.ndarray, value: int) -> bool:
+    """Whether `value` is one of `few` (a handful: a scan beats a set)."""
+    for x in few:
+        if x == value:
+            return True
+    return False
+
+
+@njit(cache=True, nogil=True)
 def _lost_uncovered(pad: np.ndarray, front: np.ndarray, i: int, j: int, w: int, cols: int) -> bool:
     """grid.py's `CoverageModel._lost_uncovered`: covered 4-neighbours of flat cell `i` (padded
     `j`) that had no other uncovered 4-neighbour leave the frontier; True if any left."""
@@ -153,16 +162,23 @@ def mark_many_kernel(
     cols: int,
     cells: np.ndarray,
     obstacles: np.ndarray,
+    owner: np.ndarray,
+    skip: np.ndarray,
     joined: np.ndarray,
     changed: np.ndarray,
 ) -> tuple[int, int, int, bool]:
     """grid.py's `CoverageModel.mark_many` on its flat byte arrays: `cells` and `obstacles` are
-    (row, col) pairs laid flat. Writes the cells that joined the frontier and the cells that
-    changed into `joined` and `changed`; returns (newly covered, joined, changed, any left)."""
+    (row, col) pairs laid flat, but those of the entries in `skip` (cell pair p is entry p,
+    obstacle pair q entry `owner[q]`; `owner` is read only when `skip` is not empty). Writes
+    the cells that joined the frontier and the cells that changed into `joined` and `changed`;
+    returns (newly covered, joined, changed, any left)."""
     w = cols + 2
     new = n_joined = n_changed = 0
     left = False
+    some = skip.shape[0] > 0
     for k in range(0, cells.shape[0] - 1, 2):
+        if some and _among(skip, k // 2):
+            continue
         r, c = cells[k], cells[k + 1]
         if r < 0 or r >= rows or c < 0 or c >= cols:
             continue
@@ -184,6 +200,8 @@ def mark_many_kernel(
         if was == 0 and _lost_uncovered(pad, front, i, j, w, cols):
             left = True
     for k in range(0, obstacles.shape[0] - 1, 2):
+        if some and _among(skip, owner[k // 2]):
+            continue
         r, c = obstacles[k], obstacles[k + 1]
         if r < 0 or r >= rows or c < 0 or c >= cols:
             continue

@@ -59,6 +59,7 @@ def neighbours4(cell: Cell) -> list[Cell]:
     return [(r + dr, c + dc) for dr, dc in FOUR_OFFSETS]
 
 
+_NONE = np.empty(0, dtype=np.int64)  # no entries left out (`CoverageModel.mark_many_flat`)
 _RUNS = 256  # arrays a log of cells holds before they are joined into one
 
 
@@ -290,18 +291,31 @@ class CoverageModel:
         for cell in obstacles:
             mark(cell)
 
-    def mark_many_flat(self, cells: np.ndarray, obstacles: np.ndarray) -> None:
+    def mark_many_flat(
+        self,
+        cells: np.ndarray,
+        obstacles: np.ndarray,
+        owner: np.ndarray = _NONE,
+        skip: np.ndarray = _NONE,
+    ) -> None:
         """`mark_many` of many cells and obstacles given as flat int64 (row, col) pairs: the
-        compiled kernel, whatever their number."""
-        self._mark_arrays(cells, obstacles)
+        compiled kernel, whatever their number. With `skip` (int64 entry numbers), the entries
+        left out: cell pair p is entry p, obstacle pair q is entry `owner[q]`."""
+        self._mark_arrays(cells, obstacles, owner, skip)
 
-    def _mark_arrays(self, cells: np.ndarray, obstacles: np.ndarray) -> None:
+    def _mark_arrays(
+        self,
+        cells: np.ndarray,
+        obstacles: np.ndarray,
+        owner: np.ndarray = _NONE,
+        skip: np.ndarray = _NONE,
+    ) -> None:
         state, pad, covered = self._flat
         joined = np.empty(len(cells) // 2, dtype=np.int64)
         changed = np.empty(len(cells) // 2 + len(obstacles) // 2, dtype=np.int64)
         new, n_joined, n_changed, left = compiled_kernels().mark_many_kernel(
             state, pad, covered, self._front_view, self._rows, self._cols, cells, obstacles,
-            joined, changed,
+            owner, skip, joined, changed,
         )  # fmt: skip
         if not n_changed:
             return

@@ -46,7 +46,7 @@ SIGNATURES: dict[str, tuple[str, str, str]] = {
         "_grid_kernels",
         "mark_many_kernel",
         "Tuple((i8, i8, i8, b1))(u1[::1], u1[::1], u1[::1], u1[::1], i8, i8, i8[::1], i8[::1],"
-        " i8[::1], i8[::1])",
+        " i8[::1], i8[::1], i8[::1], i8[::1])",
     ),
     "corners_among_kernel": (
         "_grid_kernels",
