@@ -414,9 +414,6 @@ class BatchScheduler(Scheduler):
 
         def one_of_ours() -> None:  # our next robot's outcome, made before its turn if need be
             ours.append(local_team.batch([mine[len(ours)]], now)[0])
-            for w, left in replies.items():  # what is there already: never let them wait
-                if left and workers.ready(w):
-                    take(w)
 
         for (to, _, asker), slot, done in zip(items, slots, early, strict=True):
             if slot is not None:
@@ -425,6 +422,9 @@ class BatchScheduler(Scheduler):
                 if worker == LOCAL:
                     while len(ours) <= k:
                         one_of_ours()
+                        for w, left in replies.items():  # what is there: never let them wait
+                            if left and workers.ready(w):
+                                take(w)
                 else:  # while a worker's outcome is not there, ours are made ahead
                     while len(got) <= k:
                         if len(ours) < len(mine) and not workers.ready(worker):
