@@ -350,12 +350,13 @@ class RobotProtocol:
         return wire
 
     def begin_tick(self, tick: int, peers: set[RobotId], now: float) -> None:
-        """Tick (free mode: step) `tick` starts with `peers`: publish our pose, decide, and
-        publish our reservation (and our claim, when it changed)."""
+        """Tick (free mode: step) `tick` starts with `peers` (a set that is ours from now on):
+        publish our pose, decide, and publish our reservation (and our claim, when it
+        changed)."""
         self.planner.tick = tick
         self.excluded_ticks = 0
         self.expected = set(peers)
-        self.planner.team = set(peers)
+        self.planner.team = peers
         self.goto(Phase.RESERVES)
         self.phase_since = now
         self.waiting = set()
