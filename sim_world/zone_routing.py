@@ -56,6 +56,10 @@ class ZoneRouting:
         was = self._indexed.get(id(peer))
         if was is not None and was[0] == now[0] and (was[1] is now[1] or was[1] == now[1]):
             return
+        if was is not None and was[0] == now[0] and was[1] is not None and now[1] is not None:
+            self._move(peer, now[0], was[1], now[1])  # a step on: most of its zones stay
+            self._indexed[id(peer)] = now
+            return
         self._unindex(peer)
         size, listen = self._indexed[id(peer)] = now
         if listen is None:
@@ -64,6 +68,20 @@ class ZoneRouting:
         self._sizes[size] = self._sizes.get(size, 0) + 1
         for zr, zc in listen:
             self._by_zone.setdefault((size, zr, zc), {})[id(peer)] = peer
+
+    def _move(
+        self, peer: Peer, size: int, was: frozenset[tuple[int, int]], now: frozenset[tuple[int, int]]
+    ) -> None:
+        """Re-index `peer` from zones `was` to zones `now`, both of `size`: only those that
+        differ."""
+        by_zone = self._by_zone
+        for zr, zc in was - now:
+            heard = by_zone[size, zr, zc]
+            del heard[id(peer)]
+            if not heard:
+                del by_zone[size, zr, zc]
+        for zr, zc in now - was:
+            by_zone.setdefault((size, zr, zc), {})[id(peer)] = peer
 
     def _unindex(self, peer: Peer) -> None:
         was = self._indexed.pop(id(peer), None)
