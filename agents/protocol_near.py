@@ -158,7 +158,7 @@ class NearView:
         peers, took, me = planner.peers, self.took, self.robot
         learn_tick = tick.tick - 1
         learned: list[RobotId] = []  # far peers whose cell of the tick before M learns now
-        skipped: list[RobotId] = []  # and those of `pending` it does not: ourselves, the near
+        skipped: list[RobotId] = []  # the rest of `pending`: ourselves, the peers in reach
         for r, cell, mode, goal, settled in table.rows:
             if r == me:
                 if r in pending:
