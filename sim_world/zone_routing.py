@@ -10,6 +10,7 @@ scheduler's order.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from typing import TYPE_CHECKING, Any
 
 from bus.schemas import Reserve
@@ -54,34 +55,34 @@ class ZoneRouting:
             return
         now = (view.zone_cells, view.listen)
         was = self._indexed.get(id(peer))
-        if was is not None and was[0] == now[0] and (was[1] is now[1] or was[1] == now[1]):
-            return
-        if was is not None and was[0] == now[0] and was[1] is not None and now[1] is not None:
-            self._move(peer, now[0], was[1], now[1])  # a step on: most of its zones stay
-            self._indexed[id(peer)] = now
-            return
+        if was is not None and was[0] == now[0]:
+            if was[1] is now[1] or was[1] == now[1]:
+                return
+            if was[1] is not None and now[1] is not None:  # a step on: most of its zones stay
+                self._leave(peer, now[0], was[1] - now[1])
+                self._join(peer, now[0], now[1] - was[1])
+                self._indexed[id(peer)] = now
+                return
         self._unindex(peer)
         size, listen = self._indexed[id(peer)] = now
         if listen is None:
             self._everywhere[id(peer)] = peer
             return
         self._sizes[size] = self._sizes.get(size, 0) + 1
-        for zr, zc in listen:
+        self._join(peer, size, listen)
+
+    def _join(self, peer: Peer, size: int, zones: Iterable[tuple[int, int]]) -> None:
+        """`peer` hears `zones` (of `size`) from now on."""
+        for zr, zc in zones:
             self._by_zone.setdefault((size, zr, zc), {})[id(peer)] = peer
 
-    def _move(
-        self, peer: Peer, size: int, was: frozenset[tuple[int, int]], now: frozenset[tuple[int, int]]
-    ) -> None:
-        """Re-index `peer` from zones `was` to zones `now`, both of `size`: only those that
-        differ."""
-        by_zone = self._by_zone
-        for zr, zc in was - now:
-            heard = by_zone[size, zr, zc]
+    def _leave(self, peer: Peer, size: int, zones: Iterable[tuple[int, int]]) -> None:
+        """`peer` no longer hears `zones` (of `size`); a zone nobody hears is dropped."""
+        for zr, zc in zones:
+            heard = self._by_zone[size, zr, zc]
             del heard[id(peer)]
             if not heard:
-                del by_zone[size, zr, zc]
-        for zr, zc in now - was:
-            by_zone.setdefault((size, zr, zc), {})[id(peer)] = peer
+                del self._by_zone[size, zr, zc]
 
     def _unindex(self, peer: Peer) -> None:
         was = self._indexed.pop(id(peer), None)
@@ -95,11 +96,7 @@ class ZoneRouting:
             del self._sizes[size]
         else:
             self._sizes[size] -= 1
-        for zr, zc in listen:
-            heard = self._by_zone[size, zr, zc]
-            del heard[id(peer)]
-            if not heard:
-                del self._by_zone[size, zr, zc]
+        self._leave(peer, size, listen)
 
     def hearing(
         self, msg: Reserve, subs: tuple[Peer, ...], rank: dict[int, int]

@@ -282,7 +282,7 @@ class CoverageModel:
             except OverflowError:  # a cell far outside any grid: the loop ignores it alike
                 pass
             else:
-                self._mark_arrays(cells, more)
+                self.mark_many_flat(cells, more)
                 return
         mark = self.mark_covered
         for cell in covered:
@@ -301,15 +301,6 @@ class CoverageModel:
         """`mark_many` of many cells and obstacles given as flat int64 (row, col) pairs: the
         compiled kernel, whatever their number. With `skip` (int64 entry numbers), the entries
         left out: cell pair p is entry p, obstacle pair q is entry `owner[q]`."""
-        self._mark_arrays(cells, obstacles, owner, skip)
-
-    def _mark_arrays(
-        self,
-        cells: np.ndarray,
-        obstacles: np.ndarray,
-        owner: np.ndarray = _NONE,
-        skip: np.ndarray = _NONE,
-    ) -> None:
         state, pad, covered = self._flat
         joined = np.empty(len(cells) // 2, dtype=np.int64)
         changed = np.empty(len(cells) // 2 + len(obstacles) // 2, dtype=np.int64)
