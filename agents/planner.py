@@ -36,6 +36,8 @@ from agents.strategies import Strategy, strategy_named
 TRAIL = 4  # how many of its last cells a robot repeats in its messages
 NOWHERE: Cell = (-1, -1)  # a peer whose cell we do not know
 _BUSY = (Mode.BACKTRACKING, Mode.YIELDING)  # the modes that follow a route
+BACKOFF_DOUBLINGS = 4  # claims lost in a row: an idle robot waits at most 2**4 ticks to look
+BACKOFF_TRIP_SHARE = 16  # ... and at most a 16th of the length of the trip it had planned
 
 
 @dataclass(slots=True)
@@ -113,6 +115,8 @@ class Planner:
         self._was_settled = False  # what our report of this tick said
         self._settled_steps = 0
         self.checked_version: tuple = (-1, ())
+        self.claims_lost = 0  # claims lost to a lower id in a row, since we last swept
+        self.look_after = 0  # an idle robot looks for a goal again from this tick on
         self.claim_changed = False  # our claim changed since we last told it
         self.claim_path: tuple[Cell, ...] = ()
         self.waypoints: tuple[Cell, ...] = ()
@@ -300,12 +304,23 @@ class Planner:
     # -- settling the tick ------------------------------------------------------------------
 
     def lose_claim(self, to: RobotId | None) -> None:
-        """A peer won our goal: give it up and plan again at the next decision."""
+        """A peer won our goal: give it up and plan again at the next decision, or later when
+        we lost several in a row (`back_off`)."""
         self.event("claim_lost", goal=self.goal, to=to)
+        self.back_off(self.tick + 1)
         self.release_goal()
         self.set_mode(Mode.IDLE)
         self.checked_version = (-1, ())
         self.intent = None
+
+    def back_off(self, next_look: int) -> None:
+        """Our claim went to a lower id: look again at `next_look` the first time; after that
+        2, 4, 8 then 16 ticks later, but never longer than a small share of the trip we planned.
+        Robots far from the last regions otherwise all claim the same nearest point every
+        tick, and all but one plan across the floor again."""
+        self.claims_lost += 1
+        wait = 0 if self.claims_lost < 2 else 1 << min(self.claims_lost - 1, BACKOFF_DOUBLINGS)
+        self.look_after = next_look + min(wait, int(self.goal_cost) // BACKOFF_TRIP_SHARE)
 
     def drop_step(self) -> None:
         """Our step of this tick is not ours to make (a peer won the cell): wait."""
@@ -409,17 +424,23 @@ class Planner:
         self.route_index = 0
         self.set_mode(mode)
 
-    def _goal_still_useful(self, others: dict[RobotId, PeerState]) -> bool:
+    def _goal_lost(self, others: dict[RobotId, PeerState]) -> str | None:
+        """Why our goal is no longer ours to go for ("swept", "taken" by a lower id), or None."""
         goal = self.goal
         if goal is None:
-            return False
+            return "released"
         if not any(self.model.is_uncovered(n) for n in neighbours4(goal)):
-            return False  # someone swept the region meanwhile
-        return not any(p.goal == goal and r < self.robot for r, p in others.items())
+            return "swept"  # someone swept the region meanwhile
+        if any(p.goal == goal and r < self.robot for r, p in others.items()):
+            return "taken"
+        return None
 
     def _follow(self, others: dict[RobotId, PeerState], occupied: set[Cell]) -> Step | None:
-        if self.mode == Mode.BACKTRACKING and not self._goal_still_useful(others):
+        why = self._goal_lost(others) if self.mode == Mode.BACKTRACKING else None
+        if why is not None:
             self.event("goal_lost", goal=self.goal)
+            if why == "taken":
+                self.back_off(self.tick)
             self.release_goal()
             self.set_mode(Mode.IDLE)
             self.checked_version = (-1, ())
@@ -576,6 +597,8 @@ class Planner:
             self.mode = mode
             if mode == Mode.IDLE:
                 self.idle_since = self.tick
+            elif mode == Mode.SWEEPING:
+                self.claims_lost = 0
             if mode != Mode.IDLE:
                 self.settled = False
 

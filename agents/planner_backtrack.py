@@ -22,7 +22,10 @@ if TYPE_CHECKING:
 
 def needs_check(planner: Planner, others: dict[RobotId, PeerState]) -> bool:
     """Whether an idle robot should look for a goal again: M, a peer's mode, goal or cell, or the
-    goals it skips have changed since it last looked."""
+    goals it skips have changed since it last looked; not while it backs off after losing
+    claims (`Planner.back_off`)."""
+    if planner.tick < planner.look_after:
+        return False
     signature = (
         planner.model.version,
         tuple((r, p.mode, p.goal, p.cell) for r, p in others.items()),
