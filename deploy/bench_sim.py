@@ -79,6 +79,21 @@ def _cpu_s() -> float:
     return total
 
 
+def _children_cpu_s() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def _busy(row: dict[str, Any]) -> str:
+    """How busy this process and its workers were on average (CPU over wall time), e.g.
+    "88/64%": the share that is not waiting shows which side holds the other up."""
+    workers_cpu, procs, wall = row.get("workers_cpu_s"), _procs(row), row["wall_s"]
+    if workers_cpu is None or procs < 2 or wall <= 0:
+        return "-"
+    main = (row["cpu_s"] - workers_cpu) / wall
+    return f"{100 * main:.0f}/{100 * workers_cpu / (wall * (procs - 1)):.0f}%"
+
+
 def _children_maxrss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
 
@@ -101,7 +116,7 @@ def run_sim_case(case: SimCase) -> dict[str, Any]:
         grid_map = GridMap(name=f"pillars{case.size}", free=free, source="generated:pillars")
         starts = corner_starts(free, case.robots)
     idle_mb = _maxrss_mb()
-    cpu0 = _cpu_s()
+    cpu0, children0 = _cpu_s(), _children_cpu_s()
     t1 = time.perf_counter()
     outcome = simulate(
         grid_map,
@@ -117,6 +132,7 @@ def run_sim_case(case: SimCase) -> dict[str, Any]:
     )
     wall_s = time.perf_counter() - t1
     cpu_s = _cpu_s() - cpu0
+    workers_cpu_s = _children_cpu_s() - children0
     peak_mb = _maxrss_mb() + (_children_maxrss_mb() if case.procs > 1 else 0.0)
     r = outcome.result
     free_cells = grid_map.free_cells
@@ -136,6 +152,7 @@ def run_sim_case(case: SimCase) -> dict[str, Any]:
         "messages": r["messages"],
         "wall_s": round(wall_s, 3),
         "cpu_s": round(cpu_s, 3),
+        "workers_cpu_s": round(workers_cpu_s, 3),  # of cpu_s: the robot workers'
         "import_s": round(import_s, 3),
         "ticks_per_s": round(ticks / wall_s, 1) if wall_s > 0 else None,
         # per covered cell, so a capped run is comparable with complete ones
@@ -476,14 +493,14 @@ def format_scale_table(doc: dict[str, Any]) -> list[str]:
         "== simulation scale to completion (in-process lockstep, one fresh process per case) ==",
         f"floors: {doc['floor']}; robots start at the corners",
         f"{'map':>10} {'free':>8} {'n':>3} {'exch':>4} {'procs':>5} {'ticks':>7} {'cover':>7} "
-        f"{'wall s':>8} {'cpu s':>8} {'ms/tick':>8} {'peak MB':>8} {'overlap':>7}",
+        f"{'wall s':>8} {'cpu s':>8} {'busy':>7} {'ms/tick':>8} {'peak MB':>8} {'overlap':>7}",
     ]
     for r in doc["cases"]:
         name = r["map"] or f"{r['size']}x{r['size']}"
         lines.append(
             f"{name:>10} {r['free_cells']:>8} {r['robots']:>3} {_exchange(r):>4} {_procs(r):>5} "
             f"{r['ticks']:>7} {100 * r['coverage']:>6.2f}% {r['wall_s']:>8.1f} {r['cpu_s']:>8.1f} "
-            f"{r['ms_per_tick']:>8.3f} {r['peak_rss_mb']:>8.1f} {r['overlap']:>7.3f}"
+            f"{_busy(r):>7} {r['ms_per_tick']:>8.3f} {r['peak_rss_mb']:>8.1f} {r['overlap']:>7.3f}"
         )
     for n, e in doc["growth_exponent"].items():
         wall, cpu = e["wall_vs_cells"], e["cpu_vs_cells"]

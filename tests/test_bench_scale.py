@@ -81,9 +81,12 @@ def test_the_shared_series_runs_the_same_team_in_two_processes(
     for field in ("ticks", "makespan", "coverage", "overlap", "messages"):
         assert one[field] == two[field], field  # the same run
     assert two["cpu_s"] > 0 and two["peak_rss_mb"] > one["peak_rss_mb"]  # the worker's too
+    assert 0 < two["workers_cpu_s"] < two["cpu_s"] and one["workers_cpu_s"] == 0
     assert (tmp_path / "cache" / "16x3nearw2-seed0.json").is_file()
     table = "\n".join(bench_sim.format_scale_table(doc))
     assert "3 robots (near exchange) in 2 processes, sizes [16]" in table
+    main, workers = bench_sim._busy(two).rstrip("%").split("/")
+    assert int(main) > 0 and int(workers) > 0 and bench_sim._busy(one) == "-"
 
 
 def test_rows_cached_before_the_exchange_column_are_all_to_all(tmp_path: Path) -> None:
