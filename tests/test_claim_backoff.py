@@ -16,13 +16,14 @@ def _claiming(planner: Planner, tick: int, goal: tuple[int, int], cost: float) -
 
 
 def _first_look(planner: Planner, others: dict) -> int:
-    """The first tick from the planner's on at which an idle robot looks for a goal again."""
-    tick = planner.tick
-    while True:
-        tick += 1
+    """The first tick after the planner's at which an idle robot looks for a goal again, within
+    100 ticks (-1: not within them, so a broken back-off fails instead of hanging)."""
+    start = planner.tick
+    for tick in range(start + 1, start + 101):
         planner.tick = tick
         if needs_check(planner, others):
             return tick
+    return -1
 
 
 def test_waits_double_after_the_first_loss_up_to_sixteen_ticks() -> None:
